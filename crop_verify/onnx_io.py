@@ -1,0 +1,431 @@
+"""ONNX policies: extract a ``Network`` from a feed-forward ReLU graph, cross-check it, and export one.
+
+``load_onnx`` interprets the graph symbolically: every tensor is either a constant or an affine function
+``A h + c`` of the current base (the network input, or the output of the last ReLU). Affine nodes (Gemm,
+MatMul, Add/Sub/Mul/Div by constants, shape-only nodes) compose into the pending layer, Relu closes it, and a
+final Softmax/LogSoftmax is dropped (it is monotone, so argmax and argmin are unchanged). External tensor data is
+read only from regular files inside the model's folder.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from onnx import TensorProto, helper, numpy_helper
+
+from crop_verify.io import atomic_write_bytes
+from crop_verify.network import Network
+
+MIN_OPSET = 8
+
+
+class OnnxError(ValueError):
+    """The ONNX file cannot be read as a feed-forward ReLU network, or disagrees with onnxruntime."""
+
+
+@dataclass
+class _Affine:
+    """``A @ base + c`` reshaped to ``shape`` (batch dimension counted as 1)."""
+
+    A: np.ndarray
+    c: np.ndarray
+    shape: tuple[int, ...]
+    base: int
+
+
+@dataclass
+class _Monotone:
+    """The output of a final Softmax: allowed only as the graph output."""
+
+    value: _Affine
+    node: str
+
+
+_SHAPE_OPS = {"Identity", "Flatten", "Reshape", "Squeeze", "Unsqueeze"}
+_ARITH_OPS = {"Add", "Sub", "Mul", "Div"}
+
+
+def _read_model(path: str | Path) -> onnx.ModelProto:
+    """Load the model with its external data resolved strictly inside the model's folder."""
+    path = Path(path)
+    if not path.is_file():
+        raise OnnxError(f"{path}: no such file")
+    try:
+        model = onnx.load(str(path), load_external_data=False)
+    except Exception as exc:
+        raise OnnxError(f"{path}: not a readable ONNX model ({type(exc).__name__})") from None
+    folder = path.resolve().parent
+    tensors = list(model.graph.initializer)
+    for node in model.graph.node:
+        tensors += [a.t for a in node.attribute if a.type == onnx.AttributeProto.TENSOR]
+    for tensor in tensors:
+        if tensor.data_location == TensorProto.EXTERNAL:
+            _load_external(tensor, folder, path)
+    return model
+
+
+def _load_external(tensor: TensorProto, folder: Path, path: Path) -> None:
+    info = {entry.key: entry.value for entry in tensor.external_data}
+    location = info.get("location", "")
+    where = f"{path}: tensor {tensor.name!r} has external data {location!r}"
+    parts = Path(location).parts
+    if not location or os.path.isabs(location) or ".." in parts or "\\" in location:
+        raise OnnxError(f"{where}: only plain relative paths inside the model's folder are allowed")
+    target = (folder / location).resolve()
+    if not target.is_relative_to(folder) or not target.is_file():
+        raise OnnxError(f"{where}: not a regular file inside the model's folder")
+    offset, length = int(info.get("offset", 0) or 0), info.get("length")
+    with open(target, "rb") as f:
+        f.seek(offset)
+        data = f.read() if length is None else f.read(int(length))
+    if length is not None and len(data) != int(length):
+        raise OnnxError(f"{where}: the file is shorter than the data it should hold")
+    tensor.raw_data = data
+    del tensor.external_data[:]
+    tensor.data_location = TensorProto.DEFAULT
+
+
+def _opset(model: onnx.ModelProto) -> int:
+    versions = [o.version for o in model.opset_import if o.domain in ("", "ai.onnx")]
+    return max(versions) if versions else MIN_OPSET
+
+
+def _graph_input(model: onnx.ModelProto) -> tuple[onnx.ValueInfoProto, tuple[int | None, ...]]:
+    """The one real input (initializers repeated in ``graph.input`` are skipped) and its dims.
+
+    A leading ``None`` is a symbolic batch dimension; otherwise the input holds exactly one point.
+    """
+    graph = model.graph
+    constants = {t.name for t in graph.initializer}
+    inputs = [i for i in graph.input if i.name not in constants]
+    if len(inputs) != 1:
+        raise OnnxError(f"expected one graph input, found {len(inputs)}: {[i.name for i in inputs]}")
+    dims = tuple(d.dim_value if d.HasField("dim_value") and d.dim_value > 0 else None
+                 for d in inputs[0].type.tensor_type.shape.dim)
+    name = inputs[0].name
+    if not dims or any(d is None for d in dims[1:]) or (len(dims) == 1 and dims[0] is None):
+        raise OnnxError(f"input {name!r} needs a known size in every dimension but the batch, got {list(dims)}")
+    if len(dims) > 1 and dims[0] not in (None, 1):
+        raise OnnxError(f"input {name!r} has a fixed batch of {dims[0]}; only 1 or a symbolic batch is supported")
+    return inputs[0], dims
+
+
+def _attrs(node: onnx.NodeProto) -> dict:
+    return {a.name: helper.get_attribute_value(a) for a in node.attribute}
+
+
+def _constant_node(node: onnx.NodeProto) -> np.ndarray:
+    attrs = _attrs(node)
+    if "value" in attrs:
+        return numpy_helper.to_array(attrs["value"])
+    for key, dtype in (("value_float", np.float32), ("value_floats", np.float32),
+                       ("value_int", np.int64), ("value_ints", np.int64)):
+        if key in attrs:
+            return np.array(attrs[key], dtype=dtype)
+    raise OnnxError(f"Constant node {node.name!r}: unsupported value attribute {sorted(attrs)}")
+
+
+def _new_shape(op: str, shape: tuple[int, ...], attrs: dict, extra: np.ndarray | None) -> tuple[int, ...]:
+    """Shape after a shape-only node (the batch dimension is 1)."""
+    rank = len(shape)
+    if op == "Identity":
+        return shape
+    if op == "Flatten":
+        axis = attrs.get("axis", 1) % (rank + 1) if rank else 0
+        return (math.prod(shape[:axis]), math.prod(shape[axis:]))
+    if op == "Reshape":
+        target = [int(v) for v in np.asarray(extra).reshape(-1)]
+        out = [shape[i] if v == 0 and not attrs.get("allowzero", 0) else v for i, v in enumerate(target)]
+        if out.count(-1) == 1:
+            known = math.prod(v for v in out if v != -1)
+            out[out.index(-1)] = math.prod(shape) // known if known else 0
+        return tuple(out)
+    axes = attrs.get("axes") if extra is None else [int(v) for v in np.asarray(extra).reshape(-1)]
+    if op == "Squeeze":
+        if axes is None:
+            return tuple(d for d in shape if d != 1)
+        axes = {a % rank for a in axes}
+        return tuple(d for i, d in enumerate(shape) if i not in axes)
+    out_rank = rank + len(axes)
+    axes = sorted(a % out_rank for a in axes)
+    out = list(shape)
+    for a in axes:
+        out.insert(a, 1)
+    return tuple(out)
+
+
+def load_onnx(path: str | Path) -> Network:
+    """Extract the feed-forward ReLU network of an ONNX file; anything else raises ``OnnxError`` naming the node."""
+    path = Path(path)
+    model = _read_model(path)
+    try:
+        return _extract(model)
+    except OnnxError as exc:
+        raise OnnxError(f"{path}: {exc}") from None
+
+
+def _extract(model: onnx.ModelProto) -> Network:
+    opset = _opset(model)
+    if opset < MIN_OPSET:
+        raise OnnxError(f"opset {opset} is older than {MIN_OPSET}, not supported")
+    graph = model.graph
+    values: dict[str, np.ndarray | _Affine | _Monotone] = {
+        t.name: numpy_helper.to_array(t).astype(np.float64) if t.data_type != TensorProto.INT64
+        else numpy_helper.to_array(t) for t in graph.initializer
+    }
+    inp, dims = _graph_input(model)
+    shape = (1, *dims[1:]) if len(dims) > 1 else dims
+    n = math.prod(shape)
+    values[inp.name] = _Affine(np.eye(n), np.zeros(n), shape, 0)
+    layers: list[tuple[np.ndarray, np.ndarray]] = []
+
+    for node in graph.node:
+        label = f"node {node.name or node.output[0]!r} ({node.op_type})"
+        if node.domain not in ("", "ai.onnx"):
+            raise OnnxError(f"unsupported op {node.domain}.{node.op_type} in {label}")
+        args = []
+        for name in node.input:
+            if name == "":
+                args.append(None)
+            elif name not in values:
+                raise OnnxError(f"{label} reads {name!r}, which no earlier node produces")
+            elif isinstance(values[name], _Monotone):
+                raise OnnxError(f"{label} uses the output of {values[name].node}, which is only allowed at the end")
+            else:
+                args.append(values[name])
+        out = _apply(node, args, opset, label, layers)
+        values[node.output[0]] = out
+
+    if len(graph.output) != 1:
+        raise OnnxError(f"expected one graph output, found {len(graph.output)}: {[o.name for o in graph.output]}")
+    result = values.get(graph.output[0].name)
+    if isinstance(result, _Monotone):
+        result = result.value
+    if not isinstance(result, _Affine):
+        raise OnnxError(f"the graph output {graph.output[0].name!r} does not depend on the input")
+    if result.shape[-1] != len(result.c) or math.prod(result.shape) != len(result.c):
+        raise OnnxError(f"the graph output has shape {result.shape}, expected a vector of action scores")
+    layers.append((result.A, result.c))
+    try:
+        return Network.from_layers(layers)
+    except ValueError as exc:
+        raise OnnxError(str(exc)) from None
+
+
+def _apply(node: onnx.NodeProto, args: list, opset: int, label: str,
+           layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray | _Affine | _Monotone:
+    op, attrs = node.op_type, _attrs(node)
+    first = args[0] if args else None
+    if op == "Constant":
+        return _constant_node(node)
+    if op in _SHAPE_OPS:
+        extra = args[1] if len(args) > 1 else None
+        if isinstance(extra, _Affine):
+            raise OnnxError(f"{label}: the shape argument depends on the input")
+        if isinstance(first, np.ndarray):
+            return first.reshape(_new_shape(op, first.shape, attrs, extra))
+        new = _new_shape(op, first.shape, attrs, extra)
+        if math.prod(new) != math.prod(first.shape) or any(d < 1 for d in new):
+            raise OnnxError(f"{label}: cannot reshape {first.shape} to {new}")
+        return _Affine(first.A, first.c, new, first.base)
+    if op in _ARITH_OPS:
+        return _arith(op, args, label)
+    if op == "Relu":
+        if isinstance(first, np.ndarray):
+            return np.maximum(first, 0.0)
+        layers.append((first.A, first.c))
+        m = len(first.c)
+        return _Affine(np.eye(m), np.zeros(m), first.shape, len(layers))
+    if op == "Gemm":
+        return _gemm(args, attrs, label)
+    if op == "MatMul":
+        return _matmul(args, label)
+    if op in ("Softmax", "LogSoftmax") and isinstance(first, _Affine):
+        default = -1 if opset >= 13 else 1
+        axis = attrs.get("axis", default) % len(first.shape)
+        span = first.shape[axis] if opset >= 13 else math.prod(first.shape[axis:])
+        if span != len(first.c):
+            raise OnnxError(f"{label}: must act on the whole output vector, not axis {axis} of {first.shape}")
+        return _Monotone(first, label)
+    raise OnnxError(f"unsupported op {op} in {label}")
+
+
+def _arith(op: str, args: list, label: str) -> np.ndarray | _Affine:
+    a, b = args
+    if isinstance(a, np.ndarray) and isinstance(b, np.ndarray):
+        return {"Add": np.add, "Sub": np.subtract, "Mul": np.multiply, "Div": np.divide}[op](a, b)
+    if isinstance(a, _Affine) and isinstance(b, _Affine):
+        if op not in ("Add", "Sub") or a.base != b.base or a.shape != b.shape:
+            raise OnnxError(f"unsupported op {op} of two input-dependent tensors in {label}")
+        sign = 1.0 if op == "Add" else -1.0
+        return _Affine(a.A + sign * b.A, a.c + sign * b.c, a.shape, a.base)
+    value, const, value_first = (a, b, True) if isinstance(a, _Affine) else (b, a, False)
+    shape = np.broadcast_shapes(value.shape, const.shape)
+    if math.prod(shape) != len(value.c):
+        raise OnnxError(f"{label}: constant of shape {const.shape} broadcasts {value.shape} to {shape}")
+    k = np.broadcast_to(const.astype(np.float64), shape).reshape(-1)
+    if op == "Add":
+        return _Affine(value.A, value.c + k, shape, value.base)
+    if op == "Sub":
+        if value_first:
+            return _Affine(value.A, value.c - k, shape, value.base)
+        return _Affine(-value.A, k - value.c, shape, value.base)
+    if op == "Div":
+        if not value_first:
+            raise OnnxError(f"unsupported op Div of a constant by an input-dependent tensor in {label}")
+        if np.any(k == 0):
+            raise OnnxError(f"{label}: division by zero")
+        k = 1.0 / k
+    return _Affine(value.A * k[:, None], value.c * k, shape, value.base)
+
+
+def _gemm(args: list, attrs: dict, label: str) -> _Affine:
+    a, b = args[0], args[1]
+    c = args[2] if len(args) > 2 else None
+    if not isinstance(a, _Affine) or not isinstance(b, np.ndarray) or isinstance(c, _Affine):
+        raise OnnxError(f"{label}: only input @ constant weights (+ constant bias) is supported")
+    m = len(a.c)
+    if a.shape != ((m, 1) if attrs.get("transA", 0) else (1, m)):
+        raise OnnxError(f"{label}: input of shape {a.shape} is not a single row vector")
+    weight = b.T if attrs.get("transB", 0) else b
+    if weight.ndim != 2 or weight.shape[0] != m:
+        raise OnnxError(f"{label}: weights of shape {b.shape} do not fit an input of {m} values")
+    alpha, beta = float(attrs.get("alpha", 1.0)), float(attrs.get("beta", 1.0))
+    k = weight.shape[1]
+    bias = np.zeros(k) if c is None else beta * np.broadcast_to(c, (1, k)).reshape(-1)
+    return _Affine(alpha * weight.T @ a.A, alpha * weight.T @ a.c + bias, (1, k), a.base)
+
+
+def _matmul(args: list, label: str) -> _Affine:
+    a, b = args
+    if not isinstance(a, _Affine) or not isinstance(b, np.ndarray):
+        raise OnnxError(f"{label}: only input @ constant weights is supported")
+    m = len(a.c)
+    if a.shape[-1] != m or b.ndim not in (1, 2) or b.shape[0] != m:
+        raise OnnxError(f"{label}: cannot multiply an input of shape {a.shape} by weights of shape {b.shape}")
+    weight = b.reshape(m, -1)
+    shape = a.shape[:-1] + ((weight.shape[1],) if b.ndim == 2 else ())
+    return _Affine(weight.T @ a.A, weight.T @ a.c, shape or (1,), a.base)
+
+
+def _session(model: onnx.ModelProto) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    options.log_severity_level = 3
+    try:
+        return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    except Exception as exc:
+        raise OnnxError(f"onnxruntime cannot run the model ({str(exc).splitlines()[0][:200]})") from None
+
+
+_NUMPY_DTYPES = {TensorProto.FLOAT: np.float32, TensorProto.DOUBLE: np.float64, TensorProto.FLOAT16: np.float16}
+
+
+def run_onnxruntime(model: onnx.ModelProto, x: np.ndarray) -> np.ndarray:
+    """Outputs of onnxruntime for points ``x`` (k, n), re-batched when the graph fixes the batch size."""
+    inp, dims = _graph_input(model)
+    dtype = _NUMPY_DTYPES.get(inp.type.tensor_type.elem_type)
+    if dtype is None:
+        raise OnnxError(f"input {inp.name!r} has a non-float element type")
+    session = _session(model)
+    x = np.asarray(x).astype(dtype)
+    if dims[0] is None:
+        (y,) = session.run(None, {inp.name: x.reshape(len(x), *dims[1:])})
+        return np.asarray(y, dtype=np.float64).reshape(len(x), -1)
+    rows = [session.run(None, {inp.name: point.reshape(dims)})[0] for point in x]
+    return np.asarray(rows, dtype=np.float64).reshape(len(x), -1)
+
+
+def _logits_model(model: onnx.ModelProto) -> onnx.ModelProto:
+    """The model with a final Softmax/LogSoftmax removed, so onnxruntime returns what the network computes."""
+    graph = model.graph
+    last = [n for n in graph.node if graph.output and graph.output[0].name in n.output]
+    if not last or last[0].op_type not in ("Softmax", "LogSoftmax"):
+        return model
+    model = onnx.ModelProto.FromString(model.SerializeToString())
+    graph = model.graph
+    node = next(n for n in graph.node if n.output[0] == graph.output[0].name)
+    elem = graph.output[0].type.tensor_type.elem_type or TensorProto.FLOAT
+    graph.node.remove(node)
+    del graph.output[:]
+    graph.output.append(helper.make_tensor_value_info(node.input[0], elem, None))
+    return model
+
+
+def check_against_onnxruntime(path: str | Path, net: Network, lower: np.ndarray, upper: np.ndarray,
+                              points: int = 64, seed: int = 0, rtol: float = 1e-4) -> float:
+    """Compare ``net`` with onnxruntime on the corners, centres and ``points`` random points of every box.
+
+    A final Softmax is left out on both sides. Returns the largest difference relative to the largest output
+    magnitude (at least 1); raises ``OnnxError`` when it exceeds ``rtol`` (the network must not be verified then).
+    """
+    model = _logits_model(_read_model(path))
+    lower = np.atleast_2d(np.asarray(lower, dtype=np.float64))
+    upper = np.atleast_2d(np.asarray(upper, dtype=np.float64))
+    rng = np.random.default_rng(seed)
+    u = rng.random((points, lower.shape[1]))
+    x = np.concatenate([lower, upper, (lower + upper) / 2,
+                        (lower[:, None, :] + (upper - lower)[:, None, :] * u).reshape(-1, lower.shape[1])])
+    inp, _ = _graph_input(model)
+    x = x.astype(_NUMPY_DTYPES.get(inp.type.tensor_type.elem_type, np.float64)).astype(np.float64)
+    expected = net.forward(x)
+    got = run_onnxruntime(model, x)
+    if got.shape != expected.shape:
+        raise OnnxError(f"{path}: onnxruntime gives {got.shape[1]} outputs, the extracted network {net.output_size}")
+    error = float(np.max(np.abs(got - expected)) / max(1.0, float(np.max(np.abs(expected)))))
+    if not error <= rtol:
+        raise OnnxError(f"{path}: the extracted network disagrees with onnxruntime "
+                        f"(max relative error {error:.3g} > {rtol:g}); refusing to verify it")
+    return error
+
+
+def network_to_onnx(net: Network, input_name: str = "obs", output_name: str = "logits",
+                    opset: int = 17, dtype: type = np.float32) -> onnx.ModelProto:
+    """An ONNX graph (Gemm and Relu nodes, dynamic batch axis) computing ``net``."""
+    elem = helper.np_dtype_to_tensor_dtype(np.dtype(dtype))
+    nodes, inits, current = [], [], input_name
+    last = len(net.weights) - 1
+    for i, (w, b) in enumerate(zip(net.weights, net.biases)):
+        inits += [numpy_helper.from_array(w.astype(dtype), f"W{i}"), numpy_helper.from_array(b.astype(dtype), f"b{i}")]
+        out = output_name if i == last else f"z{i}"
+        nodes.append(helper.make_node("Gemm", [current, f"W{i}", f"b{i}"], [out], name=f"gemm{i}", transB=1))
+        if i < last:
+            nodes.append(helper.make_node("Relu", [out], [f"h{i}"], name=f"relu{i}"))
+            current = f"h{i}"
+    graph = helper.make_graph(
+        nodes, "policy", [helper.make_tensor_value_info(input_name, elem, ["batch", net.input_size])],
+        [helper.make_tensor_value_info(output_name, elem, ["batch", net.output_size])], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)], producer_name="crop-verify")
+    model.ir_version = min(model.ir_version, 8)
+    onnx.checker.check_model(model)
+    return model
+
+
+def export_onnx(module: torch.nn.Module, path: str | Path, input_size: int, input_name: str = "obs",
+                output_name: str = "logits", points: int = 256, seed: int = 0, rtol: float = 1e-4) -> Network:
+    """Write ``module`` (Linear and ReLU layers) as an obs -> logits ONNX graph, atomically, and check it.
+
+    The written file is run with onnxruntime on ``points`` random observations in [-1, 1] and compared with the
+    module itself; a disagreement (e.g. a module with other layers) raises ``OnnxError`` and writes nothing.
+    """
+    net = Network.from_torch(module)
+    if net.input_size != input_size:
+        raise OnnxError(f"the module takes {net.input_size} inputs, not {input_size}")
+    model = network_to_onnx(net, input_name, output_name)
+    x = np.random.default_rng(seed).uniform(-1.0, 1.0, size=(points, input_size)).astype(np.float32)
+    param = next(iter(module.parameters()))
+    with torch.no_grad():
+        expected = module(torch.from_numpy(x).to(dtype=param.dtype, device=param.device)).double().cpu().numpy()
+    got = run_onnxruntime(model, x)
+    error = float(np.max(np.abs(got - expected)) / max(1.0, float(np.max(np.abs(expected)))))
+    if got.shape != expected.shape or not error <= rtol:
+        raise OnnxError(f"exporting to {path}: the ONNX graph disagrees with the module (max relative error "
+                        f"{error:.3g}); only alternating Linear and ReLU layers can be exported")
+    atomic_write_bytes(path, model.SerializeToString())
+    return net

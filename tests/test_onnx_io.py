@@ -1,0 +1,218 @@
+import os
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx import TensorProto, helper, numpy_helper
+
+from crop_verify.network import Network, random_network
+from crop_verify.onnx_io import OnnxError, check_against_onnxruntime, export_onnx, load_onnx, run_onnxruntime
+
+N_IN, N_OUT = 5, 3
+
+
+def _const(name, value, dtype=np.float32):
+    return numpy_helper.from_array(np.asarray(value, dtype=dtype), name)
+
+
+def _save(tmp_path, nodes, inits, dims, opset=13, init_as_inputs=False, name="m.onnx"):
+    inputs = [helper.make_tensor_value_info("x", TensorProto.FLOAT, dims)]
+    if init_as_inputs:
+        inputs += [helper.make_tensor_value_info(t.name, t.data_type, list(t.dims)) for t in inits]
+    out = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+    graph = helper.make_graph(nodes, "g", inputs, [out], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)])
+    model.ir_version = 7 if opset < 15 else 8
+    path = tmp_path / name
+    onnx.save(model, str(path))
+    return path
+
+
+def _mlp(seed=0):
+    net = random_network([N_IN, 8, 7, N_OUT], seed=seed)
+    return net, [w.astype(np.float32) for w in net.weights], [b.astype(np.float32) for b in net.biases]
+
+
+def _points(k=40, seed=1):
+    return np.random.default_rng(seed).uniform(-1, 1, size=(k, N_IN)).astype(np.float32).astype(np.float64)
+
+
+def _agrees(path, reference):
+    net = load_onnx(path)
+    x = _points()
+    model = onnx.load(str(path))
+    np.testing.assert_allclose(net.forward(x), run_onnxruntime(model, x), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(net.forward(x), reference(x), rtol=1e-5, atol=1e-5)
+    assert check_against_onnxruntime(path, net, -np.ones((2, N_IN)), np.ones((2, N_IN)), points=20) < 1e-4
+    return net
+
+
+def test_opset8_matmul_add_fixed_batch(tmp_path):
+    ref, ws, bs = _mlp()
+    nodes, inits, cur = [], [], "x"
+    for i, (w, b) in enumerate(zip(ws, bs)):
+        inits += [_const(f"W{i}", w.T), _const(f"b{i}", b)]
+        nodes += [helper.make_node("MatMul", [cur, f"W{i}"], [f"m{i}"]),
+                  helper.make_node("Add", [f"m{i}", f"b{i}"], ["y" if i == 2 else f"a{i}"])]
+        if i < 2:
+            nodes.append(helper.make_node("Relu", [f"a{i}"], [f"h{i}"]))
+            cur = f"h{i}"
+    path = _save(tmp_path, nodes, inits, [1, N_IN], opset=8)
+    net = _agrees(path, ref.forward)
+    assert net.layer_sizes == (N_IN, 8, 7, N_OUT)
+
+
+def test_gemm_trans_b_alpha_beta_dynamic_batch(tmp_path):
+    ref, ws, bs = _mlp(seed=2)
+    nodes, inits, cur = [], [], "x"
+    for i, (w, b) in enumerate(zip(ws, bs)):
+        inits += [_const(f"W{i}", w / 2), _const(f"b{i}", b / 4)]
+        nodes.append(helper.make_node("Gemm", [cur, f"W{i}", f"b{i}"], ["y" if i == 2 else f"z{i}"],
+                                      transB=1, alpha=2.0, beta=4.0))
+        if i < 2:
+            nodes.append(helper.make_node("Relu", [f"z{i}"], [f"h{i}"]))
+            cur = f"h{i}"
+    _agrees(_save(tmp_path, nodes, inits, ["batch", N_IN]), ref.forward)
+
+
+def test_gemm_trans_a_after_reshape_to_column(tmp_path):
+    w = np.random.default_rng(3).normal(size=(N_IN, N_OUT)).astype(np.float32)
+    nodes = [helper.make_node("Reshape", ["x", "col"], ["c"]),
+             helper.make_node("Gemm", ["c", "W"], ["y"], transA=1)]
+    inits = [_const("col", [N_IN, 1], np.int64), _const("W", w)]
+    _agrees(_save(tmp_path, nodes, inits, [1, N_IN]), lambda x: x @ w.astype(np.float64))
+
+
+def test_sub_div_normalisation_is_folded(tmp_path):
+    ref, ws, bs = _mlp(seed=4)
+    mean = np.linspace(-0.5, 0.5, N_IN).astype(np.float32)
+    std = np.linspace(0.5, 2.0, N_IN).astype(np.float32)
+    nodes = [helper.make_node("Sub", ["x", "mean"], ["s"]), helper.make_node("Div", ["s", "std"], ["d"]),
+             helper.make_node("Gemm", ["d", "W0", "b0"], ["z0"], transB=1), helper.make_node("Relu", ["z0"], ["h0"]),
+             helper.make_node("Gemm", ["h0", "W1", "b1"], ["z1"], transB=1), helper.make_node("Relu", ["z1"], ["h1"]),
+             helper.make_node("Gemm", ["h1", "W2", "b2"], ["y"], transB=1)]
+    inits = [_const("mean", mean), _const("std", std)]
+    inits += [_const(f"W{i}", w) for i, w in enumerate(ws)] + [_const(f"b{i}", b) for i, b in enumerate(bs)]
+    net = _agrees(_save(tmp_path, nodes, inits, [1, N_IN]), lambda x: ref.forward((x - mean) / std))
+    assert len(net.weights) == 3
+
+
+def test_flatten_first_four_d_input_initializers_in_inputs_softmax(tmp_path):
+    ref, ws, bs = _mlp(seed=5)
+    nodes = [helper.make_node("Flatten", ["x"], ["f"]),
+             helper.make_node("MatMul", ["f", "W0"], ["m0"]), helper.make_node("Add", ["m0", "b0"], ["a0"]),
+             helper.make_node("Relu", ["a0"], ["h0"]),
+             helper.make_node("MatMul", ["h0", "W1"], ["m1"]), helper.make_node("Add", ["m1", "b1"], ["a1"]),
+             helper.make_node("Relu", ["a1"], ["h1"]),
+             helper.make_node("MatMul", ["h1", "W2"], ["m2"]), helper.make_node("Add", ["m2", "b2"], ["logits"]),
+             helper.make_node("Softmax", ["logits"], ["y"], axis=1)]
+    inits = [_const(f"W{i}", w.T) for i, w in enumerate(ws)] + [_const(f"b{i}", b) for i, b in enumerate(bs)]
+    path = _save(tmp_path, nodes, inits, [1, 1, 1, N_IN], opset=8, init_as_inputs=True)
+    net = load_onnx(path)
+    x = _points()
+    np.testing.assert_allclose(net.forward(x), ref.forward(x), rtol=1e-5, atol=1e-5)
+    probs = run_onnxruntime(onnx.load(str(path)), x)
+    assert np.array_equal(probs.argmax(1), net.forward(x).argmax(1))
+    assert np.array_equal(probs.argmin(1), net.forward(x).argmin(1))
+    assert check_against_onnxruntime(path, net, -np.ones(N_IN), np.ones(N_IN), points=20) < 1e-4
+
+
+def test_shape_nodes_constants_and_arithmetic(tmp_path):
+    w = np.random.default_rng(6).normal(size=(N_OUT, N_IN)).astype(np.float32)
+    nodes = [helper.make_node("Constant", [], ["scale"], value=_const("v", np.full(N_IN, 3.0))),
+             helper.make_node("Unsqueeze", ["x", "ax"], ["u"]), helper.make_node("Squeeze", ["u", "ax"], ["s"]),
+             helper.make_node("Identity", ["s"], ["i"]), helper.make_node("Mul", ["scale", "i"], ["m"]),
+             helper.make_node("Sub", ["one", "m"], ["neg"]), helper.make_node("Add", ["neg", "i"], ["sum"]),
+             helper.make_node("Reshape", ["sum", "vec"], ["r"]), helper.make_node("Relu", ["r"], ["h"]),
+             helper.make_node("Gemm", ["h", "W"], ["y"], transB=1)]
+    inits = [_const("ax", [0], np.int64), _const("one", 1.0), _const("vec", [1, -1], np.int64), _const("W", w)]
+    path = _save(tmp_path, nodes, inits, [1, N_IN])
+    _agrees(path, lambda x: np.maximum(1.0 - 2.0 * x, 0.0) @ w.T.astype(np.float64))
+
+
+@pytest.mark.parametrize("op", ["Tanh", "Sigmoid"])
+def test_unsupported_op_names_op_and_node(tmp_path, op):
+    nodes = [helper.make_node(op, ["x"], ["t"], name="squash"), helper.make_node("Gemm", ["t", "W"], ["y"])]
+    path = _save(tmp_path, nodes, [_const("W", np.ones((N_IN, N_OUT)))], [1, N_IN])
+    with pytest.raises(OnnxError, match=f"unsupported op {op} in node 'squash'"):
+        load_onnx(path)
+
+
+def test_input_dependent_weights_and_nonlinear_arithmetic_are_refused(tmp_path):
+    path = _save(tmp_path, [helper.make_node("Mul", ["x", "x"], ["y"], name="square")], [], [1, N_IN])
+    with pytest.raises(OnnxError, match="Mul of two input-dependent"):
+        load_onnx(path)
+    path = _save(tmp_path, [helper.make_node("Div", ["one", "x"], ["y"])], [_const("one", 1.0)], [1, N_IN])
+    with pytest.raises(OnnxError, match="Div of a constant"):
+        load_onnx(path)
+
+
+def _external_model(tmp_path, location):
+    w = _const("W", np.ones((N_IN, N_OUT)))
+    w.data_location = TensorProto.EXTERNAL
+    entry = w.external_data.add()
+    entry.key, entry.value = "location", location
+    w.ClearField("raw_data")
+    return _save(tmp_path, [helper.make_node("MatMul", ["x", "W"], ["y"])], [w], [1, N_IN])
+
+
+@pytest.mark.parametrize("location", ["../outside.bin", "/etc/passwd", "sub/../../outside.bin", "link.bin"])
+def test_external_data_outside_the_folder_is_refused(tmp_path, location):
+    (tmp_path / "outside.bin").write_bytes(np.ones((N_IN, N_OUT), np.float32).tobytes())
+    model_dir = tmp_path / "model"
+    model_dir.mkdir()
+    os.symlink(tmp_path / "outside.bin", model_dir / "link.bin")
+    path = _external_model(model_dir, location)
+    with pytest.raises(OnnxError, match="external data"):
+        load_onnx(path)
+    with pytest.raises(OnnxError, match="external data"):
+        check_against_onnxruntime(path, random_network([N_IN, N_OUT]), np.zeros(N_IN), np.ones(N_IN))
+
+
+def test_external_data_inside_the_folder_is_read(tmp_path):
+    w = np.arange(N_IN * N_OUT, dtype=np.float32).reshape(N_IN, N_OUT)
+    (tmp_path / "weights.bin").write_bytes(w.tobytes())
+    net = load_onnx(_external_model(tmp_path, "weights.bin"))
+    np.testing.assert_array_equal(net.weights[0], w.T)
+
+
+def test_not_onnx_and_missing_file(tmp_path):
+    (tmp_path / "bad.onnx").write_text("hello")
+    with pytest.raises(OnnxError, match="not a readable ONNX model"):
+        load_onnx(tmp_path / "bad.onnx")
+    with pytest.raises(OnnxError, match="no such file"):
+        load_onnx(tmp_path / "none.onnx")
+
+
+def test_check_refuses_a_different_network(tmp_path):
+    ref, ws, bs = _mlp(seed=7)
+    path = tmp_path / "p.onnx"
+    export_onnx(ref.to_torch(torch.float32), path, N_IN)
+    other = Network(ref.weights, (*ref.biases[:-1], ref.biases[-1] + 0.01))
+    with pytest.raises(OnnxError, match="disagrees with onnxruntime"):
+        check_against_onnxruntime(path, other, -np.ones(N_IN), np.ones(N_IN))
+
+
+def test_export_roundtrip_dynamic_batch(tmp_path):
+    torch.manual_seed(0)
+    module = torch.nn.Sequential(torch.nn.Linear(N_IN, 16), torch.nn.ReLU(), torch.nn.Linear(16, N_OUT))
+    path = tmp_path / "out" / "policy.onnx"
+    export_onnx(module, path, N_IN)
+    model = onnx.load(str(path))
+    assert model.graph.input[0].name == "obs" and model.graph.output[0].name == "logits"
+    assert model.graph.input[0].type.tensor_type.shape.dim[0].dim_param == "batch"
+    x = _points()
+    with torch.no_grad():
+        expected = module(torch.tensor(x, dtype=torch.float32)).double().numpy()
+    np.testing.assert_allclose(load_onnx(path).forward(x), expected, rtol=1e-5, atol=1e-5)
+    assert [p.name for p in tmp_path.joinpath("out").iterdir()] == ["policy.onnx"]
+
+
+def test_export_refuses_modules_it_cannot_represent(tmp_path):
+    module = torch.nn.Sequential(torch.nn.Linear(N_IN, 16), torch.nn.Tanh(), torch.nn.Linear(16, N_OUT))
+    with pytest.raises(OnnxError, match="disagrees with the module"):
+        export_onnx(module, tmp_path / "p.onnx", N_IN)
+    assert not (tmp_path / "p.onnx").exists()
+    with pytest.raises(OnnxError, match="takes 5 inputs"):
+        export_onnx(module, tmp_path / "p.onnx", 7)
