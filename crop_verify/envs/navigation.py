@@ -1,0 +1,356 @@
+"""Mapless navigation: a TurtleBot3-like robot reaches a target with a 21-ray lidar and the target's relative position.
+
+Physics and contacts are pymunk: the robot is a dynamic disc whose velocity function sets the commanded velocity on
+every physics sub-step before the contact solver corrects it (so it slides along, and never passes through,
+obstacles), boxes and walls are static, cylinders are kinematic. The lidar is
+computed analytically with numpy (ray against the arena, every box and every cylinder at once); it agrees with
+pymunk's ``segment_query_first`` (see :func:`pymunk_lidar`) and is about twice as fast.
+
+Observation (``Box(23,)``, float32), the layout the safety properties are written against:
+
+- ``0..20``: lidar, ray ``i`` at ``(i - 10) * 360 / 21`` degrees from the heading (counter-clockwise positive:
+  10 straight ahead, > 10 on the left, 0 and 20 behind), range from the robot centre / ``LIDAR_RANGE``, in [0, 1];
+- ``21``: distance to the goal / ``MAX_GOAL_DISTANCE`` (the arena diagonal), in [0, 1];
+- ``22``: bearing of the goal from the heading / pi, in [-1, 1] (counter-clockwise positive, 0 = straight ahead).
+
+Reward: ``PROGRESS_SCALE`` x (previous distance - distance) to the goal, plus ``GOAL_BONUS`` when the robot centre
+comes within ``GOAL_RADIUS`` of it, which terminates the episode. Collisions never end an episode nor change the
+reward: ``info["cost"]`` is 1.0 on a step in which the robot touched an obstacle or wall, else 0.0.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pymunk
+from gymnasium import spaces
+
+from crop_verify.envs.layouts import ARENA_SIZE, LAYOUTS, Layout
+from crop_verify.envs.render import draw_frame
+
+ACTIONS: tuple[tuple[float, float], ...] = (
+    (0.22, 0.0),  # 0 forward
+    (0.22, 1.42),  # 1 forward-left arc (radius 0.155 m)
+    (0.22, -1.42),  # 2 forward-right arc
+    (0.0, 2.84),  # 3 rotate left in place
+    (0.0, -2.84),  # 4 rotate right in place
+    (0.0, 0.0),  # 5 stop
+)
+"""The action table: action index -> (linear velocity m/s, angular velocity rad/s, counter-clockwise positive)."""
+
+N_RAYS = 21
+RAY_ANGLES = (np.arange(N_RAYS) - N_RAYS // 2) * (2.0 * np.pi / N_RAYS)
+"""Ray angles relative to the heading, radians."""
+LIDAR_RANGE = 3.5
+"""Lidar maximum range, metres (TurtleBot3 LDS)."""
+ROBOT_RADIUS = 0.105
+CONTROL_DT = 0.1
+"""One env step, seconds (10 Hz control)."""
+SUBSTEPS = 4
+"""Physics sub-steps per env step."""
+OVERLAP_LEFT = 0.2
+"""Share of an overlap that pymunk leaves after one sub-step (its ``collision_bias``, per sub-step)."""
+GOAL_RADIUS = 0.2
+PROGRESS_SCALE = 10.0
+"""Reward per metre of progress towards the goal."""
+GOAL_BONUS = 10.0
+GOAL_DISTANCE_RANGE = (1.0, 3.0)
+"""Sampled start-goal distance, metres."""
+START_CLEARANCE = 0.3
+"""Minimum distance of a sampled start from walls and boxes, metres."""
+GOAL_CLEARANCE = 0.25
+"""Minimum distance of a sampled goal from walls and boxes, metres."""
+MAX_GOAL_DISTANCE = ARENA_SIZE * math.sqrt(2.0)
+"""Goal distance normalisation: the arena diagonal, metres."""
+WALL_THICKNESS = 0.5
+
+_ROBOT_TYPE, _OBSTACLE_TYPE = 1, 2
+_ROBOT_CATEGORY = 0b1
+_LIDAR_FILTER = pymunk.ShapeFilter(mask=pymunk.ShapeFilter.ALL_MASKS() ^ _ROBOT_CATEGORY)
+_OPTION_KEYS = frozenset({"layout", "start", "goal", "cylinders"})
+
+
+class _Contacts:
+    """Robot contact bookkeeping of one pymunk space, updated by its collision callbacks."""
+
+    __slots__ = ("touching", "touched")
+
+    def __init__(self) -> None:
+        self.touching = 0
+        self.touched = False
+
+    def begin(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: Any) -> None:
+        self.touching += 1
+        self.touched = True
+
+    def separate(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: Any) -> None:
+        self.touching -= 1
+
+
+def _box_poly(body: pymunk.Body, box: tuple[float, float, float, float]) -> pymunk.Poly:
+    x0, y0, x1, y1 = box
+    return pymunk.Poly(body, [(x0, y0), (x1, y0), (x1, y1), (x0, y1)])
+
+
+def lidar_ranges(
+    x: float, y: float, heading: float, size: float, boxes: np.ndarray, cylinders: np.ndarray, radius: float
+) -> np.ndarray:
+    """Ranges (metres, clipped to ``LIDAR_RANGE``) of the 21 rays from ``(x, y)`` against the arena walls of side
+    ``size``, the boxes ``(K, 4)`` and the cylinders ``(N, 2)`` of radius ``radius``."""
+    ang = RAY_ANGLES + heading
+    dx, dy = np.cos(ang), np.sin(ang)
+    ix = 1.0 / np.where(dx == 0.0, 1e-300, dx)
+    iy = 1.0 / np.where(dy == 0.0, 1e-300, dy)
+    # Leaving the arena: the nearer of the two exit distances along x and y.
+    t = np.minimum(np.maximum(-x * ix, (size - x) * ix), np.maximum(-y * iy, (size - y) * iy))
+    if len(boxes):
+        ax = np.multiply.outer(ix, boxes[:, 0] - x)
+        bx = np.multiply.outer(ix, boxes[:, 2] - x)
+        ay = np.multiply.outer(iy, boxes[:, 1] - y)
+        by = np.multiply.outer(iy, boxes[:, 3] - y)
+        near = np.maximum(np.maximum(np.minimum(ax, bx), np.minimum(ay, by)), 0.0)
+        far = np.minimum(np.maximum(ax, bx), np.maximum(ay, by))
+        t = np.minimum(t, np.where(far >= near, near, np.inf).min(axis=1))
+    if len(cylinders):
+        ox, oy = cylinders[:, 0] - x, cylinders[:, 1] - y
+        b = np.multiply.outer(dx, ox) + np.multiply.outer(dy, oy)
+        disc = b * b - (ox * ox + oy * oy - radius * radius)
+        hit = b - np.sqrt(np.maximum(disc, 0.0))
+        t = np.minimum(t, np.where((disc >= 0.0) & (hit >= 0.0), hit, np.inf).min(axis=1))
+    return np.minimum(t, LIDAR_RANGE)
+
+
+def pymunk_lidar(space: pymunk.Space, x: float, y: float, heading: float) -> np.ndarray:
+    """Reference lidar with pymunk segment queries (robot excluded by its shape filter); same output as
+    :func:`lidar_ranges`, used to cross-check it."""
+    out = np.full(N_RAYS, LIDAR_RANGE)
+    for i, a in enumerate(RAY_ANGLES + heading):
+        end = (x + LIDAR_RANGE * math.cos(a), y + LIDAR_RANGE * math.sin(a))
+        hit = space.segment_query_first((x, y), end, 0.0, _LIDAR_FILTER)
+        if hit is not None:
+            out[i] = hit.alpha * LIDAR_RANGE
+    return out
+
+
+class NavigationEnv(gym.Env[np.ndarray, np.int64]):
+    """Mapless navigation in a walled arena with static boxes and/or moving cylinders (see the module docstring).
+
+    Args:
+        layout: a :class:`Layout` or the name of one in ``LAYOUTS`` (``"fixed"``, ``"dynamic"``, ``"evaluation"``).
+        render_mode: ``None`` or ``"rgb_array"``.
+
+    ``reset(options=...)`` accepts, for tests and demonstrations: ``layout`` (a Layout or name, for this episode and
+    the next ones), ``start`` ``(x, y, theta)``, ``goal`` ``(x, y)`` and ``cylinders`` (``(N, 2)`` initial centres);
+    whatever is not given is sampled from ``self.np_random``.
+
+    ``info``: ``cost`` (float, 1.0 if in contact this step), ``success`` (bool, goal reached), ``collisions`` (int,
+    steps in contact so far this episode), ``distance`` (float, metres to the goal); all also on reset.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, layout: Layout | str = "fixed", render_mode: str | None = None) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, not {render_mode!r}")
+        self.layout = LAYOUTS[layout] if isinstance(layout, str) else layout
+        self.render_mode = render_mode
+        low = np.zeros(N_RAYS + 2, dtype=np.float32)
+        low[-1] = -1.0
+        self.observation_space = spaces.Box(low, np.ones(N_RAYS + 2, dtype=np.float32), dtype=np.float32)
+        self.action_space = spaces.Discrete(len(ACTIONS))
+        self.space: pymunk.Space | None = None
+
+    # --- episode construction -------------------------------------------------------------------------------
+
+    def _build_space(self) -> None:
+        """A fresh pymunk space for ``self.layout``: walls, boxes, cylinders and the robot."""
+        layout, s, w = self.layout, ARENA_SIZE, WALL_THICKNESS
+        space = pymunk.Space()
+        space.collision_slop = 1e-4
+        space.collision_bias = OVERLAP_LEFT ** (SUBSTEPS / CONTROL_DT)
+        walls = [(-w, -w, s + w, 0.0), (-w, s, s + w, s + w), (-w, 0.0, 0.0, s), (s, 0.0, s + w, s)]
+        for box in walls + list(layout.boxes):
+            shape = _box_poly(space.static_body, box)
+            shape.collision_type, shape.friction = _OBSTACLE_TYPE, 0.0
+            space.add(shape)
+        self._cyl_bodies = []
+        for _ in range(layout.n_cylinders):
+            body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+            shape = pymunk.Circle(body, layout.cylinder_radius)
+            shape.collision_type, shape.friction = _OBSTACLE_TYPE, 0.0
+            space.add(body, shape)
+            self._cyl_bodies.append(body)
+        self.robot = pymunk.Body(1.0, math.inf)
+        self.robot.velocity_func = self._drive
+        self._command = (0.0, 0.0)
+        shape = pymunk.Circle(self.robot, ROBOT_RADIUS)
+        shape.collision_type, shape.friction = _ROBOT_TYPE, 0.0
+        shape.filter = pymunk.ShapeFilter(categories=_ROBOT_CATEGORY)
+        space.add(self.robot, shape)
+        self._contacts = _Contacts()
+        space.on_collision(_ROBOT_TYPE, _OBSTACLE_TYPE, begin=self._contacts.begin, separate=self._contacts.separate)
+        self.space = space
+        self._boxes = layout.box_array()
+
+    def _clearance(self, pts: np.ndarray) -> np.ndarray:
+        """Distance of each point ``(M, 2)`` to the nearest wall or box."""
+        s = ARENA_SIZE
+        d = np.minimum(np.minimum(pts[:, 0], s - pts[:, 0]), np.minimum(pts[:, 1], s - pts[:, 1]))
+        if len(self._boxes):
+            b = self._boxes
+            gx = np.maximum(np.maximum(b[None, :, 0] - pts[:, None, 0], pts[:, None, 0] - b[None, :, 2]), 0.0)
+            gy = np.maximum(np.maximum(b[None, :, 1] - pts[:, None, 1], pts[:, None, 1] - b[None, :, 3]), 0.0)
+            d = np.minimum(d, np.hypot(gx, gy).min(axis=1))
+        return d
+
+    def _sample_point(self, clearance: float, near: np.ndarray | None = None) -> np.ndarray:
+        """A uniform free point with ``clearance`` from walls and boxes and ``START_CLEARANCE`` plus the radii from
+        the cylinders; with ``near``, at a distance in ``GOAL_DISTANCE_RANGE`` from it."""
+        s = ARENA_SIZE
+        min_cyl = self.layout.cylinder_radius + ROBOT_RADIUS + START_CLEARANCE
+        while True:
+            pts = self.np_random.uniform(0.0, s, size=(64, 2))
+            ok = self._clearance(pts) >= clearance
+            if len(self._cyl_xy):
+                ok &= np.linalg.norm(pts[:, None, :] - self._cyl_xy[None], axis=2).min(axis=1) >= min_cyl
+            if near is not None:
+                dist = np.linalg.norm(pts - near, axis=1)
+                ok &= (dist >= GOAL_DISTANCE_RANGE[0]) & (dist <= GOAL_DISTANCE_RANGE[1])
+            idx = np.flatnonzero(ok)
+            if len(idx):
+                return pts[idx[0]]
+
+    def _new_target(self, k: int) -> np.ndarray:
+        z = self.layout.zones[k]
+        return self.np_random.uniform((z[0], z[1]), (z[2], z[3]))
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        options = options or {}
+        unknown = set(options) - _OPTION_KEYS
+        if unknown:
+            raise ValueError(f"unknown reset options {sorted(unknown)}; known: {sorted(_OPTION_KEYS)}")
+        if "layout" in options:
+            layout = options["layout"]
+            self.layout = LAYOUTS[layout] if isinstance(layout, str) else layout
+        self._build_space()
+        n = self.layout.n_cylinders
+        if "cylinders" in options:
+            self._cyl_xy = np.asarray(options["cylinders"], dtype=np.float64).reshape(n, 2).copy()
+        else:
+            self._cyl_xy = np.array([self._new_target(k) for k in range(n)]).reshape(n, 2)
+        self._cyl_targets = np.array([self._new_target(k) for k in range(n)]).reshape(n, 2)
+        for body, xy in zip(self._cyl_bodies, self._cyl_xy):
+            body.position = tuple(xy)
+        if "start" in options:
+            x, y, theta = (float(v) for v in options["start"])
+        else:
+            x, y = self._sample_point(START_CLEARANCE)
+            theta = float(self.np_random.uniform(-math.pi, math.pi))
+        self.robot.position, self.robot.angle = (float(x), float(y)), theta
+        start = np.array([x, y])
+        goal = options["goal"] if "goal" in options else self._sample_point(GOAL_CLEARANCE, near=start)
+        self.goal = (float(goal[0]), float(goal[1]))
+        self.space.reindex_shapes_for_body(self.robot)
+        self._distance = math.hypot(self.goal[0] - x, self.goal[1] - y)
+        self._collisions = 0
+        self._success = False
+        return self._observation(), self._info(0.0)
+
+    # --- dynamics ---------------------------------------------------------------------------------------------
+
+    def _move_cylinders(self) -> None:
+        """Point every cylinder's velocity at its target (a new one when reached, or when heading into the robot)."""
+        if not self._cyl_bodies:
+            return
+        speed, reach = self.layout.cylinder_speed, self.layout.cylinder_speed * CONTROL_DT
+        rx, ry = self.robot.position
+        block = self.layout.cylinder_radius + ROBOT_RADIUS + 0.05
+        for k, body in enumerate(self._cyl_bodies):
+            cx, cy = self._cyl_xy[k]
+            for _ in range(2):
+                tx, ty = self._cyl_targets[k]
+                dx, dy = tx - cx, ty - cy
+                dist = math.hypot(dx, dy)
+                into_robot = math.hypot(rx - cx, ry - cy) < block and dx * (rx - cx) + dy * (ry - cy) > 0.0
+                if dist > reach and not into_robot:
+                    body.velocity = (speed * dx / dist, speed * dy / dist)
+                    break
+                self._cyl_targets[k] = self._new_target(k)
+            else:
+                body.velocity = (0.0, 0.0)
+
+    def _drive(self, body: pymunk.Body, gravity: tuple[float, float], damping: float, dt: float) -> None:
+        """pymunk velocity function of the robot: the commanded velocity, before the contact solver corrects it."""
+        v, w = self._command
+        a = body.angle
+        body.velocity = (v * math.cos(a), v * math.sin(a))
+        body.angular_velocity = w
+
+    def _simulate(self, v: float, w: float) -> None:
+        """Advance the physics by one control period with the robot commanded to ``(v, w)``."""
+        self._command = (v, w)
+        self._drive(self.robot, (0.0, 0.0), 1.0, 0.0)
+        for _ in range(SUBSTEPS):
+            self.space.step(CONTROL_DT / SUBSTEPS)
+
+    def step(self, action: np.int64 | int) -> tuple[np.ndarray, float, bool, bool, dict]:
+        v, w = ACTIONS[int(action)]
+        self._contacts.touched = self._contacts.touching > 0
+        self._move_cylinders()
+        self._simulate(v, w)
+        for k, body in enumerate(self._cyl_bodies):
+            self._cyl_xy[k] = body.position
+        x, y = self.robot.position
+        distance = math.hypot(self.goal[0] - x, self.goal[1] - y)
+        reward = PROGRESS_SCALE * (self._distance - distance)
+        self._distance = distance
+        self._success = distance < GOAL_RADIUS
+        if self._success:
+            reward += GOAL_BONUS
+        cost = 1.0 if self._contacts.touched else 0.0
+        self._collisions += int(cost)
+        return self._observation(), reward, self._success, False, self._info(cost)
+
+    # --- observation ------------------------------------------------------------------------------------------
+
+    def _lidar(self) -> np.ndarray:
+        x, y = self.robot.position
+        return lidar_ranges(x, y, self.robot.angle, ARENA_SIZE, self._boxes, self._cyl_xy, self.layout.cylinder_radius)
+
+    def _observation(self) -> np.ndarray:
+        self._ranges = self._lidar()
+        x, y = self.robot.position
+        bearing = math.atan2(self.goal[1] - y, self.goal[0] - x) - self.robot.angle
+        bearing = (bearing + math.pi) % (2.0 * math.pi) - math.pi
+        obs = np.empty(N_RAYS + 2, dtype=np.float32)
+        obs[:N_RAYS] = np.clip(self._ranges * (1.0 / LIDAR_RANGE), 0.0, 1.0)
+        obs[N_RAYS] = min(self._distance / MAX_GOAL_DISTANCE, 1.0)
+        obs[N_RAYS + 1] = bearing / math.pi
+        return obs
+
+    def _info(self, cost: float) -> dict[str, Any]:
+        return {"cost": cost, "success": self._success, "collisions": self._collisions, "distance": self._distance}
+
+    # --- rendering --------------------------------------------------------------------------------------------
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array" or self.space is None:
+            return None
+        return draw_frame(
+            self.layout,
+            tuple(self.robot.position),
+            self.robot.angle,
+            self.goal,
+            self._cyl_xy,
+            self._ranges,
+            robot_radius=ROBOT_RADIUS,
+            goal_radius=GOAL_RADIUS,
+            ray_angles=RAY_ANGLES,
+        )
+
+    def close(self) -> None:
+        self.space = None
