@@ -1,0 +1,274 @@
+"""The results document (``crop-verify/results``, version 1) and its renderings: table, markdown, latex, csv.
+
+One row per property: the certified interval ``[violation_lower_pct, violation_upper_pct]`` (percent of the box's
+volume where the decision is forbidden), ``violation_pct`` its midpoint, and the sampled estimate beside it, never
+mixed. Renderings round the certified lower bound down and the upper bound up, so the printed interval still
+contains the certified one. Also the witnesses document (``crop-verify/witnesses``) written by ``--witnesses``.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from crop_verify.estimate import Estimate
+from crop_verify.io import atomic_write_json
+from crop_verify.properties import PropertySet
+
+FORMAT = "crop-verify/results"
+VERSION = 1
+WITNESS_FORMAT = "crop-verify/witnesses"
+FORMATS = ("table", "markdown", "latex", "csv")
+STATUSES = ("exact", "bounded")
+STOPS = ("tolerance", "time", "interrupt", "decided")
+BOUNDS = ("ibp", "crown")
+ROW_KEYS = ("name", "forbidden_actions", "decision", "violation_lower_pct", "violation_upper_pct", "violation_pct",
+            "status", "stop", "sampled_violation_pct", "sampled_ci95_pct", "samples", "boxes", "seconds", "bounds")
+DOC_KEYS = ("format", "version", "model", "model_sha256", "properties_file", "results")
+
+
+class ResultsError(ValueError):
+    """A results document is malformed; the message names the row and the field."""
+
+
+class Verified(Protocol):
+    """What a row needs from a verification result (``crop_verify.verify.VerificationResult``)."""
+
+    name: str
+    lower_pct: float
+    upper_pct: float
+    status: str
+    stop: str
+    boxes: int
+    seconds: float
+    bounds: str
+
+
+def sha256_file(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def results_document(model_path: str | Path, properties_path: str | Path, props: PropertySet,
+                     verified: Sequence[Verified], estimates: Sequence[Estimate]) -> dict[str, Any]:
+    """The results document for ``props``, one verification result and one estimate per property, in order."""
+    if not len(props) == len(verified) == len(estimates):
+        raise ValueError(f"{len(props)} properties, {len(verified)} verification results, {len(estimates)} estimates")
+    rows = []
+    for prop, v, e in zip(props, verified, estimates):
+        if v.name != prop.name:
+            raise ValueError(f"verification result {v.name!r} does not belong to property {prop.name!r}")
+        rows.append({
+            "name": prop.name, "forbidden_actions": list(prop.forbidden_actions), "decision": prop.decision,
+            "violation_lower_pct": float(v.lower_pct), "violation_upper_pct": float(v.upper_pct),
+            "violation_pct": (float(v.lower_pct) + float(v.upper_pct)) / 2,
+            "status": v.status, "stop": v.stop,
+            "sampled_violation_pct": float(e.pct), "sampled_ci95_pct": [float(e.ci95_pct[0]), float(e.ci95_pct[1])],
+            "samples": int(e.samples), "boxes": int(v.boxes), "seconds": float(v.seconds), "bounds": v.bounds,
+        })
+    doc = {"format": FORMAT, "version": VERSION, "model": str(model_path), "model_sha256": sha256_file(model_path),
+           "properties_file": str(properties_path), "results": rows}
+    return validate_results(doc)
+
+
+def _number(row: Mapping[str, Any], key: str, where: str, low: float = 0.0, high: float = math.inf) -> float:
+    value = row[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not low <= value <= high:
+        raise ResultsError(f"{where}: {key!r} must be a number in [{low}, {high}], got {value!r}")
+    return float(value)
+
+
+def _integer(row: Mapping[str, Any], key: str, where: str, low: int) -> int:
+    value = row[key]
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ResultsError(f"{where}: {key!r} must be an integer >= {low}, got {value!r}")
+    return value
+
+
+def _choice(row: Mapping[str, Any], key: str, where: str, choices: Sequence[str]) -> None:
+    if row[key] not in choices:
+        raise ResultsError(f"{where}: {key!r} must be one of {list(choices)}, got {row[key]!r}")
+
+
+def _validate_row(row: Any, index: int) -> None:
+    if not isinstance(row, Mapping):
+        raise ResultsError(f"results[{index}]: must be an object")
+    where = f"result {row.get('name', index)!r}"
+    missing, unknown = sorted(set(ROW_KEYS) - set(row)), sorted(set(row) - set(ROW_KEYS))
+    if missing or unknown:
+        raise ResultsError(f"{where}: missing keys {missing}, unknown keys {unknown}")
+    if not isinstance(row["name"], str) or not row["name"]:
+        raise ResultsError(f"{where}: 'name' must be a non-empty string")
+    actions = row["forbidden_actions"]
+    if not isinstance(actions, list) or not actions or not all(
+            isinstance(a, int) and not isinstance(a, bool) and a >= 0 for a in actions):
+        raise ResultsError(f"{where}: 'forbidden_actions' must be a non-empty list of action indices")
+    _choice(row, "decision", where, ("argmax", "argmin"))
+    _choice(row, "status", where, STATUSES)
+    _choice(row, "stop", where, STOPS)
+    _choice(row, "bounds", where, BOUNDS)
+    low = _number(row, "violation_lower_pct", where, 0.0, 100.0)
+    high = _number(row, "violation_upper_pct", where, low, 100.0)
+    mid = _number(row, "violation_pct", where, 0.0, 100.0)
+    if not math.isclose(mid, (low + high) / 2, rel_tol=1e-9, abs_tol=1e-12):
+        raise ResultsError(f"{where}: 'violation_pct' must be the midpoint of the certified interval")
+    sampled = _number(row, "sampled_violation_pct", where, 0.0, 100.0)
+    ci = row["sampled_ci95_pct"]
+    if not (isinstance(ci, list) and len(ci) == 2 and all(isinstance(c, (int, float)) and not isinstance(c, bool)
+                                                          for c in ci) and 0 <= ci[0] <= sampled <= ci[1] <= 100):
+        raise ResultsError(f"{where}: 'sampled_ci95_pct' must be [low, high] in percent around the sampled value")
+    _integer(row, "samples", where, 1)
+    _integer(row, "boxes", where, 0)
+    _number(row, "seconds", where)
+
+
+def validate_results(doc: Any) -> dict[str, Any]:
+    """Check a results document completely; returns it, or raises ``ResultsError`` with one clear line."""
+    if not isinstance(doc, Mapping):
+        raise ResultsError("results: the document must be a JSON object")
+    if doc.get("format") != FORMAT:
+        raise ResultsError(f"results: 'format' must be {FORMAT!r}, got {doc.get('format')!r}")
+    if doc.get("version") != VERSION:
+        raise ResultsError(f"results: unsupported 'version' {doc.get('version')!r} (expected {VERSION})")
+    if set(doc) != set(DOC_KEYS):
+        raise ResultsError(f"results: missing keys {sorted(set(DOC_KEYS) - set(doc))}, "
+                           f"unknown keys {sorted(set(doc) - set(DOC_KEYS))}")
+    for key in ("model", "properties_file"):
+        if not isinstance(doc[key], str):
+            raise ResultsError(f"results: {key!r} must be a string")
+    sha = doc["model_sha256"]
+    if not (isinstance(sha, str) and len(sha) == 64 and all(c in "0123456789abcdef" for c in sha)):
+        raise ResultsError("results: 'model_sha256' must be 64 lowercase hex digits")
+    if not isinstance(doc["results"], list):
+        raise ResultsError("results: 'results' must be a list")
+    for i, row in enumerate(doc["results"]):
+        _validate_row(row, i)
+    names = [row["name"] for row in doc["results"]]
+    if len(set(names)) != len(names):
+        raise ResultsError(f"results: repeated names {sorted({n for n in names if names.count(n) > 1})}")
+    return dict(doc)
+
+
+def save_results(doc: Mapping[str, Any], path: str | Path) -> None:
+    """Validate and write a results document atomically."""
+    atomic_write_json(path, validate_results(doc))
+
+
+def load_results(path: str | Path) -> dict[str, Any]:
+    """Read and validate a results document; problems raise ``ResultsError`` naming the file."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ResultsError(f"{path}: no such file") from None
+    except json.JSONDecodeError as exc:
+        raise ResultsError(f"{path}: malformed JSON ({exc.msg} at line {exc.lineno})") from None
+    try:
+        return validate_results(data)
+    except ResultsError as exc:
+        raise ResultsError(f"{path}: {exc}") from None
+
+
+def _down(x: float, digits: int = 4) -> str:
+    return f"{math.floor(x * 10**digits) / 10**digits:.{digits}f}"
+
+
+def _up(x: float, digits: int = 4) -> str:
+    return f"{math.ceil(x * 10**digits) / 10**digits:.{digits}f}"
+
+
+HEADERS = ("property", "lower %", "upper %", "status", "sampled %", "95% CI", "boxes", "seconds")
+
+
+def _cells(row: Mapping[str, Any]) -> list[str]:
+    status = row["status"] if row["status"] == "exact" else f"bounded ({row['stop']})"
+    low, high = row["sampled_ci95_pct"]
+    return [row["name"], _down(row["violation_lower_pct"]), _up(row["violation_upper_pct"]), status,
+            f"{row['sampled_violation_pct']:.2f}", f"[{low:.2f}, {high:.2f}]", str(row["boxes"]),
+            f"{row['seconds']:.2f}"]
+
+
+def _table(rows: list[list[str]]) -> str:
+    widths = [max(len(r[i]) for r in [list(HEADERS), *rows]) for i in range(len(HEADERS))]
+    left = {0, 3}
+
+    def line(cells: Sequence[str]) -> str:
+        return "  ".join(c.ljust(w) if i in left else c.rjust(w) for i, (c, w) in enumerate(zip(cells, widths)))
+
+    return "\n".join([line(HEADERS), line(["-" * w for w in widths]), *(line(r) for r in rows)]).rstrip() + "\n"
+
+
+def _markdown(rows: list[list[str]]) -> str:
+    align = ["---" if i in (0, 3) else "---:" for i in range(len(HEADERS))]
+    lines = ["| " + " | ".join(HEADERS) + " |", "|" + "|".join(align) + "|"]
+    lines += ["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+_LATEX_SPECIAL = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_",
+                  "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}"}
+
+
+def latex_escape(text: str) -> str:
+    return "".join(_LATEX_SPECIAL.get(ch, ch) for ch in text)
+
+
+def _latex(rows: list[list[str]]) -> str:
+    head = ("Property & Lower (\\%) & Upper (\\%) & Status & Sampled (\\%) & 95\\% CI & Boxes & Seconds \\\\")
+    body = [" & ".join(latex_escape(c) for c in r) + " \\\\" for r in rows]
+    return "\n".join(["\\begin{tabular}{lrrlrrrr}", "\\toprule", head, "\\midrule", *body, "\\bottomrule",
+                      "\\end{tabular}"]) + "\n"
+
+
+CSV_COLUMNS = ("name", "forbidden_actions", "decision", "violation_lower_pct", "violation_upper_pct",
+               "violation_pct", "status", "stop", "sampled_violation_pct", "sampled_ci95_low_pct",
+               "sampled_ci95_high_pct", "samples", "boxes", "seconds", "bounds")
+
+
+def _csv(doc: Mapping[str, Any]) -> str:
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(CSV_COLUMNS)
+    for row in doc["results"]:
+        flat = {**row, "forbidden_actions": " ".join(map(str, row["forbidden_actions"])),
+                "sampled_ci95_low_pct": row["sampled_ci95_pct"][0], "sampled_ci95_high_pct": row["sampled_ci95_pct"][1]}
+        writer.writerow([repr(flat[c]) if isinstance(flat[c], float) else flat[c] for c in CSV_COLUMNS])
+    return out.getvalue()
+
+
+def render(doc: Mapping[str, Any], fmt: str = "table") -> str:
+    """The rows as ``table`` (aligned text), ``markdown``, ``latex`` (booktabs) or ``csv`` (full precision)."""
+    if fmt == "csv":
+        return _csv(doc)
+    rows = [_cells(row) for row in doc["results"]]
+    renderers = {"table": _table, "markdown": _markdown, "latex": _latex}
+    if fmt not in renderers:
+        raise ValueError(f"unknown format {fmt!r}, expected one of {list(FORMATS)}")
+    return renderers[fmt](rows)
+
+
+def witnesses_document(model_path: str | Path, properties_path: str | Path, props: PropertySet,
+                       violating_boxes: Sequence[np.ndarray | None], counterexamples: Sequence[np.ndarray]
+                       ) -> dict[str, Any]:
+    """Certified violating boxes ((k, 2, n): lower, upper) and sampled counterexample states, per property."""
+    entries = []
+    for prop, boxes, points in zip(props, violating_boxes, counterexamples):
+        entries.append({
+            "name": prop.name, "forbidden_actions": list(prop.forbidden_actions), "decision": prop.decision,
+            "violating_boxes": None if boxes is None else
+            [{"lower": b[0].tolist(), "upper": b[1].tolist()} for b in np.asarray(boxes, dtype=np.float64)],
+            "counterexamples": np.asarray(points, dtype=np.float64).tolist(),
+        })
+    return {"format": WITNESS_FORMAT, "version": VERSION, "model": str(model_path),
+            "properties_file": str(properties_path), "witnesses": entries}
