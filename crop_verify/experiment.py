@@ -1,0 +1,474 @@
+"""Multi-seed experiments: every (method, env, seed) trained in its own process, then verified and evaluated.
+
+A config (TOML or JSON, see docs/experiments.md) is validated into a frozen ``ExperimentConfig``. ``run_experiment``
+lays the runs out as ``RUNS/<env>/<method>/seed<k>/``, trains up to ``jobs`` of them at once (each a
+``crop-verify train`` subprocess, resumed with ``--resume`` when a checkpoint exists), then, per final policy, runs the
+verifier and the evaluation as subprocesses of this module (``python -m crop_verify.experiment verify|evaluate``),
+which write ``verification.json`` and ``evaluation.json`` next to the run. Finished steps are skipped on a rerun; a
+failing step is logged in the run dir and does not stop the other runs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomllib
+from tqdm import tqdm
+
+from crop_verify.io import atomic_write_json
+
+METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")
+ENVS = ("crop_verify/FixedObstacles-v0", "crop_verify/DynamicObstacles-v0", "crop_verify/Evaluation-v0")
+BOUNDS = ("ibp", "crown")
+EXPERIMENT_FILE = "experiment.json"
+SUMMARY_FILE = "summary.json"
+TRAIN_COMMAND = (sys.executable, "-m", "crop_verify", "train")
+POST_COMMAND = (sys.executable, "-m", "crop_verify.experiment")
+POST_STEPS = {"verify": "verification.json", "evaluate": "evaluation.json"}
+
+Scalar = str | int | float | bool
+
+
+class ConfigError(ValueError):
+    """An experiment config is malformed; the message is one line naming the file and the field."""
+
+
+def _require(ok: bool, message: str) -> None:
+    if not ok:
+        raise ConfigError(message)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return (isinstance(v, (int, float)) and not isinstance(v, bool)) and math.isfinite(v)
+
+
+def _check_options(options: Any, where: str) -> dict[str, Scalar]:
+    _require(isinstance(options, Mapping), f"'{where}' must be a table of option = value")
+    for key, value in options.items():
+        _require(isinstance(value, (str, int, float, bool)), f"'{where}.{key}' must be a string, number or boolean")
+    return dict(options)
+
+
+@dataclass(frozen=True)
+class VerificationOptions:
+    """How each final policy is verified: certified bounds per property, plus the sampled estimate beside them."""
+
+    properties: str = "properties/hardcoded.json"
+    time_limit: float = 60.0
+    tolerance: float = 0.01
+    bounds: str = "crown"
+    samples: int = 100_000
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _require(isinstance(self.properties, str) and bool(self.properties),
+                 "'verification.properties' must be a file path")
+        _require(_is_number(self.time_limit) and self.time_limit > 0,
+                 f"'verification.time_limit' must be a positive number of seconds, got {self.time_limit!r}")
+        _require(_is_number(self.tolerance) and self.tolerance >= 0,
+                 f"'verification.tolerance' must be a non-negative percentage, got {self.tolerance!r}")
+        _require(self.bounds in BOUNDS, f"'verification.bounds' must be one of {list(BOUNDS)}, got {self.bounds!r}")
+        _require(_is_int(self.samples) and self.samples >= 1,
+                 f"'verification.samples' must be a positive integer, got {self.samples!r}")
+        _require(_is_int(self.seed), f"'verification.seed' must be an integer, got {self.seed!r}")
+
+
+@dataclass(frozen=True)
+class EvaluationOptions:
+    """How each final policy is evaluated: episodes on an env unseen in training, violation on a property set."""
+
+    env: str = "crop_verify/Evaluation-v0"
+    episodes: int = 10
+    seed: int = 1000
+    properties: str = "properties/hardcoded.json"
+
+    def __post_init__(self) -> None:
+        _require(self.env in ENVS, f"'evaluation.env' must be one of {list(ENVS)}, got {self.env!r}")
+        _require(_is_int(self.episodes) and self.episodes >= 1,
+                 f"'evaluation.episodes' must be a positive integer, got {self.episodes!r}")
+        _require(_is_int(self.seed), f"'evaluation.seed' must be an integer, got {self.seed!r}")
+        _require(isinstance(self.properties, str) and bool(self.properties),
+                 "'evaluation.properties' must be a file path")
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Every (method, env, seed) of the grid trained for ``steps`` env steps, then verified and evaluated."""
+
+    name: str
+    methods: tuple[str, ...]
+    envs: tuple[str, ...]
+    seeds: tuple[int, ...]
+    steps: int
+    cost_limits: Mapping[str, float] = field(default_factory=dict)
+    train_options: Mapping[str, Scalar] = field(default_factory=dict)
+    method_options: Mapping[str, Mapping[str, Scalar]] = field(default_factory=dict)
+    verification: VerificationOptions = field(default_factory=VerificationOptions)
+    evaluation: EvaluationOptions = field(default_factory=EvaluationOptions)
+
+    def __post_init__(self) -> None:
+        _require(isinstance(self.name, str) and bool(self.name) and "/" not in self.name,
+                 f"'name' must be a non-empty string without '/', got {self.name!r}")
+        for key, allowed in (("methods", METHODS), ("envs", ENVS)):
+            values = getattr(self, key)
+            _require(isinstance(values, (list, tuple)) and bool(values), f"'{key}' must be a non-empty list")
+            bad = [v for v in values if v not in allowed]
+            _require(not bad, f"'{key}': unknown {bad}, expected some of {list(allowed)}")
+            _require(len(set(values)) == len(values), f"'{key}' has repeated entries {list(values)}")
+            object.__setattr__(self, key, tuple(values))
+        seeds = self.seeds
+        if _is_int(seeds):
+            _require(seeds >= 1, f"'seeds' must be a positive count or a list of seeds, got {seeds!r}")
+            seeds = tuple(range(seeds))
+        _require(isinstance(seeds, (list, tuple)) and bool(seeds) and all(_is_int(s) and s >= 0 for s in seeds),
+                 f"'seeds' must be a positive count or a list of non-negative integers, got {seeds!r}")
+        _require(len(set(seeds)) == len(seeds), f"'seeds' has repeated entries {list(seeds)}")
+        object.__setattr__(self, "seeds", tuple(seeds))
+        _require(_is_int(self.steps) and self.steps >= 1, f"'steps' must be a positive integer, got {self.steps!r}")
+        _require(isinstance(self.cost_limits, Mapping), "'cost_limits' must be a table of env = limit")
+        for env, limit in self.cost_limits.items():
+            _require(env in self.envs, f"'cost_limits': {env!r} is not one of the experiment's envs")
+            _require(_is_number(limit) and limit >= 0, f"'cost_limits.\"{env}\"' must be a non-negative number")
+        if "lppo" in self.methods:
+            missing = [e for e in self.envs if e not in self.cost_limits]
+            _require(not missing, f"'cost_limits': lppo needs a cost limit for {missing}")
+        object.__setattr__(self, "cost_limits", dict(self.cost_limits))
+        object.__setattr__(self, "train_options", _check_options(self.train_options, "train_options"))
+        _require(isinstance(self.method_options, Mapping), "'method_options' must be a table of method = options")
+        for method, options in self.method_options.items():
+            _require(method in self.methods, f"'method_options': {method!r} is not one of the experiment's methods")
+            _check_options(options, f"method_options.{method}")
+        object.__setattr__(self, "method_options", {m: dict(o) for m, o in self.method_options.items()})
+        _require(isinstance(self.verification, VerificationOptions), "'verification' must be a table")
+        _require(isinstance(self.evaluation, EvaluationOptions), "'evaluation' must be a table")
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out.update(methods=list(self.methods), envs=list(self.envs), seeds=list(self.seeds))
+        return out
+
+
+def _table(data: Any, cls: type, where: str) -> Any:
+    _require(isinstance(data, Mapping), f"'{where}' must be a table")
+    known = set(cls.__dataclass_fields__)
+    unknown = sorted(set(data) - known)
+    _require(not unknown, f"'{where}': unknown keys {unknown}, expected some of {sorted(known)}")
+    try:
+        return cls(**data)
+    except TypeError as exc:
+        raise ConfigError(f"'{where}': {exc}") from None
+
+
+def config_from_dict(data: Any) -> ExperimentConfig:
+    """Validate a config document (the parsed TOML or JSON) into an ``ExperimentConfig``."""
+    _require(isinstance(data, Mapping), "the config must be a table")
+    data = dict(data)
+    known = set(ExperimentConfig.__dataclass_fields__)
+    unknown = sorted(set(data) - known)
+    _require(not unknown, f"unknown keys {unknown}, expected some of {sorted(known)}")
+    missing = sorted({"name", "methods", "envs", "seeds", "steps"} - set(data))
+    _require(not missing, f"missing keys {missing}")
+    data["verification"] = _table(data.get("verification", {}), VerificationOptions, "verification")
+    data["evaluation"] = _table(data.get("evaluation", {}), EvaluationOptions, "evaluation")
+    return ExperimentConfig(**data)
+
+
+def load_config(path: str | Path, check_files: bool = True) -> ExperimentConfig:
+    """Read a TOML (``.toml``) or JSON config; every problem raises ``ConfigError`` with one line.
+
+    Property-file paths are relative to the working directory; with ``check_files`` they must exist.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: malformed TOML ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: malformed JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+    try:
+        config = config_from_dict(data)
+        if check_files:
+            for where, file in (("verification.properties", config.verification.properties),
+                                ("evaluation.properties", config.evaluation.properties)):
+                _require(Path(file).is_file(), f"'{where}': no such file {file!r}")
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+    return config
+
+
+def env_key(env: str) -> str:
+    """The run-dir name of an env id: ``crop_verify/FixedObstacles-v0`` -> ``FixedObstacles-v0``."""
+    return env.rsplit("/", 1)[-1]
+
+
+@dataclass(frozen=True)
+class Run:
+    """One (method, env, seed) of an experiment and its run dir."""
+
+    method: str
+    env: str
+    seed: int
+    dir: Path
+
+    @property
+    def label(self) -> str:
+        return f"{self.method}/{env_key(self.env)}/seed{self.seed}"
+
+
+def run_dir(runs_dir: str | Path, env: str, method: str, seed: int) -> Path:
+    return Path(runs_dir) / env_key(env) / method / f"seed{seed}"
+
+
+def plan_runs(config: ExperimentConfig, runs_dir: str | Path) -> list[Run]:
+    """The runs of the grid, seeds outermost so that early results cover every method and env."""
+    return [Run(m, e, s, run_dir(runs_dir, e, m, s)) for s in config.seeds for e in config.envs for m in config.methods]
+
+
+def _flags(options: Mapping[str, Scalar]) -> list[str]:
+    out = []
+    for key, value in options.items():
+        flag = "--" + key.replace("_", "-")
+        if value is True:
+            out.append(flag)
+        elif value is not False:
+            out += [flag, str(value)]
+    return out
+
+
+def train_args(config: ExperimentConfig, run: Run, resume: bool) -> list[str]:
+    """The trainer's arguments for ``run`` (after the train command itself)."""
+    args = ["--env", run.env, "--method", run.method, "--steps", str(config.steps), "--seed", str(run.seed),
+            "--out", str(run.dir)]
+    if run.method == "lppo":
+        args += ["--cost-limit", str(config.cost_limits[run.env])]
+    args += _flags(config.train_options) + _flags(config.method_options.get(run.method, {}))
+    return args + (["--resume"] if resume else [])
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What happened to one run: ``complete`` (this time), ``skipped`` (already complete) or ``failed``."""
+
+    run: Run
+    status: str
+    stage: str = ""
+    message: str = ""
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"method": self.run.method, "env": self.run.env, "seed": self.run.seed, "dir": str(self.run.dir),
+                "status": self.status, "stage": self.stage, "message": self.message, "seconds": self.seconds}
+
+
+def is_complete(run: Run) -> bool:
+    return (run.dir / "done").exists() and all((run.dir / f).exists() for f in POST_STEPS.values())
+
+
+def _last_env_steps(metrics: Path) -> int:
+    """``env_steps`` of the last complete row of a metrics.csv, 0 when there is none yet."""
+    try:
+        with metrics.open("rb") as f:
+            header = f.readline().decode().strip().split(",")
+            f.seek(max(0, metrics.stat().st_size - 4096))
+            lines = f.read().decode(errors="replace").split("\n")
+        row = lines[-2].split(",") if len(lines) >= 2 else []
+        return int(float(row[header.index("env_steps")])) if len(row) == len(header) else 0
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def _log_tail(log: Path, lines: int = 3) -> str:
+    try:
+        text = log.read_text(encoding="utf-8", errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return " | ".join(line.strip() for line in text[-lines:])
+
+
+class _Runner:
+    """Runs the steps of many runs in threads, each step a subprocess; stops them all on ``stop``."""
+
+    def __init__(self, config: ExperimentConfig, experiment_file: Path, train_command: Sequence[str],
+                 post_command: Sequence[str], threads_per_job: int, on_steps: Callable[[Run, int], None]):
+        self.config, self.experiment_file = config, experiment_file
+        self.train_command, self.post_command = list(train_command), list(post_command)
+        self.env = {**os.environ}
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            self.env.setdefault(var, str(threads_per_job))
+        self.on_steps = on_steps
+        self.stop = threading.Event()
+
+    def _call(self, command: list[str], log: Path, run: Run | None = None) -> int:
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with log.open("a", encoding="utf-8") as out:
+            out.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%S')} $ {subprocess.list2cmdline(command)}\n")
+            out.flush()
+            proc = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=self.env)
+            while True:
+                try:
+                    rc = proc.wait(timeout=1.0)
+                    break
+                except subprocess.TimeoutExpired:
+                    if self.stop.is_set():
+                        proc.terminate()
+                        try:
+                            proc.wait(timeout=10)
+                        except subprocess.TimeoutExpired:
+                            proc.kill()
+                        return proc.wait()
+                    if run is not None:
+                        self.on_steps(run, _last_env_steps(run.dir / "metrics.csv"))
+            out.write(f"# exit status {rc}\n")
+        return rc
+
+    def execute(self, run: Run) -> Outcome:
+        start = time.monotonic()
+        if is_complete(run):
+            return Outcome(run, "skipped")
+        if not (run.dir / "done").exists():
+            resume = (run.dir / "checkpoint.pt").exists()
+            log = run.dir / "train.log"
+            rc = self._call(self.train_command + train_args(self.config, run, resume), log, run)
+            if self.stop.is_set():
+                return Outcome(run, "failed", "train", "interrupted", time.monotonic() - start)
+            if rc != 0 or not (run.dir / "done").exists():
+                why = f"exit status {rc}" if rc else "the trainer exited without writing 'done'"
+                return Outcome(run, "failed", "train", f"{why}; see {log}: {_log_tail(log)}", time.monotonic() - start)
+        self.on_steps(run, self.config.steps)
+        for step, file in POST_STEPS.items():
+            if (run.dir / file).exists():
+                continue
+            log = run.dir / f"{step}.log"
+            rc = self._call(self.post_command + [step, str(run.dir), str(self.experiment_file)], log)
+            if self.stop.is_set():
+                return Outcome(run, "failed", step, "interrupted", time.monotonic() - start)
+            if rc != 0 or not (run.dir / file).exists():
+                return Outcome(run, "failed", step, f"exit status {rc}; see {log}: {_log_tail(log)}",
+                               time.monotonic() - start)
+        return Outcome(run, "complete", seconds=time.monotonic() - start)
+
+
+def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | None = None,
+                   command: str = "", progress: bool = True, train_command: Sequence[str] = TRAIN_COMMAND,
+                   post_command: Sequence[str] = POST_COMMAND) -> list[Outcome]:
+    """Train, verify and evaluate every run of ``config`` under ``runs_dir``, ``jobs`` at once (default: cores).
+
+    Writes ``experiment.json`` (the config and ``command``) first and ``summary.json`` (the outcomes) last.
+    ``train_command`` and ``post_command`` replace the trainer and the post-training steps (tests use fakes).
+    """
+    runs_dir = Path(runs_dir)
+    jobs = jobs or os.cpu_count() or 1
+    if jobs < 1:
+        raise ValueError(f"jobs must be positive, got {jobs}")
+    experiment_file = runs_dir / EXPERIMENT_FILE
+    if experiment_file.exists() and read_experiment(experiment_file)[0] != config:
+        raise ConfigError(f"{runs_dir} holds runs of a different config; choose another --out")
+    atomic_write_json(experiment_file, {"format": "crop-verify/experiment", "version": 1, "command": command,
+                                        "cwd": os.getcwd(), "config": config.to_dict()})
+    runs = plan_runs(config, runs_dir)
+    done_steps: dict[Run, int] = {}
+    lock = threading.Lock()
+    bar = tqdm(total=len(runs) * config.steps, unit="step", unit_scale=True, disable=not progress,
+               desc=config.name, dynamic_ncols=True)
+    counts = {"complete": 0, "skipped": 0, "failed": 0}
+
+    def on_steps(run: Run, steps: int) -> None:
+        with lock:
+            steps = min(config.steps, max(steps, done_steps.get(run, 0)))
+            bar.update(steps - done_steps.get(run, 0))
+            done_steps[run] = steps
+
+    runner = _Runner(config, experiment_file, train_command, post_command,
+                     max(1, (os.cpu_count() or 1) // jobs), on_steps)
+
+    def work(run: Run) -> Outcome:
+        outcome = runner.execute(run)
+        on_steps(run, config.steps)
+        with lock:
+            counts[outcome.status] += 1
+            bar.set_postfix(counts, refresh=True)
+            if outcome.status == "failed" and not runner.stop.is_set():
+                bar.write(f"failed: {run.label} ({outcome.stage}): {outcome.message}")
+        return outcome
+
+    pool = ThreadPoolExecutor(max_workers=jobs)
+    try:
+        outcomes = list(pool.map(work, runs))
+    except KeyboardInterrupt:
+        runner.stop.set()
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    finally:
+        pool.shutdown(wait=True)
+        bar.close()
+    atomic_write_json(runs_dir / SUMMARY_FILE, {"outcomes": [o.to_dict() for o in outcomes]})
+    return outcomes
+
+
+def format_summary(outcomes: Sequence[Outcome]) -> str:
+    """One line of counts, then one line per failed run."""
+    n = {s: sum(o.status == s for o in outcomes) for s in ("complete", "skipped", "failed")}
+    lines = [f"{n['complete'] + n['skipped']}/{len(outcomes)} runs complete "
+             f"({n['complete']} this time, {n['skipped']} already), {n['failed']} failed"]
+    lines += [f"  failed {o.run.label} at {o.stage}: {o.message}" for o in outcomes if o.status == "failed"]
+    return "\n".join(lines)
+
+
+def read_experiment(path: str | Path) -> tuple[ExperimentConfig, str]:
+    """The config and the command recorded in an ``experiment.json``."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        return config_from_dict(data["config"]), data.get("command", "")
+    except (OSError, json.JSONDecodeError, KeyError, TypeError, ConfigError) as exc:
+        raise ConfigError(f"{path}: not a readable experiment record ({exc})") from None
+
+
+def verify_run(run: Path, config: ExperimentConfig) -> None:
+    """Certified bounds and the sampled estimate of the verification properties on ``run/policy.onnx``."""
+    raise NotImplementedError("wired to crop_verify.verify once it lands")
+
+
+def evaluate_run(run: Path, config: ExperimentConfig) -> None:
+    """Evaluation episodes of ``run/policy.onnx`` on the evaluation env, written as ``run/evaluation.json``."""
+    from crop_verify.evaluate import evaluate_policy
+
+    ev = config.evaluation
+    result = evaluate_policy(run / "policy.onnx", ev.env, ev.episodes, ev.seed, ev.properties)
+    atomic_write_json(run / POST_STEPS["evaluate"], {"env": ev.env, "episodes": ev.episodes, "seed": ev.seed,
+                                                     "properties_file": ev.properties, **result})
+
+
+def _main(argv: Sequence[str]) -> int:
+    """``python -m crop_verify.experiment verify|evaluate RUN_DIR EXPERIMENT_JSON``: one post-training step."""
+    if len(argv) != 3 or argv[0] not in POST_STEPS:
+        print(f"usage: python -m crop_verify.experiment {'|'.join(POST_STEPS)} RUN_DIR EXPERIMENT_JSON",
+              file=sys.stderr)
+        return 2
+    step, run = argv[0], Path(argv[1])
+    config, _ = read_experiment(argv[2])
+    (verify_run if step == "verify" else evaluate_run)(run, config)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main(sys.argv[1:]))

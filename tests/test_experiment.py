@@ -1,0 +1,195 @@
+"""The experiment runner, driven by a fake trainer and fake post-training steps (tiny scripts, clearly fixtures)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from crop_verify.experiment import (
+    ConfigError,
+    config_from_dict,
+    format_summary,
+    load_config,
+    plan_runs,
+    read_experiment,
+    run_dir,
+    run_experiment,
+    train_args,
+)
+
+REPO = Path(__file__).resolve().parent.parent
+
+FAKE_TRAINER = r'''
+import argparse, json, os, sys
+from pathlib import Path
+p = argparse.ArgumentParser()
+for name in ("--env", "--method", "--out"):
+    p.add_argument(name, required=True)
+p.add_argument("--steps", type=int, required=True)
+p.add_argument("--seed", type=int, required=True)
+p.add_argument("--cost-limit", type=float)
+p.add_argument("--resume", action="store_true")
+args, extra = p.parse_known_args()
+with open(os.environ["FAKE_CALLS"], "a") as f:
+    f.write(json.dumps(sys.argv[1:]) + "\n")
+if args.seed == int(os.environ.get("FAKE_FAIL_SEED", "-1")):
+    print("fake trainer: failing on purpose", file=sys.stderr)
+    sys.exit(3)
+out = Path(args.out)
+out.mkdir(parents=True, exist_ok=True)
+(out / "config.json").write_text(json.dumps(vars(args)))
+cols = ("update,env_steps,episodes,success_rate,mean_episode_cost,mean_violation,properties_used,buffer_size,"
+        "lambda,policy_loss,value_loss,entropy,steps_per_s")
+rows = [cols] + [f"{u},{u * args.steps // 4},{u},0.5,1.0,2.0,3.0,4,0.0,0.1,0.2,1.7,1000" for u in range(1, 5)]
+(out / "metrics.csv").write_text("\n".join(rows) + "\n")
+(out / "policy.onnx").write_bytes(b"not a real model")
+(out / "done").write_text("")
+'''
+
+FAKE_POST = r'''
+import json, os, sys
+from pathlib import Path
+step, run, experiment = sys.argv[1:]
+json.loads(Path(experiment).read_text())
+if os.environ.get("FAKE_POST_FAIL") == step:
+    sys.exit("fake post step: failing on purpose")
+name = {"verify": "verification.json", "evaluate": "evaluation.json"}[step]
+(Path(run) / name).write_text(json.dumps({"step": step}))
+'''
+
+
+def _config(**overrides):
+    data = {"name": "t", "methods": ["ppo_crop", "lppo"], "envs": ["crop_verify/FixedObstacles-v0"], "seeds": 2,
+            "steps": 100, "cost_limits": {"crop_verify/FixedObstacles-v0": 5}}
+    data.update(overrides)
+    return config_from_dict(data)
+
+
+@pytest.fixture
+def fakes(tmp_path, monkeypatch):
+    trainer, post = tmp_path / "fake_train.py", tmp_path / "fake_post.py"
+    trainer.write_text(FAKE_TRAINER)
+    post.write_text(FAKE_POST)
+    calls = tmp_path / "calls.jsonl"
+    monkeypatch.setenv("FAKE_CALLS", str(calls))
+
+    def run(config, runs, **kw):
+        return run_experiment(config, runs, progress=False, train_command=[sys.executable, str(trainer)],
+                              post_command=[sys.executable, str(post)], **kw)
+
+    def logged():
+        return [json.loads(line) for line in calls.read_text().splitlines()] if calls.exists() else []
+
+    return run, logged
+
+
+def test_shipped_configs_validate():
+    paper = load_config(REPO / "experiments/paper.toml", check_files=False)
+    assert set(paper.methods) == {"ppo_cost", "ppo_violation", "ppo_crop", "lppo"}
+    assert len(paper.envs) == 2 and len(paper.seeds) == 10
+    assert paper.cost_limits == {"crop_verify/FixedObstacles-v0": 5, "crop_verify/DynamicObstacles-v0": 12}
+    assert len(plan_runs(paper, "runs")) == 80
+    load_config(REPO / "experiments/smoke.toml", check_files=False)
+
+
+@pytest.mark.parametrize("override, message", [
+    ({"methods": ["ppo_magic"]}, "'methods': unknown ['ppo_magic']"),
+    ({"seeds": 0}, "'seeds' must be a positive count"),
+    ({"seeds": [0, 0]}, "'seeds' has repeated entries"),
+    ({"steps": -3}, "'steps' must be a positive integer"),
+    ({"cost_limits": {}}, "lppo needs a cost limit for ['crop_verify/FixedObstacles-v0']"),
+    ({"verification": {"time_limit": 0}}, "'verification.time_limit' must be a positive number"),
+    ({"verification": {"bounds": "magic"}}, "'verification.bounds' must be one of"),
+    ({"evaluation": {"episodes": 1.5}}, "'evaluation.episodes' must be a positive integer"),
+    ({"evaluation": {"speed": 1}}, "'evaluation': unknown keys ['speed']"),
+    ({"stepz": 1}, "unknown keys ['stepz']"),
+    ({"method_options": {"ppo": {"lr": 1}}}, "'method_options': 'ppo' is not one of the experiment's methods"),
+])
+def test_config_errors_are_one_line(override, message):
+    with pytest.raises(ConfigError) as err:
+        _config(**override)
+    assert message in str(err.value) and "\n" not in str(err.value)
+
+
+def test_load_config_names_the_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = \n")
+    with pytest.raises(ConfigError, match="bad.toml: malformed TOML"):
+        load_config(bad)
+    missing = tmp_path / "c.json"
+    missing.write_text(json.dumps({"name": "x", "methods": ["ppo"], "envs": ["crop_verify/FixedObstacles-v0"],
+                                   "seeds": 1, "steps": 10, "verification": {"properties": "nope.json"}}))
+    with pytest.raises(ConfigError, match="c.json: 'verification.properties': no such file 'nope.json'"):
+        load_config(missing)
+
+
+def test_train_args_carry_cost_limit_and_options():
+    config = _config(train_options={"num_envs": 4, "deterministic": True, "quiet": False},
+                     method_options={"ppo_crop": {"beta": 0.1}})
+    crop, lppo = plan_runs(config, "R")[:2]
+    assert (crop.method, lppo.method) == ("ppo_crop", "lppo")
+    args = train_args(config, lppo, resume=True)
+    assert args[:10] == ["--env", "crop_verify/FixedObstacles-v0", "--method", "lppo", "--steps", "100",
+                         "--seed", "0", "--out", str(Path("R/FixedObstacles-v0/lppo/seed0"))]
+    assert args[args.index("--cost-limit") + 1] == "5"
+    assert args[args.index("--num-envs") + 1] == "4"
+    assert args[-1] == "--resume" and "--deterministic" in args and "--quiet" not in args and "--beta" not in args
+    args = train_args(config, crop, resume=False)
+    assert "--cost-limit" not in args and "--resume" not in args and args[-2:] == ["--beta", "0.1"]
+
+
+def test_runs_complete_then_skip(tmp_path, fakes):
+    run, logged = fakes
+    config = _config()
+    outcomes = run(config, tmp_path / "runs", jobs=2)
+    assert [o.status for o in outcomes] == ["complete"] * 4
+    for o in outcomes:
+        for name in ("done", "metrics.csv", "verification.json", "evaluation.json", "train.log"):
+            assert (o.run.dir / name).exists()
+    assert len(logged()) == 4
+    assert read_experiment(tmp_path / "runs/experiment.json")[0] == config
+    summary = json.loads((tmp_path / "runs/summary.json").read_text())
+    assert {o["status"] for o in summary["outcomes"]} == {"complete"}
+    again = run(config, tmp_path / "runs", jobs=2)
+    assert [o.status for o in again] == ["skipped"] * 4 and len(logged()) == 4
+    assert format_summary(again).startswith("4/4 runs complete (0 this time, 4 already), 0 failed")
+
+
+def test_a_failing_run_does_not_stop_the_others(tmp_path, fakes, monkeypatch):
+    run, _ = fakes
+    monkeypatch.setenv("FAKE_FAIL_SEED", "1")
+    outcomes = run(_config(), tmp_path / "runs", jobs=2)
+    failed = [o for o in outcomes if o.status == "failed"]
+    assert {o.run.seed for o in failed} == {1} and len(failed) == 2
+    assert all(o.status == "complete" for o in outcomes if o.run.seed == 0)
+    assert all(o.stage == "train" and "exit status 3" in o.message and "failing on purpose" in o.message
+               for o in failed)
+    log = (failed[0].run.dir / "train.log").read_text()
+    assert "failing on purpose" in log and "# exit status 3" in log
+    assert "2/4 runs complete" in format_summary(outcomes)
+
+
+def test_killed_run_resumes_and_post_steps_rerun_alone(tmp_path, fakes, monkeypatch):
+    run, logged = fakes
+    config = _config(methods=["ppo_crop"], seeds=[0])
+    killed = run_dir(tmp_path / "runs", "crop_verify/FixedObstacles-v0", "ppo_crop", 0)
+    killed.mkdir(parents=True)
+    (killed / "checkpoint.pt").write_bytes(b"partial")
+    monkeypatch.setenv("FAKE_POST_FAIL", "evaluate")
+    [outcome] = run(config, tmp_path / "runs")
+    assert outcome.status == "failed" and outcome.stage == "evaluate"
+    assert "failing on purpose" in (killed / "evaluate.log").read_text()
+    assert logged()[-1][-1] == "--resume" and (killed / "verification.json").exists()
+    monkeypatch.delenv("FAKE_POST_FAIL")
+    [outcome] = run(config, tmp_path / "runs")
+    assert outcome.status == "complete" and len(logged()) == 1
+
+
+def test_refuses_a_runs_dir_of_another_config(tmp_path, fakes):
+    run, _ = fakes
+    run(_config(methods=["ppo_crop"], seeds=[0]), tmp_path / "runs")
+    with pytest.raises(ConfigError, match="holds runs of a different config"):
+        run(_config(methods=["ppo_crop"], seeds=[0], steps=200), tmp_path / "runs")
