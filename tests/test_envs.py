@@ -1,0 +1,248 @@
+"""The mapless-navigation environments: observation layout, goal inputs, contacts and cost, physics, determinism,
+gymnasium API conformance, vector envs, rendering and GIFs."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import crop_verify.envs
+from crop_verify.envs import ACTIONS, ENV_IDS, Layout, NavigationEnv, record_gif
+from crop_verify.envs.layouts import ARENA_SIZE
+from crop_verify.envs.navigation import (
+    GOAL_BONUS,
+    LIDAR_RANGE,
+    MAX_GOAL_DISTANCE,
+    PROGRESS_SCALE,
+    RAY_ANGLES,
+    ROBOT_RADIUS,
+    pymunk_lidar,
+)
+
+EMPTY = Layout("empty")
+FIXED_ID = "crop_verify/FixedObstacles-v0"
+DYNAMIC_ID = "crop_verify/DynamicObstacles-v0"
+
+
+def placed(start, goal=(0.5, 0.5), layout=EMPTY, **options) -> tuple[NavigationEnv, np.ndarray]:
+    env = NavigationEnv(layout)
+    obs, _ = env.reset(seed=0, options={"start": start, "goal": goal, **options})
+    return env, obs
+
+
+def test_spaces_and_action_table():
+    env = NavigationEnv()
+    assert env.observation_space.shape == (23,) and env.observation_space.dtype == np.float32
+    np.testing.assert_array_equal(env.observation_space.low, [0.0] * 22 + [-1.0])
+    np.testing.assert_array_equal(env.observation_space.high, [1.0] * 23)
+    assert env.action_space == gym.spaces.Discrete(6) and len(ACTIONS) == 6
+    assert ACTIONS[0] == (0.22, 0.0) and ACTIONS[5] == (0.0, 0.0)
+    assert ACTIONS[1][1] > 0 > ACTIONS[2][1] and ACTIONS[3] == (0.0, 2.84) and ACTIONS[4] == (0.0, -2.84)
+    assert all(abs(v) <= 0.22 and abs(w) <= 2.84 for v, w in ACTIONS)
+    np.testing.assert_allclose(np.degrees(RAY_ANGLES[[0, 10, 20]]), [-10 * 360 / 21, 0.0, 10 * 360 / 21])
+    assert set(ENV_IDS) <= set(gym.registry) and crop_verify.envs.NavigationEnv is NavigationEnv
+
+
+def test_wall_straight_ahead_is_on_ray_10_not_ray_0():
+    _, obs = placed((3.0, 2.0, 0.0))
+    assert obs[10] == pytest.approx(1.0 / LIDAR_RANGE, abs=1e-6)
+    behind = 3.0 / math.cos(math.pi / 21)  # ray 0 points 180 - 360/42 degrees away from the heading
+    assert obs[0] == pytest.approx(behind / LIDAR_RANGE, abs=1e-6)
+    assert obs[20] == pytest.approx(obs[0], abs=1e-6)
+    _, turned = placed((2.0, 3.0, math.pi / 2))  # facing +y: the wall y = 4 is 1 m ahead
+    assert turned[10] == pytest.approx(1.0 / LIDAR_RANGE, abs=1e-6)
+
+
+def test_obstacle_on_the_left_shows_on_rays_above_10():
+    box = Layout("left box", boxes=((1.8, 2.8, 2.2, 3.2),))
+    _, obs = placed((2.0, 2.0, 0.0), layout=box)
+    expected = 0.8 / math.sin(RAY_ANGLES[15]) / LIDAR_RANGE
+    assert obs[15] == pytest.approx(expected, abs=1e-6)
+    _, free = placed((2.0, 2.0, 0.0))
+    assert np.all(obs[11:21] <= free[11:21]) and np.any(obs[11:21] < free[11:21] - 0.1)
+    np.testing.assert_array_equal(obs[:11], free[:11])
+
+
+def test_lidar_clips_at_range_and_agrees_with_pymunk_queries():
+    for name in ("fixed", "dynamic", "evaluation"):
+        env = NavigationEnv(name)
+        env.reset(seed=3)
+        rng = np.random.default_rng(3)
+        for _ in range(200):
+            env.step(int(rng.integers(6)))
+            x, y = env.robot.position
+            np.testing.assert_allclose(env._lidar(), pymunk_lidar(env.space, x, y, env.robot.angle), atol=1e-9)
+    _, obs = placed((0.2, 0.2, math.pi / 4))  # the far corner is 5.4 m away
+    assert obs[10] == 1.0
+
+
+@pytest.mark.parametrize(
+    ("goal", "bearing"), [((3.0, 2.0), 0.0), ((2.0, 3.0), 0.5), ((2.0, 1.0), -0.5), ((2.0 + 1.5, 2.0 + 1.5), 0.25)]
+)
+def test_goal_distance_and_bearing(goal, bearing):
+    _, obs = placed((2.0, 2.0, 0.0), goal=goal)
+    assert obs[21] == pytest.approx(math.dist((2.0, 2.0), goal) / MAX_GOAL_DISTANCE, abs=1e-6)
+    assert obs[22] == pytest.approx(bearing, abs=1e-6)
+    _, behind = placed((2.0, 2.0, math.pi / 2), goal=(2.0, 1.0))
+    assert abs(behind[22]) == pytest.approx(1.0, abs=1e-6)
+    assert math.isclose(MAX_GOAL_DISTANCE, ARENA_SIZE * math.sqrt(2))
+
+
+def test_collision_costs_without_ending_the_episode_or_changing_the_reward():
+    env, _ = placed((3.5, 2.0, 0.0), goal=(0.5, 2.0))
+    _, info = env.reset(options={"start": (3.5, 2.0, 0.0), "goal": (0.5, 2.0)})
+    assert info == {"cost": 0.0, "success": False, "collisions": 0, "distance": pytest.approx(3.0)}
+    costs, previous = [], info["distance"]
+    for _ in range(40):
+        _, reward, terminated, truncated, info = env.step(0)
+        assert not terminated and not truncated and isinstance(info["cost"], float)
+        assert reward == pytest.approx(PROGRESS_SCALE * (previous - info["distance"]))
+        previous = info["distance"]
+        costs.append(info["cost"])
+    assert costs[0] == 0.0 and costs[-1] == 1.0 and info["collisions"] == sum(costs)
+    assert set(costs) == {0.0, 1.0}
+    for _ in range(11):  # turning round (11 x 0.284 rad) and driving off ends the contact
+        _, _, _, _, info = env.step(3)
+    for _ in range(10):
+        _, _, _, _, info = env.step(0)
+    assert info["cost"] == 0.0
+
+
+@pytest.mark.parametrize("heading", [0.0, math.pi / 2, math.pi, -math.pi / 2, math.pi / 4, 2.5])
+def test_robot_never_passes_through_walls_or_boxes(heading):
+    layout = Layout("one box", boxes=((2.6, 1.0, 3.0, 3.0),))
+    env, _ = placed((2.0, 2.0, heading), layout=layout)
+    for action in [0] * 300 + [1, 0, 0] * 100:
+        env.step(action)
+        x, y = env.robot.position
+        assert ROBOT_RADIUS - 0.01 <= x <= ARENA_SIZE - ROBOT_RADIUS + 0.01
+        assert ROBOT_RADIUS - 0.01 <= y <= ARENA_SIZE - ROBOT_RADIUS + 0.01
+        assert env._clearance(np.array([[x, y]]))[0] >= ROBOT_RADIUS - 0.01
+
+
+def test_reaching_the_goal_terminates_with_the_bonus():
+    env, _ = placed((1.0, 1.0, 0.0), goal=(1.5, 1.0))
+    outcomes = [env.step(0) for _ in range(14)]  # 0.3 m to the success radius at 2.2 cm per step
+    assert [o[2] for o in outcomes] == [False] * 13 + [True]
+    _, reward, _, _, info = outcomes[-1]
+    assert info["success"] and not outcomes[-2][4]["success"]
+    assert reward == pytest.approx(GOAL_BONUS + PROGRESS_SCALE * 0.022, abs=0.02)
+
+
+def test_moving_obstacles_move_at_their_speed_and_block_nothing_static():
+    env = NavigationEnv("dynamic")
+    env.reset(seed=5)
+    before = env._cyl_xy.copy()
+    for _ in range(10):
+        env.step(5)
+    moved = np.linalg.norm(env._cyl_xy - before, axis=1)
+    assert np.all(moved > 0.05) and np.all(moved <= env.layout.cylinder_speed * 1.0 + 1e-6)
+    for zone, xy in zip(env.layout.zones, env._cyl_xy):
+        assert zone[0] - 0.02 <= xy[0] <= zone[2] + 0.02 and zone[1] - 0.02 <= xy[1] <= zone[3] + 0.02
+
+
+def test_layout_rejects_cylinder_zones_over_boxes():
+    with pytest.raises(ValueError, match="overlaps"):
+        Layout("bad", boxes=((1.0, 1.0, 2.0, 2.0),), zones=((1.5, 2.1, 3.0, 3.0),))
+    with pytest.raises(ValueError, match="unknown reset options"):
+        NavigationEnv().reset(options={"goal_xy": (1, 1)})
+
+
+def test_sampled_starts_and_goals_are_clear_of_obstacles():
+    for name in ("fixed", "evaluation", "dynamic"):
+        env = NavigationEnv(name)
+        for seed in range(30):
+            _, info = env.reset(seed=seed)
+            start = np.array([env.robot.position])
+            assert env._clearance(start)[0] >= 0.3 and env._clearance(np.array([env.goal]))[0] >= 0.25
+            assert 1.0 <= info["distance"] <= 3.0
+            if len(env._cyl_xy):
+                assert np.linalg.norm(env._cyl_xy - start, axis=1).min() > env.layout.cylinder_radius + ROBOT_RADIUS
+
+
+def rollout(env: gym.Env, seed: int, steps: int) -> list:
+    rng = np.random.default_rng(seed)
+    trace = [env.reset(seed=seed)]
+    for _ in range(steps):
+        out = env.step(int(rng.integers(6)))
+        trace.append(out)
+        if out[2] or out[3]:
+            trace.append(env.reset())
+    return trace
+
+
+@pytest.mark.parametrize("env_id", [FIXED_ID, DYNAMIC_ID])
+def test_same_seed_same_episode(env_id):
+    a = rollout(gym.make(env_id, max_episode_steps=50), 7, 300)
+    b = rollout(gym.make(env_id, max_episode_steps=50), 7, 300)
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        assert gym.utils.env_checker.data_equivalence(x, y, exact=True)
+    c = rollout(gym.make(env_id, max_episode_steps=50), 8, 300)
+    assert not np.array_equal(a[0][0], c[0][0])
+
+
+@pytest.mark.parametrize("env_id", sorted(ENV_IDS))
+def test_check_env_passes_without_warnings(env_id):
+    env = gym.make(env_id)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped)
+    env.close()
+    env.close()
+
+
+def test_max_episode_steps_override_truncates():
+    env = gym.make(FIXED_ID, max_episode_steps=10)
+    env.reset(seed=0)
+    flags = [env.step(5)[3] for _ in range(10)]
+    assert flags == [False] * 9 + [True]
+
+
+def test_sync_vector_env_stacks_cost_and_masks():
+    envs = gym.vector.SyncVectorEnv([lambda: gym.make(FIXED_ID, max_episode_steps=20) for _ in range(4)])
+    _, info = envs.reset(seed=0)
+    assert info["cost"].shape == (4,) and info["_cost"].all()
+    for _ in range(45):  # crosses two NEXT_STEP autoresets
+        obs, _, _, _, info = envs.step(envs.action_space.sample())
+        assert obs.shape == (4, 23) and info["_cost"].all() and info["_success"].all()
+        assert info["cost"].dtype == np.float64 and set(np.unique(info["cost"])) <= {0.0, 1.0}
+    envs.close()
+
+
+def test_async_vector_env_steps():
+    envs = gym.vector.AsyncVectorEnv([lambda: gym.make(DYNAMIC_ID) for _ in range(2)])
+    envs.reset(seed=1)
+    _, _, _, _, info = envs.step(np.array([0, 3]))
+    assert info["cost"].shape == (2,) and info["collisions"].shape == (2,)
+    envs.close()
+
+
+def test_render_rgb_array():
+    env = gym.make("crop_verify/Evaluation-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (400, 400, 3) and frame.dtype == np.uint8
+    x, y = env.unwrapped.robot.position
+    assert tuple(frame[int(400 - y * 100) + 5, int(x * 100)]) == (40, 90, 200)  # robot body, below the heading mark
+    plain = gym.make(FIXED_ID)
+    plain.reset(seed=0)
+    assert plain.render() is None
+
+
+def test_record_gif(tmp_path):
+    from PIL import Image
+
+    env = gym.make(FIXED_ID, render_mode="rgb_array")
+    path = tmp_path / "episode.gif"
+    steps = record_gif(env, lambda obs: 0, path, max_steps=5, seed=0)
+    with Image.open(path) as gif:
+        assert gif.format == "GIF" and gif.n_frames == steps + 1 == 6
+    assert [p.name for p in tmp_path.iterdir()] == ["episode.gif"]
+    with pytest.raises(ValueError):
+        record_gif(gym.make(FIXED_ID), lambda obs: 0, path)
