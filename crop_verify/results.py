@@ -2,8 +2,8 @@
 
 One row per property: the certified interval ``[violation_lower_pct, violation_upper_pct]`` (percent of the box's
 volume where the decision is forbidden), ``violation_pct`` its midpoint, and the sampled estimate beside it, never
-mixed. Renderings round the certified lower bound down and the upper bound up, so the printed interval still
-contains the certified one. Also the witnesses document (``crop-verify/witnesses``) written by ``--witnesses``.
+mixed. Renderings round the certified lower bound (and the sampled interval's) down and the upper bound up, so a
+printed interval still contains the computed one. Also the witnesses document (``crop-verify/witnesses``) written by ``--witnesses``.
 """
 
 from __future__ import annotations
@@ -195,7 +195,7 @@ def _cells(row: Mapping[str, Any]) -> list[str]:
     status = row["status"] if row["status"] == "exact" else f"bounded ({row['stop']})"
     low, high = row["sampled_ci95_pct"]
     return [row["name"], _down(row["violation_lower_pct"]), _up(row["violation_upper_pct"]), status,
-            f"{row['sampled_violation_pct']:.2f}", f"[{low:.2f}, {high:.2f}]", str(row["boxes"]),
+            f"{row['sampled_violation_pct']:.2f}", f"[{_down(low, 2)}, {_up(high, 2)}]", str(row["boxes"]),
             f"{row['seconds']:.2f}"]
 
 
