@@ -86,25 +86,27 @@ def polar_property(prop: Property, props: PropertySet, rays: int = LIDAR_RAYS,
 
 def curves(panels: Mapping[tuple[str, str], Mapping[str, Curve]], rows: Sequence[str], cols: Sequence[str],
            series: Sequence[str], row_label: Mapping[str, str], col_label: Mapping[str, str], xlabel: str,
-           caption: str = "") -> Figure:
+           colours: Mapping[str, str], hlines: Mapping[tuple[str, str], tuple[float, str]] | None = None
+           ) -> Figure:
     """A grid of mean curves with a +-std band: ``panels[(row, col)][name] = (x, mean, std)``, names in ``series``
-    order (a colour each)."""
+    order, each in its ``colours[name]``; ``hlines[(row, col)] = (y, label)`` adds a dashed reference line."""
     fig, axes = plt.subplots(len(rows), len(cols), figsize=(4.2 * len(cols), 3.0 * len(rows)), squeeze=False)
-    colours = {s: f"C{i}" for i, s in enumerate(series)}
     for r, row in enumerate(rows):
         for c, col in enumerate(cols):
             ax = axes[r][c]
             for name, (x, mean, std) in panels.get((row, col), {}).items():
                 ax.plot(x, mean, color=colours[name], label=name, lw=1.4)
                 ax.fill_between(x, mean - std, mean + std, color=colours[name], alpha=0.2, lw=0)
+            if hlines and (row, col) in hlines:
+                y, label = hlines[(row, col)]
+                ax.axhline(y, color="0.3", ls="--", lw=1)
+                ax.annotate(label, (0.99, y), xycoords=("axes fraction", "data"), ha="right", va="bottom",
+                            fontsize=7, color="0.3")
             ax.grid(alpha=0.3)
             ax.set_title(f"{row_label.get(row, row)}: {col_label.get(col, col)}", fontsize=10)
             if r == len(rows) - 1:
                 ax.set_xlabel(xlabel)
     handles = [plt.Line2D([], [], color=colours[s], lw=2) for s in series]
-    fig.legend(handles, series, loc="upper center", ncol=len(series), frameon=False,
-               bbox_to_anchor=(0.5, 1.0 + 0.04 / len(rows)))
-    if caption:
-        fig.text(0.5, -0.02, caption, ha="center", va="top", fontsize=8)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.25 / (3.0 * len(rows))))
+    fig.legend(handles, series, loc="upper center", ncol=len(series), frameon=False, bbox_to_anchor=(0.5, 1.0))
     return fig

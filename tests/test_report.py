@@ -1,0 +1,243 @@
+"""The report, built from synthetic run dirs generated here (clearly fixtures, not trained policies)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from crop_verify.estimate import Estimate, wilson_interval
+from crop_verify.experiment import EXPERIMENT_FILE, config_from_dict, run_dir
+from crop_verify.io import atomic_write_json
+from crop_verify.properties import load_properties
+from crop_verify.report import (
+    ReportError,
+    Stat,
+    Table,
+    build_report,
+    claim_best,
+    claim_cost_limit,
+    claim_increasing,
+    comparisons,
+    consistency_rows,
+    curve,
+    holm,
+    load_runs,
+    table_verification,
+)
+from crop_verify.results import results_document
+
+REPO = Path(__file__).resolve().parent.parent
+FIXED, DYNAMIC = "crop_verify/FixedObstacles-v0", "crop_verify/DynamicObstacles-v0"
+METHODS = ("ppo_cost", "ppo_violation", "ppo_crop", "lppo")
+COLUMNS = ("update,env_steps,episodes,success_rate,mean_episode_cost,mean_violation,properties_used,buffer_size,"
+           "lambda,policy_loss,value_loss,entropy,steps_per_s").split(",")
+# method -> (final success, final cost, final violation %, certified violation % per property, eval successes)
+EFFECT = {"ppo_cost": (0.7, 4.0, 6.0, 0.5, 8.0), "ppo_violation": (0.72, 3.5, 2.0, 0.4, 8.1),
+          "ppo_crop": (0.9, 2.0, 0.5, 0.1, 9.0), "lppo": (0.4, 4.5, 5.0, 0.45, 4.0)}
+
+
+@dataclass(frozen=True)
+class _Verified:
+    name: str
+    lower_pct: float
+    upper_pct: float
+    status: str = "bounded"
+    stop: str = "tolerance"
+    boxes: int = 100
+    seconds: float = 1.0
+    bounds: str = "crown"
+
+
+def make_runs(root: Path, seeds: int = 4, updates: int = 40, envs=(FIXED, DYNAMIC), methods=METHODS,
+              broken_estimate: bool = False) -> Path:
+    """Synthetic run dirs with every file the runner and the trainer write; seeded."""
+    rng = np.random.default_rng(0)
+    props_path = REPO / "properties/hardcoded.json"
+    props = load_properties(props_path)
+    config = config_from_dict({"name": "synthetic", "methods": list(methods), "envs": list(envs), "seeds": seeds,
+                               "steps": updates * 512, "cost_limits": {e: {FIXED: 5, DYNAMIC: 12}[e] for e in envs}})
+    atomic_write_json(root / EXPERIMENT_FILE, {"format": "crop-verify/experiment", "version": 1,
+                                               "command": "crop-verify experiment synthetic.toml --out runs",
+                                               "config": config.to_dict()})
+    t = np.arange(1, updates + 1) / updates
+    for env in envs:
+        for method in methods:
+            success, cost, violation, certified, evaluated = EFFECT[method]
+            for seed in range(seeds):
+                d = run_dir(root, env, method, seed)
+                d.mkdir(parents=True)
+                used = 3 + 0.1 * rng.normal(size=updates) if method == "ppo_violation" else (
+                    20 + 30 * t + rng.normal(size=updates) if method == "ppo_crop" else np.zeros(updates))
+                rows = np.column_stack([
+                    np.arange(1, updates + 1), 512 * np.arange(1, updates + 1) + seed, np.arange(updates) * 4,
+                    success * t + 0.03 * rng.normal(size=updates), cost / t ** 0.3 + 0.2 * rng.normal(size=updates),
+                    violation / t ** 0.3 + 0.2 * rng.normal(size=updates), used, np.full(updates, 5),
+                    np.zeros(updates), np.zeros(updates), np.zeros(updates), np.zeros(updates),
+                    np.full(updates, 900.0)])
+                with (d / "metrics.csv").open("w", newline="") as f:
+                    writer = csv.writer(f)
+                    writer.writerow(COLUMNS)
+                    writer.writerows(rows.tolist())
+                (d / "policy.onnx").write_bytes(f"fake {env} {method} {seed}".encode())
+                verified, estimates = [], []
+                for p in props:
+                    mid = max(0.0, certified + 0.05 * rng.normal())
+                    width = 0.02
+                    lo, hi = max(0.0, mid - width / 2), mid + width / 2
+                    verified.append(_Verified(p.name, lo, hi))
+                    samples = 100_000
+                    pct = 50.0 if broken_estimate else min(100.0, max(0.0, (lo + hi) / 2 + 0.005 * rng.normal()))
+                    k = round(pct * samples / 100)
+                    ci = wilson_interval(k, samples)
+                    estimates.append(Estimate(k, samples, 100 * k / samples, (100 * ci[0], 100 * ci[1])))
+                atomic_write_json(d / "verification.json",
+                                  results_document(d / "policy.onnx", props_path, props, verified, estimates))
+                atomic_write_json(d / "evaluation.json", {
+                    "env": "crop_verify/Evaluation-v0", "episodes": 10,
+                    "successes": int(np.clip(round(evaluated + rng.normal()), 0, 10)),
+                    "mean_cost": cost + 0.3 * rng.normal(), "mean_violation_pct": violation + 0.3 * rng.normal()})
+                (d / "done").write_text("")
+    return root
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    return make_runs(tmp_path_factory.mktemp("runs"))
+
+
+@pytest.fixture(scope="module")
+def report(runs, tmp_path_factory):
+    out = tmp_path_factory.mktemp("report") / "synthetic"
+    return build_report(runs, out, command="crop-verify report runs --out reports/synthetic")
+
+
+def test_load_runs_reads_the_layout(runs):
+    records = load_runs(runs)
+    assert len(records) == 2 * 4 * 4 and all(r.done for r in records)
+    assert [r.method for r in records[:8]] == ["ppo_cost"] * 8
+    assert records[0].env == FIXED and records[0].metrics["env_steps"][0] == 512
+    assert records[0].verification["results"][0]["name"] == "P_forward"
+
+
+def test_table_one_cells_sum_row_and_width(runs):
+    table = table_verification(load_runs(runs), FIXED, METHODS)
+    assert table.header == ("property", *(f"{m} (n=4)" for m in METHODS))
+    assert [row[0] for row in table.rows][-1] == "SUM" and len(table.rows) == 9
+    sums = table.rows[-1][1:]
+    assert [c.bold for c in sums] == [False, False, True, False]
+    assert sums[2].width == pytest.approx(8 * 0.02, rel=0.05)
+    first = table.rows[0][3]
+    assert isinstance(first, Stat) and len(first.values) == 4 and first.mean == pytest.approx(0.1, abs=0.05)
+    md = table.markdown()
+    assert "| SUM |" in md and "**" in md and " ± " in md and "[0.02]" in md
+    tex = table.latex()
+    assert tex.count("\\toprule") == 1 and "\\textbf{" in tex and "$\\pm$" in tex and "P\\_forward" in tex
+    rows = list(csv.reader(table.csv().splitlines()))
+    assert rows[0][:5] == ["property", "ppo_cost (n=4) mean", "ppo_cost (n=4) std", "ppo_cost (n=4) n",
+                           "ppo_cost (n=4) width"]
+    assert float(rows[-1][9]) == pytest.approx(sums[2].mean)
+
+
+def test_table_csv_keeps_full_precision():
+    table = Table("t", "T", "c", ("a", "b"), (("x", Stat((1 / 3, 2 / 3))),))
+    [_, row] = list(csv.reader(table.csv().splitlines()))
+    assert float(row[1]) == 0.5 and float(row[2]) == pytest.approx(math.sqrt(2 / 36)) and row[3] == "2"
+
+
+def test_report_files(report):
+    out = report.parent
+    text = report.read_text()
+    for heading in ("## Commands", "## Table I", "## Table II", "## Fig. 4", "## Fig. 5", "## Sampled vs certified",
+                    "## Statistical comparison", "## Does the paper reproduce?"):
+        assert heading in text
+    assert "crop-verify experiment synthetic.toml --out runs" in text
+    assert "crop-verify report runs --out reports/synthetic" in text
+    for name in ("table1_FixedObstacles", "table1_DynamicObstacles", "table2_evaluation", "sampled_vs_certified",
+                 "comparisons", "claims", "runs"):
+        assert (out / "tables" / f"{name}.csv").stat().st_size > 0 and (out / "tables" / f"{name}.tex").exists()
+    for name in ("fig4_training", "fig5_properties_used"):
+        assert (out / "figures" / f"{name}.png").stat().st_size > 10_000
+        assert (out / "figures" / f"{name}.pdf").read_bytes().startswith(b"%PDF")
+        assert f"](figures/{name}.png)" in text
+    assert not list(out.rglob("*.tmp"))
+
+
+def test_claims_are_computed(report, runs):
+    text = report.read_text()
+    section = text.split("## Does the paper reproduce?")[1]
+    assert "Fixed: PPO_CROP reaches the highest success rate at convergence (Sec. IV-C, Fig. 4): ahead of every" \
+        in section
+    assert "FixedObstacles: LPPO satisfies its cost limit" in section
+    rows = list(csv.DictReader((report.parent / "tables/claims.csv").open()))
+    verdicts = {r["claim"]: r["verdict"] for r in rows}
+    assert verdicts["FixedObstacles: PPO_CROP has the lowest certified violation (SUM)"] == "reproduces"
+    assert verdicts["FixedObstacles: LPPO has the fewest successes"] == "reproduces"
+    assert verdicts["FixedObstacles: PPO_CROP uses more properties for the violation than PPO_violation"] == \
+        "reproduces"
+    assert verdicts["FixedObstacles: PPO_CROP's number of properties used increases by the end of training"] == \
+        "reproduces"
+
+
+def test_claims_that_fail_say_so(tmp_path):
+    records = load_runs(make_runs(tmp_path, seeds=3, envs=(FIXED,)))
+    verdict, evidence = claim_best(records, FIXED, METHODS, "success_rate", 0.1, who="lppo")
+    assert verdict == "does not reproduce" and "not ahead of ppo_cost, ppo_violation, ppo_crop" in evidence
+    verdict, _ = claim_cost_limit(records, FIXED, 1.0, 0.1)
+    assert verdict == "does not reproduce"
+    assert claim_best(records, DYNAMIC, METHODS, "success_rate", 0.1)[0] == "not testable"
+    assert claim_increasing([r for r in records if r.method != "ppo_crop"], FIXED)[0] == "not testable"
+    verdict, evidence = claim_best(records, FIXED, METHODS, "success_rate", 0.1, who="ppo_violation",
+                                   comparable=True)
+    assert verdict == "does not reproduce" and "significantly worse than" in evidence
+
+
+def test_comparisons_welch_bootstrap_and_holm(runs):
+    comps = comparisons(load_runs(runs), [FIXED], METHODS, 0.1)
+    assert len(comps) == 7 * 3
+    summed = next(c for c in comps if c.metric == "certified_sum" and c.baseline == "ppo_cost")
+    assert summed.diff == pytest.approx(8 * (0.1 - 0.5), abs=0.2) and summed.better and summed.p < 1e-4
+    assert summed.ci[0] <= summed.diff <= summed.ci[1]
+    assert all(c.p_holm >= c.p for c in comps)
+    assert holm([0.01, 0.04, math.nan, 0.03]) == pytest.approx([0.03, 0.06, math.nan, 0.06], nan_ok=True)
+
+
+def test_sampled_vs_certified(runs, tmp_path):
+    rows = consistency_rows(load_runs(runs))
+    assert len(rows) == 32 * 8 and sum(r["overlap"] for r in rows) > 0.9 * len(rows)
+    broken = make_runs(tmp_path / "broken", seeds=2, envs=(FIXED,), methods=("ppo_crop",), broken_estimate=True)
+    bad = consistency_rows(load_runs(broken))
+    assert not any(r["overlap"] or r["inside"] for r in bad) and min(r["distance"] for r in bad) > 40
+    text = build_report(broken, tmp_path / "out").read_text()
+    assert "**16 disagree beyond sampling error**" in text
+
+
+def test_curve_mean_and_band(runs):
+    records = [r for r in load_runs(runs) if r.env == FIXED and r.method == "ppo_crop"]
+    x, mean, std = curve(records, "success_rate", window=1)
+    assert x[0] == 512 + 3 and x[-1] == 40 * 512
+    assert mean[-1] == pytest.approx(0.9, abs=0.05) and np.all(std >= 0) and len(x) == 200
+
+
+def test_incomplete_runs_are_left_out_and_empty_dirs_refused(tmp_path):
+    root = make_runs(tmp_path / "r", seeds=2, envs=(FIXED,), methods=("ppo_crop", "ppo_cost"))
+    (run_dir(root, FIXED, "ppo_crop", 1) / "done").unlink()
+    text = build_report(root, tmp_path / "out").read_text()
+    assert "3 complete runs of 4 found" in text and "| FixedObstacles | ppo_crop | 1/2 |" in text
+    with pytest.raises(ReportError, match="no run dirs"):
+        build_report(tmp_path / "empty", tmp_path / "out2")
+
+
+def test_report_without_experiment_record(tmp_path):
+    root = make_runs(tmp_path / "r", seeds=2, envs=(FIXED,), methods=("ppo_crop", "lppo"))
+    (root / EXPERIMENT_FILE).unlink()
+    text = build_report(root, tmp_path / "out").read_text()
+    assert "the experiment command was not recorded" in text
+    rows = {r["claim"]: r for r in csv.DictReader((tmp_path / "out/tables/claims.csv").open())}
+    assert rows["FixedObstacles: LPPO satisfies its cost limit"]["verdict"] == "not testable"
+    assert json.loads((root / FIXED.split("/")[1] / "lppo/seed0/evaluation.json").read_text())["episodes"] == 10
