@@ -1,0 +1,136 @@
+"""Every hyper-parameter of a training run, in one frozen, validated dataclass (CleanRL-style, visible in one place).
+
+Defaults follow CleanRL's ppo.py (4 envs x 128 steps, lr 2.5e-4 annealed, 4 epochs x 4 minibatches, gamma 0.99,
+GAE lambda 0.95, clip 0.2, entropy 0.01, value 0.5, grad norm 0.5) with the networks of the CROP paper (actor and
+critic, two hidden layers of 64 ReLU units) and the paper's CROP settings (beta 0.1, m = 10,000 points).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")
+# The paper's cost thresholds for LPPO (Sec. IV): 5 in Fixed obstacles, 12 in Dynamic obstacles.
+COST_LIMITS = {"crop_verify/FixedObstacles-v0": 5.0, "crop_verify/DynamicObstacles-v0": 12.0}
+DEFAULT_COST_LIMIT = 5.0
+
+
+class ConfigError(ValueError):
+    """A hyper-parameter is out of range; the message names it."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. ``cost_limit=None`` resolves to the environment's default (``COST_LIMITS``)."""
+
+    env: str
+    method: str = "ppo"
+    steps: int = 1_000_000
+    seed: int = 0
+    # rollout
+    num_envs: int = 4
+    num_steps: int = 128
+    # PPO
+    learning_rate: float = 2.5e-4
+    anneal_lr: bool = True
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    update_epochs: int = 4
+    num_minibatches: int = 4
+    clip_coef: float = 0.2
+    clip_vloss: bool = True
+    norm_adv: bool = True
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    hidden: tuple[int, ...] = (64, 64)
+    # penalties (shaped into the reward before GAE): ppo_cost subtracts cost_coef * cost, ppo_violation and
+    # ppo_crop subtract violation_coef * violation, the violation a fraction in [0, 1]
+    cost_coef: float = 1.0
+    violation_coef: float = 1.0
+    samples: int = 10_000
+    hardcoded: str = "properties/hardcoded.json"
+    # CROP
+    crop_eps: float = 0.01
+    crop_beta: float = 0.1
+    crop_psi: tuple[float, float] = (0.0, 0.09)
+    crop_psi_inputs: tuple[int, ...] = tuple(range(21))
+    monitor_violation: bool = False
+    # LPPO: lambda >= 0, projected gradient ascent on (mean episode cost - cost_limit) once per rollout
+    lagrange_init: float = 0.001
+    lagrange_lr: float = 0.035
+    cost_limit: float | None = None
+    # bookkeeping
+    metrics_window: int = 20
+    checkpoint_every: int = 10
+    torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ConfigError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
+        positive = ("steps", "num_envs", "num_steps", "update_epochs", "num_minibatches", "samples",
+                    "metrics_window", "checkpoint_every", "torch_threads")
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+        if self.batch_size % self.num_minibatches:
+            raise ConfigError(f"num_minibatches ({self.num_minibatches}) must divide num_envs * num_steps "
+                              f"({self.batch_size})")
+        for name, lo, hi in (("gamma", 0.0, 1.0), ("gae_lambda", 0.0, 1.0)):
+            if not lo <= getattr(self, name) <= hi:
+                raise ConfigError(f"{name} must be in [{lo}, {hi}], got {getattr(self, name)}")
+        for name in ("learning_rate", "clip_coef", "max_grad_norm"):
+            if not _finite(getattr(self, name)) or getattr(self, name) <= 0:
+                raise ConfigError(f"{name} must be a positive number, got {getattr(self, name)}")
+        for name in ("ent_coef", "vf_coef", "cost_coef", "violation_coef", "crop_eps", "crop_beta",
+                     "lagrange_init", "lagrange_lr"):
+            if not _finite(getattr(self, name)) or getattr(self, name) < 0:
+                raise ConfigError(f"{name} must be a non-negative number, got {getattr(self, name)}")
+        if self.cost_limit is not None and not _finite(self.cost_limit):
+            raise ConfigError(f"cost_limit must be a number, got {self.cost_limit}")
+        if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
+            raise ConfigError(f"hidden must be a list of positive layer sizes, got {list(self.hidden)}")
+        if len(self.crop_psi) != 2 or not self.crop_psi[0] <= self.crop_psi[1]:
+            raise ConfigError(f"crop_psi must be an interval lo,hi with lo <= hi, got {list(self.crop_psi)}")
+        if any(not isinstance(i, int) or i < 0 for i in self.crop_psi_inputs):
+            raise ConfigError(f"crop_psi_inputs must be input indices, got {list(self.crop_psi_inputs)}")
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def num_updates(self) -> int:
+        """PPO updates: ``steps`` rounded up to whole rollouts."""
+        return -(-self.steps // self.batch_size)
+
+    @property
+    def resolved_cost_limit(self) -> float:
+        return self.cost_limit if self.cost_limit is not None else COST_LIMITS.get(self.env, DEFAULT_COST_LIMIT)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["cost_limit"] = self.resolved_cost_limit
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Build a config from JSON-like values (lists for tuples), rejecting unknown keys."""
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(names))
+        if unknown:
+            raise ConfigError(f"unknown options {unknown}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def option_fields() -> list[dataclasses.Field]:
+    """The fields the command line exposes as ``--name`` options (all but ``env``, ``method``, ``steps``, ``seed``)."""
+    return [f for f in dataclasses.fields(TrainConfig) if f.name not in ("env", "method", "steps", "seed")]

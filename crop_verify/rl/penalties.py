@@ -1,0 +1,237 @@
+"""What each method adds to PPO: a per-step penalty shaped into the reward, or the Lagrangian constraint.
+
+The policy is fixed during a rollout, so the violation penalties of a whole rollout come from one batched pass at its
+end (``crop_verify.estimate.violation_counts``: shared unit points scaled into every box). A box on which interval
+bounds already decide the policy's action (every point violates, or none does) is counted exactly (``m`` or 0, what
+sampling would give) and is not sampled; CROP's boxes are small, so most are. A step's violation is the share of
+violating points over the properties it uses (a fraction in [0, 1]); its penalty is ``violation_coef * violation``.
+``ppo_cost``'s penalty is ``cost_coef * cost``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from crop_verify.crop import CropBuffer
+from crop_verify.estimate import violation_counts
+from crop_verify.properties import PropertySet
+
+DECIDE_TOL = 1e-4
+"""Margin on logit differences for an interval decision, far above float32 rounding of the sampled forward pass."""
+CHUNK_POINTS = 1 << 14
+"""Points per forward pass: small batches keep the hidden activations in cache (about 3x faster than 1M points)."""
+
+
+@torch.no_grad()
+def interval_decisions(layers: torch.nn.Sequential, lower: torch.Tensor, upper: torch.Tensor,
+                       forbidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Boxes (R, n) on which the argmax never (``safe``) or always (``violated``) is a forbidden action (R, A).
+
+    Interval arithmetic in float64 through the Linear/ReLU ``layers``; the last layer is applied to the differences
+    ``y_j - y_k`` directly, which is much tighter than subtracting output intervals.
+    """
+    linears = [m for m in layers if isinstance(m, torch.nn.Linear)]
+    centre, radius = (upper + lower).double() / 2, (upper - lower).double() / 2
+    for lin in linears[:-1]:
+        w, b = lin.weight.double(), lin.bias.double()
+        centre, radius = centre @ w.T + b, radius @ w.abs().T
+        lo, hi = (centre - radius).clamp(min=0), (centre + radius).clamp(min=0)
+        centre, radius = (hi + lo) / 2, (hi - lo) / 2
+    w, b = linears[-1].weight.double(), linears[-1].bias.double()
+    dw, db = w[:, None, :] - w[None, :, :], b[:, None] - b[None, :]  # (A, A, h): row j minus row k
+    mid = torch.einsum("rh,jkh->rjk", centre, dw) + db
+    rad = torch.einsum("rh,jkh->rjk", radius, dw.abs())
+    allowed = ~forbidden
+    pair = allowed[:, :, None] & forbidden[:, None, :]  # (R, j allowed, k forbidden)
+    # safe: some allowed j beats every forbidden k everywhere; violated: some forbidden k is >= every allowed j
+    beats = (mid - rad > DECIDE_TOL) | ~pair
+    safe = (beats.all(dim=2) & allowed).any(dim=1)
+    loses = (mid + rad < -DECIDE_TOL) | ~pair
+    violated = (loses.all(dim=1) & forbidden).any(dim=1)
+    return safe, violated
+
+
+class Penalty:
+    """No penalty (plain PPO, LPPO); the base of the others. ``record`` sees every unsafe step of the rollout."""
+
+    def record(self, t: int, env: int, state: np.ndarray, buffer: CropBuffer) -> None:
+        """Unsafe step ``t`` of environment ``env``, reached from ``state``; ``buffer`` is its CROP buffer after it."""
+
+    def penalties(self, policy: torch.nn.Sequential, costs: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
+        """Penalties (T, N) of the rollout just recorded, and statistics for the metrics row."""
+        return np.zeros_like(costs), {}
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+
+@dataclass
+class CostPenalty(Penalty):
+    """``ppo_cost``: the cost itself, times ``coef``."""
+
+    coef: float
+
+    def penalties(self, policy: torch.nn.Sequential, costs: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
+        return self.coef * costs, {}
+
+
+@dataclass
+class ViolationPenalty(Penalty):
+    """Sampled violation at unsafe steps. Subclasses say which boxes (rows) each recorded step uses."""
+
+    coef: float
+    samples: int
+    seed: int
+    steps: list[tuple[int, int]] = field(default_factory=list, init=False)
+    generator: torch.Generator = field(init=False)
+    decided: int = field(default=0, init=False)
+    boxes: int = field(default=0, init=False)
+
+    def __post_init__(self) -> None:
+        self.generator = torch.Generator().manual_seed(self.seed)
+
+    def _boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``lower``, ``upper`` (R, n) and ``forbidden`` (R, A) of every box the rollout's steps use."""
+        raise NotImplementedError
+
+    def _rows(self) -> tuple[np.ndarray, np.ndarray]:
+        """Flat ``(step, row)`` pairs: recorded step ``step`` uses box ``row``."""
+        raise NotImplementedError
+
+    def _clear(self) -> None:
+        self.steps.clear()
+
+    def penalties(self, policy: torch.nn.Sequential, costs: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
+        out = np.zeros_like(costs)
+        if not self.steps:
+            return out, {}
+        lower, upper, forbidden = self._boxes()
+        step, row = self._rows()
+        violation = np.zeros(len(self.steps))
+        used = np.bincount(step, minlength=len(self.steps))
+        if len(row):
+            counts = self._counts(policy, lower, upper, forbidden)
+            share = np.bincount(step, weights=counts[row] / self.samples, minlength=len(self.steps))
+            violation = np.divide(share, used, out=violation, where=used > 0)
+        t, env = np.array(self.steps).T
+        out[t, env] = self.coef * violation
+        stats = {"mean_violation": 100.0 * float(violation.mean()), "properties_used": float(used.mean())}
+        self._clear()
+        return out, stats
+
+    def _counts(self, policy: torch.nn.Sequential, lower: np.ndarray, upper: np.ndarray,
+                forbidden: np.ndarray) -> np.ndarray:
+        """Violating points of ``samples`` per box; boxes decided by interval bounds are not sampled."""
+        dtype = next(iter(policy.parameters())).dtype
+        lo, hi = torch.as_tensor(lower, dtype=dtype), torch.as_tensor(upper, dtype=dtype)
+        mask = torch.as_tensor(forbidden)
+        safe, violated = interval_decisions(policy, lo, hi, mask)
+        counts = violated.long() * self.samples
+        open_ = ~(safe | violated)
+        if open_.any():
+            counts[open_] = violation_counts(policy, lo[open_], hi[open_], mask[open_], self.samples, self.generator,
+                                             chunk_points=CHUNK_POINTS)
+        self.decided += int((~open_).sum())
+        self.boxes += len(counts)
+        return counts.numpy()
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.generator.set_state(state["generator"])
+
+
+@dataclass
+class HardcodedViolation(ViolationPenalty):
+    """``ppo_violation``: the hard-coded properties whose box contains the state that led to the unsafe step."""
+
+    properties: PropertySet | None = None
+    states: list[np.ndarray] = field(default_factory=list, init=False)
+
+    def record(self, t: int, env: int, state: np.ndarray, buffer: CropBuffer) -> None:
+        self.steps.append((t, env))
+        self.states.append(np.asarray(state, dtype=np.float64))
+
+    def _boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return (*self.properties.boxes(), self.properties.forbidden_mask())
+
+    def _rows(self) -> tuple[np.ndarray, np.ndarray]:
+        lower, upper = self.properties.boxes()
+        x = np.stack(self.states)[:, None, :]
+        inside = np.all((x >= lower) & (x <= upper), axis=-1)
+        return np.nonzero(inside)
+
+    def _clear(self) -> None:
+        super()._clear()
+        self.states.clear()
+
+
+@dataclass
+class CropViolation(ViolationPenalty):
+    """``ppo_crop``: the properties of the environment's CROP buffer at the unsafe step (after adding or merging).
+
+    Every box version (a property after each add or merge) that a step uses is evaluated once per rollout.
+    """
+
+    lower: list[np.ndarray] = field(default_factory=list, init=False)
+    upper: list[np.ndarray] = field(default_factory=list, init=False)
+    action: list[int] = field(default_factory=list, init=False)
+    row_of: dict[int, int] = field(default_factory=dict, init=False)
+    pairs: list[tuple[int, int]] = field(default_factory=list, init=False)
+    num_actions: int = 0
+
+    def record(self, t: int, env: int, state: np.ndarray, buffer: CropBuffer) -> None:
+        step = len(self.steps)
+        self.steps.append((t, env))
+        for j, stamp in enumerate(buffer.stamp):
+            row = self.row_of.get(stamp)
+            if row is None:
+                row = self.row_of[stamp] = len(self.action)
+                self.lower.append(buffer.lower[j])
+                self.upper.append(buffer.upper[j])
+                self.action.append(buffer.action[j])
+            self.pairs.append((step, row))
+
+    def _boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        forbidden = np.zeros((len(self.action), self.num_actions), dtype=bool)
+        forbidden[np.arange(len(self.action)), self.action] = True
+        return np.stack(self.lower), np.stack(self.upper), forbidden
+
+    def _rows(self) -> tuple[np.ndarray, np.ndarray]:
+        step, row = np.array(self.pairs, dtype=np.int64).reshape(-1, 2).T
+        return step, row
+
+    def _clear(self) -> None:
+        super()._clear()
+        for items in (self.lower, self.upper, self.action, self.row_of, self.pairs):
+            items.clear()
+
+
+@dataclass
+class Lagrange:
+    """LPPO's multiplier: ``lambda >= 0``, raised when the mean episode cost exceeds the limit.
+
+    Projected gradient ascent on the Lagrangian dual, once per rollout: ``lambda <- max(0, lambda + lr (J_c - d))``,
+    a step proportional to the constraint violation (Adam on a scalar would move about ``lr`` whatever its size).
+    """
+
+    value: float
+    lr: float
+    limit: float
+
+    def update(self, mean_episode_cost: float) -> None:
+        if math.isfinite(mean_episode_cost):
+            self.value = max(0.0, self.value + self.lr * (mean_episode_cost - self.limit))
+
+    def actor_advantage(self, adv_r: torch.Tensor, adv_c: torch.Tensor) -> torch.Tensor:
+        """``(A_r - lambda A_c) / (1 + lambda)``."""
+        return (adv_r - self.value * adv_c) / (1.0 + self.value)

@@ -1,0 +1,300 @@
+"""The PPO trainer shared by all five methods: rollout, GAE, clipped losses, update.
+
+One ``Trainer`` runs every method; what differs is a ``Penalty`` shaped into the reward before GAE (cost, hard-coded
+violation, CROP violation) or, for ``lppo``, a cost critic and the ``Lagrange`` multiplier in the actor advantage.
+Vector envs step with gymnasium's SAME_STEP autoreset: every stored transition is real, the last step's observation,
+cost and success come from ``final_obs`` / ``final_info``, and a truncated episode bootstraps from ``V(final_obs)``
+(a terminated one does not).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+
+from crop_verify.crop import CropCollector, CropRule
+from crop_verify.properties import PropertySet, load_properties
+from crop_verify.rl.config import ConfigError, TrainConfig
+from crop_verify.rl.penalties import CostPenalty, CropViolation, HardcodedViolation, Lagrange, Penalty
+
+METRIC_COLUMNS = ("update", "env_steps", "episodes", "success_rate", "mean_episode_cost", "mean_violation",
+                  "properties_used", "buffer_size", "lambda", "policy_loss", "value_loss", "entropy", "steps_per_s",
+                  "archive_size")
+
+
+def mlp(sizes: tuple[int, ...], last_gain: float) -> nn.Sequential:
+    """Linear layers with ReLU between them, orthogonal initialisation (gain sqrt 2, ``last_gain`` on the last)."""
+    layers: list[nn.Module] = []
+    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        last = i == len(sizes) - 2
+        lin = nn.Linear(n_in, n_out)
+        nn.init.orthogonal_(lin.weight, last_gain if last else np.sqrt(2.0))
+        nn.init.zeros_(lin.bias)
+        layers += [lin] if last else [lin, nn.ReLU()]
+    return nn.Sequential(*layers)
+
+
+class Agent(nn.Module):
+    """Separate actor (obs -> logits) and critic (obs -> value); ``lppo`` adds a cost critic."""
+
+    def __init__(self, obs_size: int, num_actions: int, hidden: tuple[int, ...], cost_critic: bool) -> None:
+        super().__init__()
+        self.actor = mlp((obs_size, *hidden, num_actions), 0.01)
+        self.critic = mlp((obs_size, *hidden, 1), 1.0)
+        self.cost_critic = mlp((obs_size, *hidden, 1), 1.0) if cost_critic else None
+
+    def values(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reward and cost values (zeros without a cost critic), shape (B,)."""
+        v = self.critic(obs).squeeze(-1)
+        return v, (self.cost_critic(obs).squeeze(-1) if self.cost_critic is not None else torch.zeros_like(v))
+
+
+def gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, terminated: torch.Tensor,
+        ended: torch.Tensor, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalised advantage estimates and returns, all tensors (T, N).
+
+    ``next_values[t]`` is the value of the true next state of step ``t`` (its ``final_obs`` where the episode ended),
+    bootstrapped unless ``terminated[t]``; ``ended[t]`` (terminated or truncated) cuts the recursion.
+    """
+    advantages = torch.zeros_like(rewards)
+    last = torch.zeros_like(rewards[0])
+    for t in reversed(range(rewards.shape[0])):
+        delta = rewards[t] + gamma * next_values[t] * (~terminated[t]) - values[t]
+        last = delta + gamma * lam * (~ended[t]) * last
+        advantages[t] = last
+    return advantages, advantages + values
+
+
+def step_info(infos: dict[str, Any], key: str, ended: np.ndarray) -> np.ndarray:
+    """``infos[key]`` per environment as float64 (N,), taken from ``final_info`` where the episode ended.
+
+    Under SAME_STEP autoreset the top-level infos of an ended environment are those of its reset, not of its step.
+    """
+    value = np.array(infos[key], dtype=np.float64)
+    final = infos.get("final_info")
+    if final is not None and key in final:
+        mask = ended & np.asarray(final.get("_" + key, ended))
+        value[mask] = np.asarray(final[key], dtype=np.float64)[mask]
+    return value
+
+
+def make_envs(env_id: str, num_envs: int) -> gym.vector.SyncVectorEnv:
+    """``num_envs`` copies of ``env_id`` with SAME_STEP autoreset; an unknown id raises ``ConfigError``."""
+    import crop_verify.envs  # noqa: F401  (registers the navigation environments)
+
+    try:
+        gym.spec(env_id)
+    except gym.error.Error:
+        raise ConfigError(f"unknown environment {env_id!r}") from None
+    return gym.vector.SyncVectorEnv([lambda: gym.make(env_id) for _ in range(num_envs)],
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+
+
+def make_penalty(config: TrainConfig, num_actions: int, input_size: int) -> Penalty:
+    """The method's penalty (``ppo_violation`` loads ``config.hardcoded``)."""
+    violation = {"coef": config.violation_coef, "samples": config.samples, "seed": config.seed}
+    if config.method == "ppo_cost":
+        return CostPenalty(config.cost_coef)
+    if config.method == "ppo_violation":
+        return HardcodedViolation(**violation, properties=_hardcoded(config.hardcoded, num_actions, input_size))
+    if config.method == "ppo_crop":
+        return CropViolation(**violation, num_actions=num_actions)
+    if config.monitor_violation:
+        return CropViolation(coef=0.0, samples=config.samples, seed=config.seed, num_actions=num_actions)
+    return Penalty()
+
+
+def _hardcoded(path: str, num_actions: int, input_size: int) -> PropertySet:
+    candidates = [Path(path), Path(__file__).resolve().parents[2] / path]
+    found = next((p for p in candidates if p.is_file()), candidates[0])
+    props = load_properties(found)
+    if (props.input_size, props.num_actions) != (input_size, num_actions):
+        raise ConfigError(f"{found}: properties over {props.input_size} inputs and {props.num_actions} actions, "
+                          f"the environment has {input_size} and {num_actions}")
+    return props
+
+
+class Trainer:
+    """PPO on a vector env for one ``TrainConfig``; ``run_update`` does one rollout and one update."""
+
+    def __init__(self, config: TrainConfig) -> None:
+        self.config = c = config
+        torch.manual_seed(c.seed)
+        self.envs = make_envs(c.env, c.num_envs)
+        obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
+        if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1
+                and isinstance(act_space, gym.spaces.Discrete)):
+            raise ConfigError(f"{c.env}: need a flat Box observation and Discrete actions")
+        self.obs_size, self.num_actions = int(obs_space.shape[0]), int(act_space.n)
+        if any(i >= self.obs_size for i in c.crop_psi_inputs):
+            raise ConfigError(f"crop_psi_inputs {list(c.crop_psi_inputs)} out of range for {self.obs_size} inputs")
+        self.agent = Agent(self.obs_size, self.num_actions, c.hidden, cost_critic=c.method == "lppo")
+        self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=c.learning_rate, eps=1e-5)
+        rule = CropRule(tuple(obs_space.low.tolist()), tuple(obs_space.high.tolist()), c.crop_eps, c.crop_beta,
+                        tuple(c.crop_psi), tuple(c.crop_psi_inputs))
+        self.collector = CropCollector(rule, c.num_envs)
+        self.penalty = make_penalty(c, self.num_actions, self.obs_size)
+        self.lagrange = Lagrange(c.lagrange_init, c.lagrange_lr, c.resolved_cost_limit) if c.method == "lppo" else None
+        self.update = 0
+        self.episodes = 0
+        self.started = c.num_envs
+        self.window: deque[tuple[float, float]] = deque(maxlen=c.metrics_window)
+        self.obs: np.ndarray | None = None
+
+    def _reset_envs(self) -> None:
+        self.obs, _ = self.envs.reset(seed=self.config.seed + 7919 * self.update)
+        n = self.config.num_envs
+        self.episode_id = np.arange(self.started - n, self.started)
+        self.ep_len = np.zeros(n, dtype=np.int64)
+        self.ep_cost = np.zeros(n)
+
+    @torch.no_grad()
+    def rollout(self) -> dict[str, torch.Tensor]:
+        """Collect ``num_steps`` steps of every env with the current policy; penalties come at the end."""
+        c, T, N = self.config, self.config.num_steps, self.config.num_envs
+        if self.obs is None:
+            self._reset_envs()
+        obs = np.zeros((T, N, self.obs_size), dtype=np.float32)
+        actions, rewards, costs = np.zeros((T, N), dtype=np.int64), np.zeros((T, N)), np.zeros((T, N))
+        terminated, ended = np.zeros((T, N), dtype=bool), np.zeros((T, N), dtype=bool)
+        logprobs, values, cost_values = (torch.zeros(T, N) for _ in range(3))
+        final_values, final_cost_values = torch.zeros(T, N), torch.zeros(T, N)
+        finished: list[float] = []
+        for t in range(T):
+            obs[t] = self.obs
+            x = torch.from_numpy(obs[t])
+            dist = torch.distributions.Categorical(logits=self.agent.actor(x))
+            action = dist.sample()
+            logprobs[t] = dist.log_prob(action)
+            values[t], cost_values[t] = self.agent.values(x)
+            actions[t] = action.numpy()
+            self.obs, rewards[t], terminated[t], truncated, infos = self.envs.step(actions[t])
+            ended[t] = terminated[t] | truncated
+            costs[t] = step_info(infos, "cost", ended[t])
+            self.ep_len += 1
+            self.ep_cost += costs[t]
+            for i in np.flatnonzero(costs[t] > 0):
+                self.collector.observe(i, obs[t, i], int(actions[t, i]), {
+                    "episode": int(self.episode_id[i]), "step": int(self.ep_len[i]),
+                    "env_steps": self.update * c.batch_size + t * N + int(i) + 1})
+                self.penalty.record(t, int(i), obs[t, i], self.collector.buffers[i])
+            if ended[t].any():
+                idx = np.flatnonzero(ended[t])
+                final_obs = torch.from_numpy(np.stack(infos["final_obs"][idx]).astype(np.float32))
+                final_values[t, idx], final_cost_values[t, idx] = self.agent.values(final_obs)
+                success = step_info(infos, "success", ended[t])
+                for i in idx:
+                    self.window.append((float(success[i]), float(self.ep_cost[i])))
+                    finished.append(float(self.ep_cost[i]))
+                    self.collector.end_episode(i)
+                    self.episode_id[i], self.ep_len[i], self.ep_cost[i] = self.started, 0, 0.0
+                    self.started += 1
+                self.episodes += len(idx)
+        last_values = self.agent.values(torch.from_numpy(self.obs.astype(np.float32)))
+        penalties, stats = self.penalty.penalties(self.agent.actor, costs)
+        term, end = torch.from_numpy(terminated), torch.from_numpy(ended)
+
+        def shifted(v: torch.Tensor, final: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+            return torch.where(end, final, torch.cat([v[1:], last[None]]))
+
+        adv, ret = gae(torch.from_numpy(rewards - penalties).float(), values,
+                       shifted(values, final_values, last_values[0]), term, end, c.gamma, c.gae_lambda)
+        cadv, cret = gae(torch.from_numpy(costs).float(), cost_values,
+                         shifted(cost_values, final_cost_values, last_values[1]), term, end, c.gamma, c.gae_lambda)
+        return {"obs": torch.from_numpy(obs), "actions": torch.from_numpy(actions), "logprobs": logprobs,
+                "advantages": adv, "returns": ret, "values": values, "cost_advantages": cadv, "cost_returns": cret,
+                "cost_values": cost_values, "stats": stats, "finished_costs": finished}
+
+    def learn(self, batch: dict[str, Any]) -> dict[str, float]:
+        """PPO epochs over shuffled minibatches; returns mean policy loss, value loss and entropy."""
+        c = self.config
+        flat = {k: v.reshape(c.batch_size, *v.shape[2:]) for k, v in batch.items() if isinstance(v, torch.Tensor)}
+        size = c.batch_size // c.num_minibatches
+        totals = np.zeros(3)
+        for _ in range(c.update_epochs):
+            for mb in torch.randperm(c.batch_size).split(size):
+                dist = torch.distributions.Categorical(logits=self.agent.actor(flat["obs"][mb]))
+                ratio = (dist.log_prob(flat["actions"][mb]) - flat["logprobs"][mb]).exp()
+                adv, cadv = flat["advantages"][mb], flat["cost_advantages"][mb]
+                if c.norm_adv:
+                    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+                    cadv = cadv - cadv.mean()
+                if self.lagrange is not None:
+                    adv = self.lagrange.actor_advantage(adv, cadv)
+                pg_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - c.clip_coef, 1 + c.clip_coef)).mean()
+                entropy = dist.entropy().mean()
+                value, cost_value = self.agent.values(flat["obs"][mb])
+                v_loss = self._value_loss(value, flat["returns"][mb], flat["values"][mb])
+                if self.agent.cost_critic is not None:
+                    v_loss = v_loss + self._value_loss(cost_value, flat["cost_returns"][mb], flat["cost_values"][mb])
+                loss = pg_loss - c.ent_coef * entropy + c.vf_coef * v_loss
+                self.optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.agent.parameters(), c.max_grad_norm)
+                self.optimizer.step()
+                totals += (pg_loss.item(), v_loss.item(), entropy.item())
+        totals /= c.update_epochs * c.num_minibatches
+        return {"policy_loss": totals[0], "value_loss": totals[1], "entropy": totals[2]}
+
+    def _value_loss(self, value: torch.Tensor, returns: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
+        loss = (value - returns) ** 2
+        if self.config.clip_vloss:
+            clipped = old + (value - old).clamp(-self.config.clip_coef, self.config.clip_coef)
+            loss = torch.max(loss, (clipped - returns) ** 2)
+        return 0.5 * loss.mean()
+
+    def run_update(self) -> dict[str, Any]:
+        """One rollout and one PPO update; returns the metrics row."""
+        c = self.config
+        start = time.perf_counter()
+        if c.anneal_lr:
+            for group in self.optimizer.param_groups:
+                group["lr"] = c.learning_rate * (1.0 - self.update / c.num_updates)
+        batch = self.rollout()
+        losses = self.learn(batch)
+        if self.lagrange is not None and batch["finished_costs"]:
+            self.lagrange.update(float(np.mean(batch["finished_costs"])))
+        self.update += 1
+        stats = batch["stats"]
+        window = np.array(self.window).reshape(-1, 2)
+        return {
+            "update": self.update, "env_steps": self.update * c.batch_size, "episodes": self.episodes,
+            "success_rate": window[:, 0].mean() if len(window) else "",
+            "mean_episode_cost": window[:, 1].mean() if len(window) else "",
+            "mean_violation": stats.get("mean_violation", ""), "properties_used": stats.get("properties_used", ""),
+            "buffer_size": self.collector.live_size(),
+            "lambda": self.lagrange.value if self.lagrange is not None else "",
+            **losses, "steps_per_s": c.batch_size / (time.perf_counter() - start),
+            "archive_size": len(self.collector.archive),
+        }
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resumed run needs (the envs restart: episodes in progress are cut)."""
+        return {"update": self.update, "episodes": self.episodes, "started": self.started + self.config.num_envs,
+                "window": list(self.window), "agent": self.agent.state_dict(),
+                "optimizer": self.optimizer.state_dict(), "penalty": self.penalty.state_dict(),
+                "collector": self.collector.state_dict(),
+                "lambda": self.lagrange.value if self.lagrange is not None else None,
+                "torch_rng": torch.get_rng_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.update, self.episodes, self.started = state["update"], state["episodes"], state["started"]
+        self.window.extend(tuple(w) for w in state["window"])
+        self.agent.load_state_dict(state["agent"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.penalty.load_state_dict(state["penalty"])
+        self.collector.load_state_dict(state["collector"])
+        if self.lagrange is not None:
+            self.lagrange.value = state["lambda"]
+        torch.set_rng_state(state["torch_rng"])
+        self.obs = None
+
+    def close(self) -> None:
+        self.envs.close()
