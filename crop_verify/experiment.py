@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -367,12 +368,17 @@ class _Runner:
         return Outcome(run, "complete", seconds=time.monotonic() - start)
 
 
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
+
+
 def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | None = None,
                    command: str = "", progress: bool = True, train_command: Sequence[str] = TRAIN_COMMAND,
                    post_command: Sequence[str] = POST_COMMAND) -> list[Outcome]:
     """Train, verify and evaluate every run of ``config`` under ``runs_dir``, ``jobs`` at once (default: cores).
 
     Writes ``experiment.json`` (the config and ``command``) first and ``summary.json`` (the outcomes) last.
+    Ctrl-C or SIGTERM stops the running steps (their processes are terminated) and raises ``KeyboardInterrupt``.
     ``train_command`` and ``post_command`` replace the trainer and the post-training steps (tests use fakes).
     """
     runs_dir = Path(runs_dir)
@@ -410,6 +416,8 @@ def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | N
                 bar.write(f"failed: {run.label} ({outcome.stage}): {outcome.message}")
         return outcome
 
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
     pool = ThreadPoolExecutor(max_workers=jobs)
     try:
         outcomes = list(pool.map(work, runs))
@@ -420,6 +428,8 @@ def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | N
     finally:
         pool.shutdown(wait=True)
         bar.close()
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
     atomic_write_json(runs_dir / SUMMARY_FILE, {"outcomes": [o.to_dict() for o in outcomes]})
     return outcomes
 

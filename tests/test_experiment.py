@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -23,7 +27,7 @@ from crop_verify.experiment import (
 REPO = Path(__file__).resolve().parent.parent
 
 FAKE_TRAINER = r'''
-import argparse, json, os, sys
+import argparse, json, os, sys, time
 from pathlib import Path
 p = argparse.ArgumentParser()
 for name in ("--env", "--method", "--out"):
@@ -35,6 +39,11 @@ p.add_argument("--resume", action="store_true")
 args, extra = p.parse_known_args()
 with open(os.environ["FAKE_CALLS"], "a") as f:
     f.write(json.dumps(sys.argv[1:]) + "\n")
+if os.environ.get("FAKE_SLOW"):
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    (Path(args.out) / "checkpoint.pt").write_bytes(b"partial")
+    Path(os.environ["FAKE_SLOW"]).write_text(str(os.getpid()))
+    time.sleep(120)
 if args.seed == int(os.environ.get("FAKE_FAIL_SEED", "-1")):
     print("fake trainer: failing on purpose", file=sys.stderr)
     sys.exit(3)
@@ -193,3 +202,30 @@ def test_refuses_a_runs_dir_of_another_config(tmp_path, fakes):
     run(_config(methods=["ppo_crop"], seeds=[0]), tmp_path / "runs")
     with pytest.raises(ConfigError, match="holds runs of a different config"):
         run(_config(methods=["ppo_crop"], seeds=[0], steps=200), tmp_path / "runs")
+
+
+def test_sigterm_stops_the_children_and_the_run_resumes(tmp_path, fakes, monkeypatch):
+    run, logged = fakes
+    trainer, post = tmp_path / "fake_train.py", tmp_path / "fake_post.py"
+    pid_file = tmp_path / "trainer.pid"
+    script = (f"import sys; from crop_verify.experiment import config_from_dict, run_experiment\n"
+              f"config = config_from_dict({{'name': 't', 'methods': ['ppo_crop'], "
+              f"'envs': ['crop_verify/FixedObstacles-v0'], 'seeds': [0], 'steps': 100}})\n"
+              f"run_experiment(config, {str(tmp_path / 'runs')!r}, progress=False, "
+              f"train_command=[sys.executable, {str(trainer)!r}], post_command=[sys.executable, {str(post)!r}])\n")
+    runner = subprocess.Popen([sys.executable, "-c", script], cwd=REPO,
+                              env={**os.environ, "FAKE_SLOW": str(pid_file)})
+    deadline = time.monotonic() + 30
+    while not pid_file.exists() or not pid_file.read_text():
+        assert time.monotonic() < deadline and runner.poll() is None
+        time.sleep(0.05)
+    child = int(pid_file.read_text())
+    runner.send_signal(signal.SIGTERM)
+    assert runner.wait(timeout=30) != 0
+    with pytest.raises(ProcessLookupError):
+        for _ in range(100):
+            os.kill(child, 0)
+            time.sleep(0.05)
+    [outcome] = run(config_from_dict({"name": "t", "methods": ["ppo_crop"], "envs": ["crop_verify/FixedObstacles-v0"],
+                                      "seeds": [0], "steps": 100}), tmp_path / "runs")
+    assert outcome.status == "complete" and logged()[-1][-1] == "--resume"
