@@ -2,10 +2,11 @@
 
 A config (TOML or JSON, see docs/experiments.md) is validated into a frozen ``ExperimentConfig``. ``run_experiment``
 lays the runs out as ``RUNS/<env>/<method>/seed<k>/``, trains up to ``jobs`` of them at once (each a
-``crop-verify train`` subprocess, resumed with ``--resume`` when a checkpoint exists), then, per final policy, runs the
-verifier and the evaluation as subprocesses of this module (``python -m crop_verify.experiment verify|evaluate``),
+``crop-verify train`` subprocess, with ``--resume`` when the run dir holds a started run), then, per final policy, runs
+the verifier and the evaluation as subprocesses of this module (``python -m crop_verify.experiment verify|evaluate``),
 which write ``verification.json`` and ``evaluation.json`` next to the run. Finished steps are skipped on a rerun; a
-failing step is logged in the run dir and does not stop the other runs.
+failing step is logged in the run dir and does not stop the other runs. The trainer starts only in an empty dir, so
+its output goes to ``seed<k>.train.log`` beside the run dir while it runs and is then appended to ``train.log``.
 """
 
 from __future__ import annotations
@@ -256,7 +257,7 @@ def _flags(options: Mapping[str, Scalar]) -> list[str]:
 
 
 def train_args(config: ExperimentConfig, run: Run, resume: bool) -> list[str]:
-    """The trainer's arguments for ``run`` (after the train command itself)."""
+    """The trainer's arguments for ``run`` (after the train command itself); ``resume`` for a started run."""
     args = ["--env", run.env, "--method", run.method, "--steps", str(config.steps), "--seed", str(run.seed),
             "--out", str(run.dir)]
     if run.method == "lppo":
@@ -305,6 +306,16 @@ def _log_tail(log: Path, lines: int = 3) -> str:
     return " | ".join(line.strip() for line in text[-lines:])
 
 
+def _keep_log(staged: Path, log: Path) -> Path:
+    """Append the staged log to ``log`` once the run dir exists (the trainer wants an empty dir to start in)."""
+    if not log.parent.is_dir():
+        return staged
+    with log.open("a", encoding="utf-8") as out:
+        out.write(staged.read_text(encoding="utf-8", errors="replace"))
+    staged.unlink()
+    return log
+
+
 class _Runner:
     """Runs the steps of many runs in threads, each step a subprocess; stops them all on ``stop``."""
 
@@ -346,9 +357,10 @@ class _Runner:
         if is_complete(run):
             return Outcome(run, "skipped")
         if not (run.dir / "done").exists():
-            resume = (run.dir / "checkpoint.pt").exists()
-            log = run.dir / "train.log"
-            rc = self._call(self.train_command + train_args(self.config, run, resume), log, run)
+            resume = (run.dir / "config.json").exists()
+            staged = run.dir.with_name(f"{run.dir.name}.train.log")
+            rc = self._call(self.train_command + train_args(self.config, run, resume), staged, run)
+            log = _keep_log(staged, run.dir / "train.log")
             if self.stop.is_set():
                 return Outcome(run, "failed", "train", "interrupted", time.monotonic() - start)
             if rc != 0 or not (run.dir / "done").exists():

@@ -39,17 +39,20 @@ p.add_argument("--resume", action="store_true")
 args, extra = p.parse_known_args()
 with open(os.environ["FAKE_CALLS"], "a") as f:
     f.write(json.dumps(sys.argv[1:]) + "\n")
-if os.environ.get("FAKE_SLOW"):
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    (Path(args.out) / "checkpoint.pt").write_bytes(b"partial")
-    Path(os.environ["FAKE_SLOW"]).write_text(str(os.getpid()))
-    time.sleep(120)
+out = Path(args.out)
+if out.exists() and any(out.iterdir()) and not (out / "config.json").exists():
+    sys.exit(f"fake trainer: {out} is not empty and holds no training run")
+if (out / "config.json").exists() and not args.resume:
+    sys.exit(f"fake trainer: {out} holds an unfinished run; pass --resume")
+out.mkdir(parents=True, exist_ok=True)
+(out / "config.json").write_text(json.dumps({k: v for k, v in vars(args).items() if k != "resume"}))
 if args.seed == int(os.environ.get("FAKE_FAIL_SEED", "-1")):
     print("fake trainer: failing on purpose", file=sys.stderr)
     sys.exit(3)
-out = Path(args.out)
-out.mkdir(parents=True, exist_ok=True)
-(out / "config.json").write_text(json.dumps(vars(args)))
+if os.environ.get("FAKE_SLOW"):
+    (out / "checkpoint.pt").write_bytes(b"partial")
+    Path(os.environ["FAKE_SLOW"]).write_text(str(os.getpid()))
+    time.sleep(120)
 cols = ("update,env_steps,episodes,success_rate,mean_episode_cost,mean_violation,properties_used,buffer_size,"
         "lambda,policy_loss,value_loss,entropy,steps_per_s")
 rows = [cols] + [f"{u},{u * args.steps // 4},{u},0.5,1.0,2.0,3.0,4,0.0,0.1,0.2,1.7,1000" for u in range(1, 5)]
@@ -178,7 +181,23 @@ def test_a_failing_run_does_not_stop_the_others(tmp_path, fakes, monkeypatch):
                for o in failed)
     log = (failed[0].run.dir / "train.log").read_text()
     assert "failing on purpose" in log and "# exit status 3" in log
+    assert not list((tmp_path / "runs").rglob("*.train.log"))
     assert "2/4 runs complete" in format_summary(outcomes)
+    monkeypatch.delenv("FAKE_FAIL_SEED")
+    again = run(_config(), tmp_path / "runs", jobs=2)
+    assert [o.status for o in again if o.run.seed == 1] == ["complete"] * 2
+    assert "--resume" in (failed[0].run.dir / "train.log").read_text().split("# exit status 3")[1]
+
+
+def test_a_trainer_failing_before_its_run_dir_exists_keeps_the_log_beside_it(tmp_path, fakes):
+    run, _ = fakes
+    bad = tmp_path / "bad_trainer.py"
+    bad.write_text("import sys\nsys.exit('bad trainer: no such option')\n")
+    [outcome] = run_experiment(_config(methods=["ppo_crop"], seeds=[0]), tmp_path / "runs", progress=False,
+                               train_command=[sys.executable, str(bad)])
+    staged = tmp_path / "runs/FixedObstacles-v0/ppo_crop/seed0.train.log"
+    assert outcome.status == "failed" and str(staged) in outcome.message and "no such option" in outcome.message
+    assert "no such option" in staged.read_text()
 
 
 def test_killed_run_resumes_and_post_steps_rerun_alone(tmp_path, fakes, monkeypatch):
@@ -186,6 +205,7 @@ def test_killed_run_resumes_and_post_steps_rerun_alone(tmp_path, fakes, monkeypa
     config = _config(methods=["ppo_crop"], seeds=[0])
     killed = run_dir(tmp_path / "runs", "crop_verify/FixedObstacles-v0", "ppo_crop", 0)
     killed.mkdir(parents=True)
+    (killed / "config.json").write_text("{}")
     (killed / "checkpoint.pt").write_bytes(b"partial")
     monkeypatch.setenv("FAKE_POST_FAIL", "evaluate")
     [outcome] = run(config, tmp_path / "runs")
