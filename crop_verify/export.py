@@ -182,3 +182,29 @@ def summarise(props: PropertySet, title: str = "") -> str:
     for name, w in [*zip(names, width.T), ("all", width.ravel())]:
         lines.append(f"  {name:<{size}} {w.min():8.4g} {np.median(w):8.4g} {w.mean():8.4g} {w.max():8.4g}")
     return "\n".join(lines)
+
+
+def find_property(props: PropertySet, name: str | None) -> Property:
+    """The property called ``name`` (the first one for ``None``); ``PropertyError`` names the choices."""
+    if not len(props):
+        raise PropertyError("the property set is empty")
+    if name is None:
+        return props.properties[0]
+    for p in props:
+        if p.name == name:
+            return p
+    raise PropertyError(f"no property named {name!r}; the set has {', '.join(repr(p.name) for p in props)}")
+
+
+def describe(prop: Property, props: PropertySet) -> str:
+    """One property as text: what it forbids, its provenance, and every input's interval."""
+    names = props.input_names or tuple(f"X_{i}" for i in range(props.input_size))
+    lines = [f"{prop.name} ({prop.source}): never {prop.decision} in "
+             f"{{{', '.join(_action(props, a) for a in prop.forbidden_actions)}}}"]
+    if prop.description:
+        lines.append(f"  {_comment(prop.description)}")
+    lines += [f"  {key}: {_comment(value)}" for key, value in _flatten(prop.provenance, "provenance").items()]
+    size = max(len(n) for n in names)
+    lines += [f"  {n:<{size}} [{number(lo)}, {number(hi)}]" for n, lo, hi in zip(names, prop.lower, prop.upper)]
+    return "\n".join(lines)
+

@@ -9,7 +9,15 @@ import re
 import numpy as np
 import pytest
 
-from crop_verify.export import export_properties, load_source, number, summarise, vnnlib_text
+from crop_verify.export import (
+    describe,
+    export_properties,
+    find_property,
+    load_source,
+    number,
+    summarise,
+    vnnlib_text,
+)
 from crop_verify.plots import polar_property, ray_angles_deg, save_figure
 from crop_verify.properties import Property, PropertyError, PropertySet, load_properties, save_properties
 
@@ -179,3 +187,14 @@ def test_polar_picture(tmp_path):
     small = PropertySet(3, 2, (Property("a", (0, 0, 0), (1, 1, 1), (0,)),))
     with pytest.raises(ValueError, match="needs 21 lidar inputs"):
         polar_property(small.properties[0], small)
+
+
+def test_find_and_describe():
+    props = _set()
+    assert find_property(props, None).name == "p 0/x" and find_property(props, "tiny").name == "tiny"
+    with pytest.raises(PropertyError, match="no property named 'nope'; the set has 'p 0/x', "):
+        find_property(props, "nope")
+    lines = describe(find_property(props, "p 1/x"), props).splitlines()
+    assert lines[0] == "p 1/x (crop): never argmax in {1 (left), 2 (right)}"
+    assert "  provenance.merged.ids: [1, 2]" in lines
+    assert lines[-1].startswith("  heading  [") and len([x for x in lines if x.startswith("  lidar_")]) == 21
