@@ -210,7 +210,9 @@ class Trainer:
                          shifted(cost_values, final_cost_values, last_values[1]), term, end, c.gamma, c.gae_lambda)
         return {"obs": torch.from_numpy(obs), "actions": torch.from_numpy(actions), "logprobs": logprobs,
                 "advantages": adv, "returns": ret, "values": values, "cost_advantages": cadv, "cost_returns": cret,
-                "cost_values": cost_values, "stats": stats, "finished_costs": finished}
+                "cost_values": cost_values, "rewards": torch.from_numpy(rewards), "costs": torch.from_numpy(costs),
+                "penalties": torch.from_numpy(penalties), "terminated": term, "ended": end, "stats": stats,
+                "finished_costs": finished}
 
     def learn(self, batch: dict[str, Any]) -> dict[str, float]:
         """PPO epochs over shuffled minibatches; returns mean policy loss, value loss and entropy."""

@@ -1,0 +1,139 @@
+"""Penalties per method (cost, hard-coded violation by containment, CROP buffer violation) and the Lagrange update."""
+
+import numpy as np
+import pytest
+import torch
+
+from crop_verify.crop import CropBuffer, CropRule
+from crop_verify.estimate import violation_counts
+from crop_verify.properties import Property, PropertySet
+from crop_verify.rl.penalties import (
+    CostPenalty,
+    CropViolation,
+    HardcodedViolation,
+    Lagrange,
+    Penalty,
+    interval_decisions,
+)
+from crop_verify.rl.ppo import mlp
+
+N, A = 23, 6
+
+
+def constant_policy(action: int) -> torch.nn.Sequential:
+    """A ReLU network whose argmax is ``action`` everywhere (its last bias decides)."""
+    net = mlp((N, 8, A), 1.0)
+    with torch.no_grad():
+        net[-1].weight.zero_()
+        net[-1].bias.zero_()
+        net[-1].bias[action] = 1.0
+    return net
+
+
+def half_policy() -> torch.nn.Sequential:
+    """Argmax is action 0 where x_0 < 0.5, else action 1."""
+    net = mlp((N, 1, A), 1.0)
+    with torch.no_grad():
+        net[0].weight.zero_()
+        net[0].weight[0, 0] = 1.0
+        net[0].bias.zero_()
+        net[-1].weight.zero_()
+        net[-1].weight[1, 0] = 2.0
+        net[-1].bias.fill_(-10.0)
+        net[-1].bias[0] = 1.0
+        net[-1].bias[1] = 0.0
+    return net
+
+
+def box(lo: float, hi: float, forbidden: tuple[int, ...], name: str) -> Property:
+    lower, upper = [0.0] * N, [1.0] * N
+    lower[0], upper[0] = lo, hi
+    return Property(name, tuple(lower), tuple(upper), forbidden)
+
+
+def test_cost_penalty_and_no_penalty():
+    costs = np.array([[0.0, 1.0], [1.0, 0.0]])
+    assert CostPenalty(2.5).penalties(constant_policy(0), costs)[0].tolist() == [[0.0, 2.5], [2.5, 0.0]]
+    assert not Penalty().penalties(constant_policy(0), costs)[0].any()
+
+
+def test_hardcoded_violation_uses_only_the_properties_containing_the_state():
+    props = PropertySet(N, A, (box(0.0, 0.3, (0,), "left"), box(0.2, 1.0, (1,), "right")))
+    pen = HardcodedViolation(coef=2.0, samples=200, seed=0, properties=props)
+    x = np.full(N, 0.5)
+    pen.record(0, 0, np.r_[0.1, x[1:]], None)   # in "left" only: policy says 0 -> violates everywhere
+    pen.record(1, 1, np.r_[0.25, x[1:]], None)  # in both: left violated fully, right: action 0 everywhere -> 0
+    pen.record(2, 0, np.r_[1.5, x[1:]], None)   # in none: penalty 0
+    out, stats = pen.penalties(constant_policy(0), np.ones((3, 2)))
+    assert out.tolist() == [[2.0, 0.0], [0.0, 1.0], [0.0, 0.0]]
+    assert stats["properties_used"] == pytest.approx(1.0)  # (1 + 2 + 0) / 3
+    assert stats["mean_violation"] == pytest.approx(100 * 1.5 / 3)
+    assert pen.penalties(constant_policy(0), np.ones((3, 2)))[0].sum() == 0  # cleared after the rollout
+
+
+def test_hardcoded_violation_is_the_sampled_share():
+    props = PropertySet(N, A, (box(0.0, 1.0, (1,), "all"),))
+    pen = HardcodedViolation(coef=1.0, samples=4000, seed=0, properties=props)
+    pen.record(0, 0, np.full(N, 0.5), None)
+    out, _ = pen.penalties(half_policy(), np.ones((1, 1)))
+    assert out[0, 0] == pytest.approx(0.5, abs=0.03)
+
+
+def test_crop_violation_uses_the_buffer_at_each_unsafe_step():
+    rule = CropRule((0.0,) * N, (1.0,) * N, eps=0.01)
+    buf = CropBuffer(rule)
+    pen = CropViolation(coef=1.0, samples=100, seed=0, num_actions=A)
+    policy = constant_policy(2)
+    buf.add(np.full(N, 0.5), 2, {})
+    pen.record(0, 0, np.full(N, 0.5), buf)  # buffer: forbid 2 -> violated everywhere
+    buf.add(np.r_[0.05, np.full(N - 1, 0.5)], 3, {})
+    pen.record(1, 0, np.full(N, 0.5), buf)  # buffer: forbid 2 (violated), forbid 3 (never) -> 0.5
+    out, stats = pen.penalties(policy, np.ones((2, 1)))
+    assert out[:, 0].tolist() == [1.0, 0.5]
+    assert stats["properties_used"] == 1.5 and stats["mean_violation"] == 75.0
+
+
+def test_crop_violation_snapshots_a_property_before_and_after_a_merge():
+    rule = CropRule((0.0,) * N, (1.0,) * N, eps=0.01)
+    buf = CropBuffer(rule)
+    pen = CropViolation(coef=1.0, samples=2000, seed=0, num_actions=A)
+    buf.add(np.r_[0.3, np.full(N - 1, 0.5)], 1, {})
+    pen.record(0, 0, None, buf)  # x_0 in [0.29, 0.3]: action 0 there, forbid 1 -> 0
+    buf.add(np.r_[0.9, np.full(N - 1, 0.5)], 1, {})  # merged: x_0 in [0.29, 0.9]
+    pen.record(1, 0, None, buf)
+    out, _ = pen.penalties(half_policy(), np.ones((2, 1)))
+    assert out[0, 0] == 0.0
+    assert out[1, 0] == pytest.approx(0.4 / 0.61, abs=0.04)
+
+
+def test_interval_decisions_agree_with_sampling():
+    torch.manual_seed(0)
+    net = mlp((N, 32, 32, A), 1.0)
+    lower = torch.rand(300, N)
+    upper = lower + 0.05 * torch.rand(300, 1) * torch.rand(300, N)
+    forbidden = torch.zeros(300, A, dtype=torch.bool)
+    forbidden[torch.arange(300), torch.randint(0, A, (300,))] = True
+    forbidden[:100, 5] = True
+    safe, violated = interval_decisions(net, lower, upper, forbidden)
+    counts = violation_counts(net, lower, upper, forbidden, 500)
+    assert (safe | violated).any() and not (safe & violated).any()
+    assert (counts[safe] == 0).all() and (counts[violated] == 500).all()
+
+
+def test_lagrange_rises_above_the_limit_falls_below_and_stays_non_negative():
+    lag = Lagrange(value=0.001, lr=0.1, limit=5.0)
+    lag.update(15.0)
+    assert lag.value == pytest.approx(1.001)
+    lag.update(0.0)
+    assert lag.value == pytest.approx(0.501)
+    lag.update(0.0)
+    lag.update(0.0)
+    assert lag.value == 0.0  # 0.001 - 0.5 clamped at 0
+    lag.update(float("nan"))  # no finished episode: unchanged
+    assert lag.value == 0.0
+
+
+def test_lagrange_actor_advantage():
+    lag = Lagrange(value=1.0, lr=0.0, limit=0.0)
+    adv = lag.actor_advantage(torch.tensor([2.0, 0.0]), torch.tensor([1.0, -2.0]))
+    assert adv.tolist() == [0.5, 1.0]

@@ -1,0 +1,224 @@
+"""The trainer: GAE with truncation vs termination, SAME_STEP autoreset handling, rollout, every method end to end."""
+
+import csv
+import json
+
+import gymnasium as gym
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from crop_verify.properties import Property, PropertySet, load_properties, save_properties
+from crop_verify.rl import ConfigError, RunError, TrainConfig, train
+from crop_verify.rl.ppo import METRIC_COLUMNS, Trainer, gae, step_info
+
+TINY = "crop_verify_test/Tiny-v0"
+TINY_TRUNC = "crop_verify_test/TinyTrunc-v0"
+FIXED = "crop_verify/FixedObstacles-v0"
+
+
+class Tiny(gym.Env):
+    """Stand-in navigation env: Box(23), Discrete(6), reward 1 per step, cost 1 on action 0 and on the last step.
+
+    ``terminate`` ends the episode at step ``length`` (success); otherwise only the time limit truncates it.
+    Observation input 21 counts the steps of the episode (0 after a reset).
+    """
+
+    observation_space = gym.spaces.Box(np.array([0.0] * 22 + [-1.0], np.float32), np.ones(23, np.float32))
+    action_space = gym.spaces.Discrete(6)
+
+    def __init__(self, length: int = 3, terminate: bool = True) -> None:
+        self.length, self.terminate = length, terminate
+
+    def _obs(self) -> np.ndarray:
+        x = np.full(23, 0.05, np.float32)
+        x[21] = self.t / 10
+        return x
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(), {"cost": 0.0, "success": False}
+
+    def step(self, action):
+        self.t += 1
+        done = self.terminate and self.t == self.length
+        cost = 1.0 if (action == 0 or self.t == self.length) else 0.0
+        return self._obs(), 1.0, done, False, {"cost": cost, "success": done}
+
+
+for _id, _kw, _limit in ((TINY, {"terminate": True}, 50), (TINY_TRUNC, {"terminate": False}, 3)):
+    if _id not in gym.registry:
+        gym.register(_id, entry_point=Tiny, kwargs=_kw, max_episode_steps=_limit)
+
+
+def tiny_config(**kw) -> TrainConfig:
+    base = {"env": TINY, "num_envs": 2, "num_steps": 8, "num_minibatches": 2, "update_epochs": 1, "steps": 32,
+            "samples": 50, "hidden": (16, 16)}
+    return TrainConfig(**{**base, **kw})
+
+
+def test_gae_termination_does_not_bootstrap_truncation_does():
+    r = torch.tensor([[1.0], [1.0], [1.0]])
+    v = torch.tensor([[0.5], [0.5], [0.5]])
+    nv = torch.tensor([[0.5], [2.0], [0.5]])  # step 1 ends an episode; V(final_obs) = 2
+    ended = torch.tensor([[False], [True], [False]])
+    g, lam = 0.9, 0.8
+    # terminated at step 1: delta_1 = 1 - 0.5; truncated: delta_1 = 1 + 0.9 * 2 - 0.5
+    for terminated, d1 in ((ended, 0.5), (torch.zeros_like(ended), 2.3)):
+        adv, ret = gae(r, v, nv, terminated, ended, g, lam)
+        d2 = 1 + g * 0.5 - 0.5
+        d0 = 1 + g * 0.5 - 0.5
+        expected = [d0 + g * lam * d1, d1, d2]  # the recursion is cut after step 1
+        assert adv[:, 0].tolist() == pytest.approx(expected)
+        assert ret[:, 0].tolist() == pytest.approx([e + 0.5 for e in expected])
+
+
+def test_step_info_takes_the_final_info_of_ended_envs():
+    infos = {"cost": np.array([0.0, 0.0]), "_cost": np.array([True, True]),
+             "final_info": {"cost": np.array([0.0, 1.0]), "_cost": np.array([False, True])}}
+    assert step_info(infos, "cost", np.array([False, True])).tolist() == [0.0, 1.0]
+    assert step_info({"cost": np.array([1.0, 0.0])}, "cost", np.array([False, False])).tolist() == [1.0, 0.0]
+
+
+@pytest.mark.parametrize("env_id", [TINY, TINY_TRUNC])
+def test_rollout_keeps_every_real_transition_and_the_last_step_cost(env_id):
+    trainer = Trainer(tiny_config(env=env_id, num_steps=7))
+    batch = trainer.rollout()
+    # NEXT_STEP autoreset would put reset steps with reward 0 into the batch; SAME_STEP keeps real steps only
+    assert (batch["rewards"] == 1.0).all()
+    step_in_episode = torch.round(batch["obs"][:, :, 21] * 10)
+    assert step_in_episode[:, 0].tolist() == [0, 1, 2, 0, 1, 2, 0]
+    assert batch["ended"][:, 0].tolist() == [False, False, True, False, False, True, False]
+    assert batch["terminated"].any().item() is (env_id == TINY)
+    # cost 1 on the episode's last step comes from final_info, not from the reset info
+    assert (batch["costs"][batch["ended"]] == 1.0).all()
+    assert trainer.episodes == 4
+    trainer.close()
+
+
+def test_truncation_bootstraps_in_the_returns():
+    trainer = Trainer(tiny_config(env=TINY_TRUNC, num_steps=3, num_envs=1, num_minibatches=1, gae_lambda=1.0))
+    with torch.no_grad():
+        trainer.agent.critic[-1].weight.zero_()
+        trainer.agent.critic[-1].bias.fill_(5.0)
+    batch = trainer.rollout()
+    g = trainer.config.gamma
+    assert batch["returns"][:, 0].tolist() == pytest.approx([1 + g + g * g + g ** 3 * 5, 1 + g + g * g * 5, 1 + g * 5])
+    trainer.close()
+
+
+def test_crop_penalty_is_shaped_into_the_reward():
+    trainer = Trainer(tiny_config(method="ppo_crop", violation_coef=3.0))
+    batch = trainer.rollout()
+    unsafe = batch["costs"] > 0
+    assert (batch["penalties"][~unsafe] == 0).all() and (batch["penalties"][unsafe] >= 0).all()
+    assert (batch["penalties"] <= 3.0).all()
+    assert batch["stats"]["properties_used"] >= 1
+    assert len(trainer.collector.archive) > 0
+    trainer.close()
+
+
+def test_every_method_runs_end_to_end(tmp_path):
+    hard = PropertySet(23, 6, (Property("near", (0.0,) * 22 + (-1.0,), (0.1,) * 21 + (1.0, 1.0), (0,)),))
+    save_properties(hard, tmp_path / "hard.json")
+    for method in ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo"):
+        out = tmp_path / method
+        assert train(tiny_config(method=method, hardcoded=str(tmp_path / "hard.json"), cost_limit=0.1), out,
+                     progress=False)
+        with (out / "metrics.csv").open() as f:
+            rows = list(csv.DictReader(f))
+        assert tuple(rows[0]) == METRIC_COLUMNS and [r["update"] for r in rows] == ["1", "2"]
+        assert (out / "done").exists() and (out / "checkpoint.pt").exists()
+        assert json.loads((out / "config.json").read_text())["method"] == method
+        props = load_properties(out / "properties.json")
+        assert len(props) > 0 and all(p.source == "crop" for p in props)
+        if method in ("ppo_violation", "ppo_crop"):
+            assert rows[-1]["mean_violation"] != "" and float(rows[-1]["properties_used"]) > 0
+        if method == "lppo":
+            assert float(rows[-1]["lambda"]) > 0.001  # cost far above the limit: lambda rises
+        else:
+            assert rows[-1]["lambda"] == ""
+
+
+def test_export_round_trips_through_onnxruntime(tmp_path):
+    assert train(tiny_config(), tmp_path / "run", progress=False)
+    trainer = Trainer(tiny_config())
+    trainer.load_state_dict(torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False))
+    session = ort.InferenceSession(str(tmp_path / "run" / "policy.onnx"))
+    x = np.random.default_rng(0).uniform(0, 1, (17, 23)).astype(np.float32)
+    (logits,) = session.run(None, {session.get_inputs()[0].name: x})
+    with torch.no_grad():
+        expected = trainer.agent.actor(torch.from_numpy(x)).numpy()
+    np.testing.assert_allclose(logits, expected, rtol=1e-5, atol=1e-6)
+    assert logits.shape == (17, 6)
+    trainer.close()
+
+
+def test_resume_continues_without_losing_or_duplicating_rows(tmp_path):
+    config = tiny_config(steps=16 * 6, checkpoint_every=2)
+    full = tmp_path / "full"
+    train(config, full, progress=False)
+
+    def kill_after_3(row):
+        if row["update"] == 3:
+            raise KeyboardInterrupt
+
+    cut = tmp_path / "cut"
+    with pytest.raises(KeyboardInterrupt):
+        train(config, cut, progress=False, on_update=kill_after_3)
+    with (cut / "metrics.csv").open() as f:
+        assert [r["update"] for r in csv.DictReader(f)] == ["1", "2", "3"]
+    with pytest.raises(RunError, match="--resume"):
+        train(config, cut, progress=False)
+    assert train(config, cut, resume=True, progress=False)
+    with (cut / "metrics.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    with (full / "metrics.csv").open() as f:
+        reference = list(csv.DictReader(f))
+    assert [r["update"] for r in rows] == [str(u) for u in range(1, 7)]
+    assert [r["env_steps"] for r in rows] == [r["env_steps"] for r in reference]
+    same = ("episodes", "policy_loss", "value_loss", "entropy")
+    assert [[r[k] for k in same] for r in rows[:2]] == [[r[k] for k in same] for r in reference[:2]]
+    assert not train(config, cut, resume=True, progress=False)  # finished: not retrained
+
+
+def test_output_dir_with_another_run_is_refused(tmp_path):
+    train(tiny_config(), tmp_path / "run", progress=False)
+    with pytest.raises(RunError, match="different learning_rate"):
+        train(tiny_config(learning_rate=1e-3), tmp_path / "run", resume=True, progress=False)
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("x")
+    with pytest.raises(RunError, match="holds no training run"):
+        train(tiny_config(), tmp_path / "other", progress=False)
+
+
+def test_bad_config_values_and_unknown_env():
+    with pytest.raises(ConfigError, match="unknown method"):
+        tiny_config(method="sac")
+    with pytest.raises(ConfigError, match="num_minibatches"):
+        tiny_config(num_minibatches=3)
+    with pytest.raises(ConfigError, match="gamma"):
+        tiny_config(gamma=1.5)
+    with pytest.raises(ConfigError, match="learning_rate"):
+        tiny_config(learning_rate=0.0)
+    with pytest.raises(ConfigError, match="unknown environment"):
+        Trainer(tiny_config(env="crop_verify/Nope-v0"))
+    with pytest.raises(ConfigError, match="unknown options"):
+        TrainConfig.from_dict({"env": TINY, "lr": 1.0})
+
+
+def test_config_round_trips_and_resolves_the_cost_limit():
+    c = TrainConfig(env=FIXED, method="lppo")
+    assert c.to_dict()["cost_limit"] == 5.0
+    assert TrainConfig(env="crop_verify/DynamicObstacles-v0").resolved_cost_limit == 12.0
+    assert TrainConfig.from_dict(c.to_dict()).to_dict() == c.to_dict()
+    assert c.num_updates == -(-1_000_000 // 512)
+
+
+def test_short_run_on_fixed_obstacles(tmp_path):
+    assert train(TrainConfig(env=FIXED, method="ppo_crop", num_envs=2, num_steps=64, steps=256, samples=200),
+                 tmp_path / "run", progress=False)
+    with (tmp_path / "run" / "metrics.csv").open() as f:
+        assert len(list(csv.DictReader(f))) == 2
