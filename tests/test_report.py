@@ -35,8 +35,8 @@ from crop_verify.results import results_document
 REPO = Path(__file__).resolve().parent.parent
 FIXED, DYNAMIC = "crop_verify/FixedObstacles-v0", "crop_verify/DynamicObstacles-v0"
 METHODS = ("ppo_cost", "ppo_violation", "ppo_crop", "lppo")
-COLUMNS = ("update,env_steps,episodes,success_rate,mean_episode_cost,mean_violation,properties_used,buffer_size,"
-           "lambda,policy_loss,value_loss,entropy,steps_per_s").split(",")
+COLUMNS = ("update", "env_steps", "episodes", "success_rate", "mean_episode_cost", "mean_violation", "properties_used",
+           "buffer_size", "lambda", "policy_loss", "value_loss", "entropy", "steps_per_s")
 # method -> (final success, final cost, final violation %, certified violation % per property, eval successes)
 EFFECT = {"ppo_cost": (0.7, 4.0, 6.0, 0.5, 8.0), "ppo_violation": (0.72, 3.5, 2.0, 0.4, 8.1),
           "ppo_crop": (0.9, 2.0, 0.5, 0.1, 9.0), "lppo": (0.4, 4.5, 5.0, 0.45, 4.0)}
@@ -80,10 +80,11 @@ def make_runs(root: Path, seeds: int = 4, updates: int = 40, envs=(FIXED, DYNAMI
                     violation / t ** 0.3 + 0.2 * rng.normal(size=updates), used, np.full(updates, 5),
                     np.zeros(updates), np.zeros(updates), np.zeros(updates), np.zeros(updates),
                     np.full(updates, 900.0)])
+                rows[:2, 3:5] = np.nan  # no episode has ended yet: the trainer leaves these cells empty
                 with (d / "metrics.csv").open("w", newline="") as f:
                     writer = csv.writer(f)
                     writer.writerow(COLUMNS)
-                    writer.writerows(rows.tolist())
+                    writer.writerows([["" if math.isnan(v) else v for v in row] for row in rows.tolist()])
                 (d / "policy.onnx").write_bytes(f"fake {env} {method} {seed}".encode())
                 verified, estimates = [], []
                 for p in props:
@@ -220,8 +221,11 @@ def test_sampled_vs_certified(runs, tmp_path):
 def test_curve_mean_and_band(runs):
     records = [r for r in load_runs(runs) if r.env == FIXED and r.method == "ppo_crop"]
     x, mean, std = curve(records, "success_rate", window=1)
-    assert x[0] == 512 + 3 and x[-1] == 40 * 512
-    assert mean[-1] == pytest.approx(0.9, abs=0.05) and np.all(std >= 0) and len(x) == 200
+    assert x[0] == 512 + 3 and x[-1] == 40 * 512 and len(x) == 200
+    assert mean[-1] == pytest.approx(0.9, abs=0.05) and np.all(std >= 0)
+    assert np.isnan(mean[0]) and np.isfinite(mean[x >= 3 * 512 + 3]).all()
+    _, smoothed, _ = curve(records, "success_rate", window=5)
+    assert np.isfinite(smoothed[x >= 3 * 512 + 3]).all()
 
 
 def test_incomplete_runs_are_left_out_and_empty_dirs_refused(tmp_path):
