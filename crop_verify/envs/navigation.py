@@ -4,7 +4,7 @@ Physics and contacts are pymunk: the robot is a dynamic disc whose velocity func
 every physics sub-step before the contact solver corrects it (so it slides along, and never passes through,
 obstacles), boxes and walls are static, cylinders are kinematic. The lidar is
 computed analytically with numpy (ray against the arena, every box and every cylinder at once); it agrees with
-pymunk's ``segment_query_first`` (see :func:`pymunk_lidar`) and is about twice as fast.
+pymunk's ``segment_query_first`` (see :func:`pymunk_lidar`) and is 2-3 times as fast.
 
 Observation (``Box(23,)``, float32), the layout the safety properties are written against:
 
@@ -44,6 +44,7 @@ ACTIONS: tuple[tuple[float, float], ...] = (
 N_RAYS = 21
 RAY_ANGLES = (np.arange(N_RAYS) - N_RAYS // 2) * (2.0 * np.pi / N_RAYS)
 """Ray angles relative to the heading, radians."""
+_RAY_DIRECTIONS = np.stack((np.cos(RAY_ANGLES), np.sin(RAY_ANGLES)), axis=1)
 LIDAR_RANGE = 3.5
 """Lidar maximum range, metres (TurtleBot3 LDS)."""
 ROBOT_RADIUS = 0.105
@@ -96,30 +97,26 @@ def _box_poly(body: pymunk.Body, box: tuple[float, float, float, float]) -> pymu
 
 
 def lidar_ranges(
-    x: float, y: float, heading: float, size: float, boxes: np.ndarray, cylinders: np.ndarray, radius: float
+    x: float, y: float, heading: float, boxes: np.ndarray, cylinders: np.ndarray, radius: float
 ) -> np.ndarray:
-    """Ranges (metres, clipped to ``LIDAR_RANGE``) of the 21 rays from ``(x, y)`` against the arena walls of side
-    ``size``, the boxes ``(K, 4)`` and the cylinders ``(N, 2)`` of radius ``radius``."""
-    ang = RAY_ANGLES + heading
-    dx, dy = np.cos(ang), np.sin(ang)
-    ix = 1.0 / np.where(dx == 0.0, 1e-300, dx)
-    iy = 1.0 / np.where(dy == 0.0, 1e-300, dy)
-    # Leaving the arena: the nearer of the two exit distances along x and y.
-    t = np.minimum(np.maximum(-x * ix, (size - x) * ix), np.maximum(-y * iy, (size - y) * iy))
-    if len(boxes):
-        ax = np.multiply.outer(ix, boxes[:, 0] - x)
-        bx = np.multiply.outer(ix, boxes[:, 2] - x)
-        ay = np.multiply.outer(iy, boxes[:, 1] - y)
-        by = np.multiply.outer(iy, boxes[:, 3] - y)
-        near = np.maximum(np.maximum(np.minimum(ax, bx), np.minimum(ay, by)), 0.0)
-        far = np.minimum(np.maximum(ax, bx), np.maximum(ay, by))
-        t = np.minimum(t, np.where(far >= near, near, np.inf).min(axis=1))
+    """Ranges (metres, clipped to ``LIDAR_RANGE``) of the 21 rays from ``(x, y)``, outside every box ``(K, 4)`` (walls
+    included), against the boxes (slab method) and the cylinders ``(N, 2)`` of radius ``radius``, all rays at once."""
+    c, s = math.cos(heading), math.sin(heading)
+    d = _RAY_DIRECTIONS @ np.array(((c, s), (-s, c)))  # (21, 2) world directions
+    inv = 1.0 / np.where(d == 0.0, 1e-300, d)
+    ix, iy = inv[:, :1], inv[:, 1:]
+    x0, y0, x1, y1 = boxes.T
+    ax, bx, ay, by = ix * (x0 - x), ix * (x1 - x), iy * (y0 - y), iy * (y1 - y)
+    near = np.maximum(np.maximum(np.minimum(ax, bx), np.minimum(ay, by)), 0.0)
+    far = np.minimum(np.maximum(ax, bx), np.maximum(ay, by))
+    t = np.where(far >= near, near, np.inf).min(axis=1)
     if len(cylinders):
-        ox, oy = cylinders[:, 0] - x, cylinders[:, 1] - y
-        b = np.multiply.outer(dx, ox) + np.multiply.outer(dy, oy)
-        disc = b * b - (ox * ox + oy * oy - radius * radius)
-        hit = b - np.sqrt(np.maximum(disc, 0.0))
-        t = np.minimum(t, np.where((disc >= 0.0) & (hit >= 0.0), hit, np.inf).min(axis=1))
+        o = cylinders - (x, y)
+        b = d @ o.T  # distance along each ray to the point nearest each centre
+        disc = b * b - ((o * o).sum(axis=1) - radius * radius)
+        hit = b - np.sqrt(np.abs(disc))
+        hit[(disc < 0.0) | (b < 0.0)] = np.inf  # missed, or behind (the robot is never inside a cylinder)
+        t = np.minimum(t, hit.min(axis=1))
     return np.minimum(t, LIDAR_RANGE)
 
 
@@ -172,7 +169,8 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         space.collision_slop = 1e-4
         space.collision_bias = OVERLAP_LEFT ** (SUBSTEPS / CONTROL_DT)
         walls = [(-w, -w, s + w, 0.0), (-w, s, s + w, s + w), (-w, 0.0, 0.0, s), (s, 0.0, s + w, s)]
-        for box in walls + list(layout.boxes):
+        self._scan_boxes = np.array(walls + list(layout.boxes), dtype=np.float64)
+        for box in self._scan_boxes.tolist():
             shape = _box_poly(space.static_body, box)
             shape.collision_type, shape.friction = _OBSTACLE_TYPE, 0.0
             space.add(shape)
@@ -185,7 +183,7 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
             self._cyl_bodies.append(body)
         self.robot = pymunk.Body(1.0, math.inf)
         self.robot.velocity_func = self._drive
-        self._command = (0.0, 0.0)
+        self._speed = 0.0
         shape = pymunk.Circle(self.robot, ROBOT_RADIUS)
         shape.collision_type, shape.friction = _ROBOT_TYPE, 0.0
         shape.filter = pymunk.ShapeFilter(categories=_ROBOT_CATEGORY)
@@ -245,6 +243,7 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         self._cyl_targets = np.array([self._new_target(k) for k in range(n)]).reshape(n, 2)
         for body, xy in zip(self._cyl_bodies, self._cyl_xy):
             body.position = tuple(xy)
+        self._cyl_velocity = [(0.0, 0.0)] * n
         if "start" in options:
             x, y, theta = (float(v) for v in options["start"])
         else:
@@ -255,6 +254,7 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         goal = options["goal"] if "goal" in options else self._sample_point(GOAL_CLEARANCE, near=start)
         self.goal = (float(goal[0]), float(goal[1]))
         self.space.reindex_shapes_for_body(self.robot)
+        self._pose = (float(x), float(y), theta)
         self._distance = math.hypot(self.goal[0] - x, self.goal[1] - y)
         self._collisions = 0
         self._success = False
@@ -263,39 +263,51 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
     # --- dynamics ---------------------------------------------------------------------------------------------
 
     def _move_cylinders(self) -> None:
-        """Point every cylinder's velocity at its target (a new one when reached, or when heading into the robot)."""
-        if not self._cyl_bodies:
-            return
-        speed, reach = self.layout.cylinder_speed, self.layout.cylinder_speed * CONTROL_DT
-        rx, ry = self.robot.position
+        """Keep every cylinder on its straight constant-speed course; re-plan it when its target is reached, when it is
+        about to move into the robot, or when it waited."""
+        reach = self.layout.cylinder_speed * CONTROL_DT
+        rx, ry, _ = self._pose
         block = self.layout.cylinder_radius + ROBOT_RADIUS + 0.05
         for k, body in enumerate(self._cyl_bodies):
             cx, cy = self._cyl_xy[k]
-            for _ in range(2):
-                tx, ty = self._cyl_targets[k]
-                dx, dy = tx - cx, ty - cy
-                dist = math.hypot(dx, dy)
-                into_robot = math.hypot(rx - cx, ry - cy) < block and dx * (rx - cx) + dy * (ry - cy) > 0.0
-                if dist > reach and not into_robot:
-                    body.velocity = (speed * dx / dist, speed * dy / dist)
-                    break
+            vx, vy = self._cyl_velocity[k]
+            tx, ty = self._cyl_targets[k]
+            near = math.hypot(rx - cx, ry - cy) < block
+            into_robot = near and vx * (rx - cx) + vy * (ry - cy) > 0.0
+            if (vx or vy) and math.hypot(tx - cx, ty - cy) > reach and not into_robot:
+                continue
+            body.velocity = self._cyl_velocity[k] = self._plan(k, cx, cy, near)
+
+    def _plan(self, k: int, cx: float, cy: float, near: bool) -> tuple[float, float]:
+        """Velocity of cylinder ``k`` towards its target, drawing new targets (at most two) while the target is reached
+        or points into the robot; zero (wait) if both new ones do too."""
+        speed, reach = self.layout.cylinder_speed, self.layout.cylinder_speed * CONTROL_DT
+        rx, ry, _ = self._pose
+        for attempt in range(3):
+            tx, ty = self._cyl_targets[k]
+            dx, dy = tx - cx, ty - cy
+            dist = math.hypot(dx, dy)
+            if dist > reach and not (near and dx * (rx - cx) + dy * (ry - cy) > 0.0):
+                return (speed * dx / dist, speed * dy / dist)
+            if attempt < 2:
                 self._cyl_targets[k] = self._new_target(k)
-            else:
-                body.velocity = (0.0, 0.0)
+        return (0.0, 0.0)
 
     def _drive(self, body: pymunk.Body, gravity: tuple[float, float], damping: float, dt: float) -> None:
-        """pymunk velocity function of the robot: the commanded velocity, before the contact solver corrects it."""
-        v, w = self._command
-        a = body.angle
+        """pymunk velocity function of the robot: the commanded linear velocity along the heading, set before the
+        contact solver corrects it (the angular velocity stays as set: the moment of inertia is infinite)."""
+        a, v = body.angle, self._speed
         body.velocity = (v * math.cos(a), v * math.sin(a))
-        body.angular_velocity = w
 
     def _simulate(self, v: float, w: float) -> None:
         """Advance the physics by one control period with the robot commanded to ``(v, w)``."""
-        self._command = (v, w)
+        self._speed = v
+        self.robot.angular_velocity = w
         self._drive(self.robot, (0.0, 0.0), 1.0, 0.0)
         for _ in range(SUBSTEPS):
             self.space.step(CONTROL_DT / SUBSTEPS)
+        x, y = self.robot.position
+        self._pose = (x, y, self.robot.angle)
 
     def step(self, action: np.int64 | int) -> tuple[np.ndarray, float, bool, bool, dict]:
         v, w = ACTIONS[int(action)]
@@ -304,7 +316,7 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         self._simulate(v, w)
         for k, body in enumerate(self._cyl_bodies):
             self._cyl_xy[k] = body.position
-        x, y = self.robot.position
+        x, y, _ = self._pose
         distance = math.hypot(self.goal[0] - x, self.goal[1] - y)
         reward = PROGRESS_SCALE * (self._distance - distance)
         self._distance = distance
@@ -318,16 +330,16 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
     # --- observation ------------------------------------------------------------------------------------------
 
     def _lidar(self) -> np.ndarray:
-        x, y = self.robot.position
-        return lidar_ranges(x, y, self.robot.angle, ARENA_SIZE, self._boxes, self._cyl_xy, self.layout.cylinder_radius)
+        x, y, theta = self._pose
+        return lidar_ranges(x, y, theta, self._scan_boxes, self._cyl_xy, self.layout.cylinder_radius)
 
     def _observation(self) -> np.ndarray:
         self._ranges = self._lidar()
-        x, y = self.robot.position
-        bearing = math.atan2(self.goal[1] - y, self.goal[0] - x) - self.robot.angle
+        x, y, theta = self._pose
+        bearing = math.atan2(self.goal[1] - y, self.goal[0] - x) - theta
         bearing = (bearing + math.pi) % (2.0 * math.pi) - math.pi
         obs = np.empty(N_RAYS + 2, dtype=np.float32)
-        obs[:N_RAYS] = np.clip(self._ranges * (1.0 / LIDAR_RANGE), 0.0, 1.0)
+        obs[:N_RAYS] = self._ranges * (1.0 / LIDAR_RANGE)
         obs[N_RAYS] = min(self._distance / MAX_GOAL_DISTANCE, 1.0)
         obs[N_RAYS + 1] = bearing / math.pi
         return obs
@@ -342,8 +354,8 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
             return None
         return draw_frame(
             self.layout,
-            tuple(self.robot.position),
-            self.robot.angle,
+            self._pose[:2],
+            self._pose[2],
             self.goal,
             self._cyl_xy,
             self._ranges,
