@@ -466,18 +466,39 @@ def read_experiment(path: str | Path) -> tuple[ExperimentConfig, str]:
 
 
 def verify_run(run: Path, config: ExperimentConfig) -> None:
-    """Certified bounds and the sampled estimate of the verification properties on ``run/policy.onnx``."""
-    raise NotImplementedError("wired to crop_verify.verify once it lands")
+    """Certified bounds, with the sampled estimate beside them, of the verification properties on the run's policy.
+
+    Written as ``run/verification.json`` (the results document) unless interrupted. The verifier is imported here,
+    in the step's own process, so the runner itself stays light.
+    """
+    from crop_verify.estimate import estimate_properties
+    from crop_verify.onnx_io import check_against_onnxruntime, load_onnx
+    from crop_verify.properties import load_properties
+    from crop_verify.results import results_document, save_results
+    from crop_verify.verify import VerifyOptions, verify_properties
+
+    v, model = config.verification, run / "policy.onnx"
+    props, net = load_properties(v.properties), load_onnx(model)
+    if (net.input_size, net.output_size) != (props.input_size, props.num_actions):
+        raise ValueError(f"{model} maps {net.input_size} inputs to {net.output_size} outputs, but {v.properties} "
+                         f"has {props.input_size} inputs and {props.num_actions} actions")
+    if len(props):
+        check_against_onnxruntime(model, net, *props.boxes(), seed=v.seed)
+    estimates = estimate_properties(net, props, samples=v.samples, seed=v.seed)
+    verified = verify_properties(net, props, VerifyOptions(bounds=v.bounds, tolerance_pct=v.tolerance,
+                                                           time_limit=v.time_limit))
+    if any(r.stop == "interrupt" for r in verified):
+        raise KeyboardInterrupt
+    save_results(results_document(model, v.properties, props, verified, estimates), run / POST_STEPS["verify"])
 
 
 def evaluate_run(run: Path, config: ExperimentConfig) -> None:
-    """Evaluation episodes of ``run/policy.onnx`` on the evaluation env, written as ``run/evaluation.json``."""
+    """Evaluation episodes of the run's policy on the evaluation env, written as ``run/evaluation.json``."""
     from crop_verify.evaluate import evaluate_policy
 
     ev = config.evaluation
     result = evaluate_policy(run / "policy.onnx", ev.env, ev.episodes, ev.seed, ev.properties)
-    atomic_write_json(run / POST_STEPS["evaluate"], {"env": ev.env, "episodes": ev.episodes, "seed": ev.seed,
-                                                     "properties_file": ev.properties, **result})
+    atomic_write_json(run / POST_STEPS["evaluate"], {**result, "properties_file": ev.properties})
 
 
 def _main(argv: Sequence[str]) -> int:

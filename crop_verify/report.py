@@ -30,7 +30,8 @@ OURS = "ppo_crop"
 ALPHA = 0.05
 TRAIN_METRICS = {"success_rate": "success rate", "mean_episode_cost": "cost per episode",
                  "mean_violation": "violation (%)"}
-EVAL_METRICS = {"successes": "successes", "mean_cost": "mean cost", "mean_violation_pct": "mean violation (%)"}
+EVAL_METRICS = {"successes": "successes", "mean_cost": "mean cost", "mean_episode_violation": "mean violation",
+                "mean_violation_pct": "violation per unsafe step (%)"}
 HIGHER_IS_BETTER = {"success_rate", "successes"}
 COLOURS = {m: f"C{i}" for i, m in enumerate(METHODS)}
 
@@ -288,8 +289,10 @@ def table_evaluation(runs: Sequence[RunRecord], envs: Sequence[str], methods: Se
             rows.append((short_env(env), f"{m} (n={n})", *(col[i] for col in columns)))
     per = f" of {episodes} episodes" if episodes else ""
     return Table("table2_evaluation", "Table II (evaluation)",
-                 f"Policies trained on each env, evaluated on {env_name}: successes{per}, mean cost and mean "
-                 "violation (%) per episode, mean ± std over seeds; best in bold.",
+                 f"Policies trained on each env, evaluated on {env_name}: successes{per}; per episode the mean "
+                 "cost and the mean violation (the sum over the episode's unsafe steps of the sampled violation of "
+                 "the properties collected from them, as in the paper, at most the cost); and that violation per "
+                 "unsafe step in percent (training's metric). Mean ± std over seeds; best in bold.",
                  ("trained on", "method", *EVAL_METRICS.values()), tuple(rows), tuple(rules[1:]))
 
 
@@ -600,7 +603,7 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
         add("Table I, Sec. IV-E", f"{name}: PPO_CROP has the lowest certified violation (SUM)",
             lambda e=env: claim_best(runs, e, methods, "certified_sum", fraction), env)
         for metric, text in (("successes", "the most successes"), ("mean_cost", "the lowest cost"),
-                             ("mean_violation_pct", "the lowest violation")):
+                             ("mean_episode_violation", "the lowest violation")):
             add("Table II, Sec. IV-D", f"trained on {name}: PPO_CROP has {text} on the evaluation env",
                 lambda e=env, m=metric: claim_best(runs, e, methods, m, fraction), env)
         if "ppo_violation" in methods:

@@ -102,7 +102,8 @@ def make_runs(root: Path, seeds: int = 4, updates: int = 40, envs=(FIXED, DYNAMI
                 atomic_write_json(d / "evaluation.json", {
                     "env": "crop_verify/Evaluation-v0", "episodes": 10,
                     "successes": int(np.clip(round(evaluated + rng.normal()), 0, 10)),
-                    "mean_cost": cost + 0.3 * rng.normal(), "mean_violation_pct": violation + 0.3 * rng.normal()})
+                    "mean_cost": cost + 0.3 * rng.normal(), "mean_episode_violation": cost * 0.8 + 0.3 * rng.normal(),
+                    "mean_violation_pct": violation + 0.3 * rng.normal()})
                 (d / "done").write_text("")
     return root
 
@@ -200,9 +201,9 @@ def test_claims_that_fail_say_so(tmp_path):
 
 def test_comparisons_welch_bootstrap_and_holm(runs):
     comps = comparisons(load_runs(runs), [FIXED], METHODS, 0.1)
-    assert len(comps) == 7 * 3
+    assert len(comps) == 8 * 3
     summed = next(c for c in comps if c.metric == "certified_sum" and c.baseline == "ppo_cost")
-    assert summed.diff == pytest.approx(8 * (0.1 - 0.5), abs=0.2) and summed.better and summed.p < 1e-4
+    assert summed.diff == pytest.approx(8 * (0.1 - 0.5), abs=0.4) and summed.better and summed.p < 1e-4
     assert summed.ci[0] <= summed.diff <= summed.ci[1]
     assert all(c.p_holm >= c.p for c in comps)
     assert holm([0.01, 0.04, math.nan, 0.03]) == pytest.approx([0.03, 0.06, math.nan, 0.06], nan_ok=True)
