@@ -1,0 +1,231 @@
+"""The ``crop-verify`` command: a thin click group; every command calls library functions the tests call too.
+
+``crop-verify MODEL PROPS`` is shorthand for ``crop-verify verify MODEL PROPS``. Bad input of any command
+(missing file, malformed JSON, model/properties mismatch, unsupported ONNX op, bad option value) is reported as
+one line on stderr with exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Iterator, Sequence
+from contextlib import closing
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from crop_verify import __version__
+from crop_verify.estimate import counterexamples, estimate_properties, property_tensors
+from crop_verify.io import atomic_write_json
+from crop_verify.network import Network
+from crop_verify.onnx_io import OnnxError, check_against_onnxruntime, load_onnx
+from crop_verify.properties import Property, PropertyError, PropertySet, load_properties
+from crop_verify.results import FORMATS, ResultsError, render, results_document, witnesses_document
+from crop_verify.rl.config import METHODS, TrainConfig, config_from_options, option_kinds
+from crop_verify.verify import BOUNDS, BRANCHINGS, VerificationResult, VerifyOptions, verify_properties
+
+BAD_INPUT = (PropertyError, OnnxError, ResultsError, ValueError, OSError)
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+
+def _one_line(message: str) -> str:
+    return " ".join(str(message).split()) or "error"
+
+
+class DefaultGroup(click.Group):
+    """A group that runs ``default_command`` when the first argument is not a subcommand or a group option,
+    and turns every bad-input error into one line on stderr with exit status 2."""
+
+    default_command = "verify"
+
+    def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
+        if args and args[0] not in self.commands and args[0] not in ("-h", "--help", "--version"):
+            args = [self.default_command, *args]
+        return super().parse_args(ctx, args)
+
+    def main(self, args: Sequence[str] | None = None, prog_name: str | None = None, **extra: Any) -> None:
+        extra.pop("standalone_mode", None)
+        try:
+            code = super().main(args, prog_name or "crop-verify", standalone_mode=False, **extra)
+        except click.exceptions.NoArgsIsHelpError:
+            click.echo("crop-verify: error: missing MODEL and PROPS (see crop-verify --help)", err=True)
+            sys.exit(EXIT_BAD_INPUT)
+        except click.ClickException as exc:
+            click.echo(f"crop-verify: error: {_one_line(exc.format_message())}", err=True)
+            sys.exit(exc.exit_code)
+        except click.Abort:
+            click.echo("crop-verify: interrupted", err=True)
+            sys.exit(EXIT_INTERRUPTED)
+        except BAD_INPUT as exc:
+            click.echo(f"crop-verify: error: {_one_line(str(exc))}", err=True)
+            sys.exit(EXIT_BAD_INPUT)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+@click.group(cls=DefaultGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="crop-verify")
+def cli() -> None:
+    """Safe deep RL with formal verification: certified and sampled violation of safety properties."""
+
+
+def check_model_matches(net: Network, props: PropertySet, model: str | Path, props_path: str | Path) -> None:
+    """Raise ``ValueError`` unless the network's input and output sizes are those of the property set."""
+    if net.input_size != props.input_size:
+        raise ValueError(f"{model} takes {net.input_size} inputs but {props_path} has input_size {props.input_size}")
+    if net.output_size != props.num_actions:
+        raise ValueError(f"{model} gives {net.output_size} outputs but {props_path} has num_actions "
+                         f"{props.num_actions}")
+
+
+def _verify_all(net: Network, props: PropertySet, options: VerifyOptions) -> list[VerificationResult]:
+    """``verify_properties`` with a progress bar (stderr) per property, opened as each property is taken up."""
+    bar: tqdm | None = None
+
+    def progress(lower: float, upper: float) -> None:
+        if bar is not None:
+            bar.set_postfix_str(f"{lower:.4f}, {upper:.4f}", refresh=False)
+            bar.update(100.0 - (upper - lower) - bar.n)
+
+    def each() -> Iterator[Property]:
+        nonlocal bar
+        for prop in props:
+            bar = tqdm(total=100.0, desc=prop.name, file=sys.stderr, delay=1.0, leave=False, disable=None,
+                       bar_format="{desc}: {bar} certified [{postfix}] % [{elapsed}]")
+            try:
+                yield prop
+            finally:
+                bar.close()
+
+    with closing(each()) as queue:
+        return verify_properties(net, queue, options, progress)
+
+
+@cli.command()
+@click.argument("model", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("props_path", metavar="PROPS", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--time-limit", type=click.FloatRange(min=0, min_open=True), default=60.0, show_default=True,
+              help="Seconds per property.")
+@click.option("--tolerance", type=click.FloatRange(min=0), default=0.01, show_default=True,
+              help="Stop when upper - lower is at most this many percentage points.")
+@click.option("--bounds", type=click.Choice(BOUNDS), default="crown", show_default=True,
+              help="Interval bounds, or CROWN-style linear bounds.")
+@click.option("--branching", type=click.Choice(BRANCHINGS), default="smart", show_default=True,
+              help="How each box picks its split dimension.")
+@click.option("--batch-size", type=click.IntRange(min=2), default=4096, show_default=True,
+              help="Boxes bounded per batch.")
+@click.option("--max-boxes", type=click.IntRange(min=1), default=2_000_000, show_default=True,
+              help="Open boxes kept at most (memory cap).")
+@click.option("--samples", type=click.IntRange(min=1), default=10_000, show_default=True,
+              help="Uniform points per property for the sampled estimate.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the sampled estimate and the check.")
+@click.option("--check-points", type=click.IntRange(min=1), default=64, show_default=True,
+              help="Random points per box for the onnxruntime cross-check.")
+@click.option("--format", "fmt", type=click.Choice(FORMATS), default="table", show_default=True,
+              help="Rendering printed on stdout.")
+@click.option("--json", "json_path", metavar="PATH", help="Write the results document here ('-': stdout only).")
+@click.option("--witnesses", "witness_path", type=click.Path(dir_okay=False, path_type=Path), metavar="PATH",
+              help="Write certified violating boxes and sampled counterexample states here (JSON).")
+def verify(model: Path, props_path: Path, time_limit: float, tolerance: float, bounds: str, branching: str,
+           batch_size: int, max_boxes: int, samples: int, seed: int, check_points: int, fmt: str,
+           json_path: str | None, witness_path: Path | None) -> None:
+    """Certified and sampled violation of every property of PROPS for the ONNX policy MODEL."""
+    props = load_properties(props_path)
+    net = load_onnx(model)
+    check_model_matches(net, props, model, props_path)
+    if len(props):
+        check_against_onnxruntime(model, net, *props.boxes(), points=check_points, seed=seed)
+    options = VerifyOptions(bounds=bounds, branching=branching, tolerance_pct=tolerance, time_limit=time_limit,
+                            batch_size=batch_size, max_boxes=max_boxes, witnesses=witness_path is not None)
+    estimates = estimate_properties(net, props, samples=samples, seed=seed)
+    verified = _verify_all(net, props, options)
+    doc = results_document(model, props_path, props, verified, estimates)
+    if witness_path is not None:
+        lower, upper, forbidden, argmin = property_tensors(props, torch.float64)
+        points = counterexamples(net.to_torch(), lower, upper, forbidden, samples,
+                                 torch.Generator().manual_seed(seed), argmin, limit=100) if len(props) else []
+        atomic_write_json(witness_path, witnesses_document(
+            model, props_path, props, [_boxes(v) for v in verified], points))
+    if json_path == "-":
+        click.echo(json.dumps(doc, indent=1))
+    else:
+        if json_path is not None:
+            atomic_write_json(json_path, doc)
+        click.echo(render(doc, fmt), nl=False)
+    if any(v.stop == "interrupt" for v in verified):
+        sys.exit(EXIT_INTERRUPTED)
+
+
+def _boxes(result: VerificationResult) -> np.ndarray | None:
+    return None if result.violating_boxes is None else np.asarray(result.violating_boxes)
+
+
+def _train_options(command: Any) -> Any:
+    """One ``--name`` option per hyper-parameter of ``TrainConfig``; unset options keep the dataclass default."""
+    for name, (kind, default) in reversed(option_kinds().items()):
+        flag = "--" + name.replace("_", "-")
+        shown = ",".join(map(str, default)) if kind is tuple else ("per env" if default is None else default)
+        if kind is bool:
+            command = click.option(f"{flag}/--no-{flag[2:]}", name, default=None, help=f"[default: {shown}]")(command)
+        else:
+            command = click.option(flag, name, type=str if kind is tuple else kind, default=None,
+                                   metavar="LIST" if kind is tuple else None, help=f"[default: {shown}]")(command)
+    return command
+
+
+@cli.command()
+@click.option("--env", required=True, help="Environment id, e.g. crop_verify/FixedObstacles-v0.")
+@click.option("--method", type=click.Choice(METHODS), default="ppo", show_default=True)
+@click.option("--steps", type=click.IntRange(min=1), default=TrainConfig.steps, show_default=True,
+              help="Env steps (rounded up to whole rollouts).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Run directory.")
+@click.option("--resume", is_flag=True, help="Continue the unfinished run in --out from its last checkpoint.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_train_options
+def train(env: str, method: str, steps: int, seed: int, out: Path, resume: bool, quiet: bool, **options: Any) -> None:
+    """Train a policy with one of the safe PPO methods (docs/training.md); hyper-parameters as options."""
+    from crop_verify.rl import train as run_training
+
+    config = config_from_options(env, method, steps, seed, options)
+    if run_training(config, out, resume=resume, progress=not quiet):
+        click.echo(f"{out}: trained {method} on {env} ({config.num_updates} updates); wrote policy.onnx")
+    else:
+        click.echo(f"{out}: this run is already finished; not retrained")
+
+
+@cli.command()
+@click.argument("policy", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--env", required=True, help="Environment id, e.g. crop_verify/Evaluation-v0.")
+@click.option("--episodes", type=click.IntRange(min=1), default=10, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True, help="Reset seed of the first episode.")
+@click.option("--properties", "props_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Also report the sampled violation of these properties (e.g. properties/hardcoded.json).")
+@click.option("--samples", type=click.IntRange(min=1), default=10_000, show_default=True,
+              help="Uniform points per property box.")
+@click.option("--json", "json_path", metavar="PATH", help="Write the evaluation here ('-': stdout only).")
+@click.option("--gif", "gif_path", type=click.Path(dir_okay=False, path_type=Path), help="Record one episode.")
+def evaluate(policy: Path, env: str, episodes: int, seed: int, props_path: Path | None, samples: int,
+             json_path: str | None, gif_path: Path | None) -> None:
+    """Episodes of the ONNX POLICY (argmax action): successes, mean cost, mean violation (docs/training.md)."""
+    from crop_verify.evaluate import evaluate_policy, format_evaluation, record_policy_gif
+
+    result = evaluate_policy(policy, env, episodes, seed, props_path, samples)
+    if json_path == "-":
+        click.echo(json.dumps(result, indent=1))
+    else:
+        if json_path is not None:
+            atomic_write_json(json_path, result)
+        click.echo(format_evaluation(result), nl=False)
+    if gif_path is not None:
+        record_policy_gif(policy, env, gif_path, seed)
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Entry point of the ``crop-verify`` console script and of ``python -m crop_verify``."""
+    cli.main(argv, prog_name="crop-verify")

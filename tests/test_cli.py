@@ -1,0 +1,164 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from click.testing import CliRunner
+from onnx import TensorProto, helper, numpy_helper
+
+import crop_verify.cli as cli_module
+from crop_verify.cli import cli
+from crop_verify.network import Network
+from crop_verify.onnx_io import export_onnx
+from crop_verify.properties import Property, PropertySet, save_properties
+from crop_verify.results import validate_results
+from crop_verify.verify import VerificationResult
+
+FAST = ["--time-limit", "5", "--samples", "2000"]
+
+
+def _half_network() -> Network:
+    """y0 = x0, y1 = 0.5, y2 = -1: action 0 is decided exactly where x0 >= 0.5 (50 % of the unit square)."""
+    return Network((np.array([[1.0, 0.0], [0.0, 0.0], [0.0, 0.0]]),), (np.array([0.0, 0.5, -1.0]),))
+
+
+@pytest.fixture
+def files(tmp_path):
+    model = tmp_path / "policy.onnx"
+    export_onnx(_half_network().to_torch(torch.float32), model, 2)
+    props = tmp_path / "props.json"
+    save_properties(PropertySet(2, 3, (Property("P_half", (0.0, 0.0), (1.0, 1.0), (0,)),
+                                       Property("P_never", (0.0, 0.0), (1.0, 1.0), (2,)))), props)
+    return tmp_path, str(model), str(props)
+
+
+def _run(*args):
+    return CliRunner().invoke(cli, [str(a) for a in args])
+
+
+def test_shorthand_prints_a_table(files):
+    _, model, props = files
+    result = _run(model, props, *FAST)
+    assert result.exit_code == 0, result.output
+    lines = result.stdout.splitlines()
+    assert lines[0].split()[:3] == ["property", "lower", "%"]
+    assert lines[2].startswith("P_half") and lines[3].startswith("P_never")
+    explicit = _run("verify", model, props, *FAST).stdout.splitlines()
+    assert [line.split()[:-1] for line in explicit] == [line.split()[:-1] for line in lines]
+
+
+def test_json_stdout_is_the_results_document(files):
+    _, model, props = files
+    result = _run(model, props, *FAST, "--json", "-")
+    assert result.exit_code == 0, result.output
+    doc = validate_results(json.loads(result.stdout))
+    half, never = doc["results"]
+    assert half["violation_lower_pct"] <= 50.0 <= half["violation_upper_pct"]
+    assert abs(half["sampled_violation_pct"] - 50.0) < 4.0 and half["samples"] == 2000
+    assert never["violation_upper_pct"] == 0.0 and never["sampled_violation_pct"] == 0.0
+    assert doc["properties_file"] == props and len(doc["model_sha256"]) == 64
+
+
+@pytest.mark.parametrize("fmt, marker", [("table", "P_half"), ("markdown", "| P_half |"),
+                                         ("latex", "P\\_half &"), ("csv", "P_half,0,argmax,")])
+def test_every_format(files, fmt, marker):
+    _, model, props = files
+    result = _run(model, props, *FAST, "--format", fmt, "--bounds", "ibp")
+    assert result.exit_code == 0, result.output
+    assert marker in result.stdout
+
+
+def test_json_and_witness_files(files):
+    tmp, model, props = files
+    result = _run(model, props, *FAST, "--json", tmp / "r.json", "--witnesses", tmp / "w.json")
+    assert result.exit_code == 0, result.output
+    assert "P_half" in result.stdout
+    validate_results(json.loads((tmp / "r.json").read_text()))
+    witnesses = json.loads((tmp / "w.json").read_text())
+    half = witnesses["witnesses"][0]
+    assert witnesses["format"] == "crop-verify/witnesses" and 0 < len(half["counterexamples"]) <= 100
+    assert all(x0 >= 0.5 for x0, _ in half["counterexamples"])
+    assert witnesses["witnesses"][1]["counterexamples"] == []
+
+
+def _assert_bad(result, message):
+    assert result.exit_code == 2, result.output
+    assert result.stdout == ""
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("crop-verify: error:"), result.stderr
+    assert message in lines[0]
+
+
+def test_missing_files(files):
+    tmp, model, props = files
+    _assert_bad(_run(tmp / "none.onnx", props), "no such file")
+    _assert_bad(_run(model, tmp / "none.json"), "no such file")
+
+
+def test_malformed_and_invalid_properties(files):
+    tmp, model, _ = files
+    (tmp / "bad.json").write_text('{"format": ')
+    _assert_bad(_run(model, tmp / "bad.json"), "malformed JSON")
+    doc = {"format": "crop-verify/properties", "version": 1, "input_size": 2, "num_actions": 3,
+           "properties": [{"name": "P", "lower": [0, 2], "upper": [1, 1], "forbidden_actions": [0]}]}
+    (tmp / "lh.json").write_text(json.dumps(doc))
+    _assert_bad(_run(model, tmp / "lh.json"), "lower[1] = 2.0 is greater than upper[1]")
+
+
+@pytest.mark.parametrize("input_size, num_actions, message", [(3, 3, "takes 2 inputs"), (2, 4, "gives 3 outputs")])
+def test_model_and_properties_mismatch(files, input_size, num_actions, message):
+    tmp, model, _ = files
+    props = tmp / "other.json"
+    save_properties(PropertySet(input_size, num_actions, (Property("P", (0.0,) * input_size, (1.0,) * input_size,
+                                                                   (0,)),)), props)
+    _assert_bad(_run(model, props), message)
+
+
+def test_unsupported_op_and_garbage_model(files):
+    tmp, _, props = files
+    graph = helper.make_graph([helper.make_node("Tanh", ["x"], ["t"], name="squash"),
+                               helper.make_node("MatMul", ["t", "W"], ["y"])], "g",
+                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 3])],
+                              [numpy_helper.from_array(np.ones((2, 3), np.float32), "W")])
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), str(tmp / "tanh.onnx"))
+    _assert_bad(_run(tmp / "tanh.onnx", props), "unsupported op Tanh in node 'squash'")
+    (tmp / "junk.onnx").write_bytes(b"\x00\x01junk")
+    _assert_bad(_run(tmp / "junk.onnx", props), "not a readable ONNX model")
+
+
+@pytest.mark.parametrize("option", [["--bounds", "lp"], ["--time-limit", "0"], ["--time-limit", "x"],
+                                    ["--samples", "0"], ["--format", "html"], ["--tolerance", "-1"],
+                                    ["--no-such-option"]])
+def test_bad_option_values(files, option):
+    _, model, props = files
+    _assert_bad(_run(model, props, *option), "")
+
+
+def test_no_arguments_and_help(files):
+    _assert_bad(_run(), "missing MODEL and PROPS")
+    result = _run("--help")
+    assert result.exit_code == 0 and "verify" in result.stdout
+    assert _run("verify", "--help").exit_code == 0
+
+
+def test_python_dash_m_version():
+    out = subprocess.run([sys.executable, "-m", "crop_verify", "--version"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0 and "crop-verify" in out.stdout
+
+
+def test_interrupted_run_still_reports_and_exits_130(files, monkeypatch):
+    _, model, props = files
+
+    def interrupted(net, props, options, progress=None):
+        return [VerificationResult(p.name, 0.0, 100.0, "bounded", "interrupt", 0, 0.0, options.bounds) for p in props]
+
+    monkeypatch.setattr(cli_module, "verify_properties", interrupted)
+    result = _run(model, props, *FAST, "--json", "-")
+    assert result.exit_code == 130
+    rows = validate_results(json.loads(result.stdout))["results"]
+    assert [(r["violation_upper_pct"], r["stop"]) for r in rows] == [(100.0, "interrupt")] * 2
