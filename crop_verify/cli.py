@@ -86,17 +86,19 @@ def check_model_matches(net: Network, props: PropertySet, model: str | Path, pro
 def _verify_all(net: Network, props: PropertySet, options: VerifyOptions) -> list[VerificationResult]:
     """``verify_properties`` with a progress bar (stderr) per property, opened as each property is taken up."""
     bar: tqdm | None = None
+    name = ""
 
     def progress(lower: float, upper: float) -> None:
         if bar is not None:
-            bar.set_postfix_str(f"{lower:.4f}, {upper:.4f}", refresh=False)
+            bar.set_description_str(f"{name}: certified [{lower:.4f}, {upper:.4f}] %", refresh=False)
             bar.update(100.0 - (upper - lower) - bar.n)
 
     def each() -> Iterator[Property]:
-        nonlocal bar
+        nonlocal bar, name
         for prop in props:
-            bar = tqdm(total=100.0, desc=prop.name, file=sys.stderr, delay=1.0, leave=False, disable=None,
-                       bar_format="{desc}: {bar} certified [{postfix}] % [{elapsed}]")
+            name = prop.name
+            bar = tqdm(total=100.0, desc=name, file=sys.stderr, delay=1.0, leave=False, disable=None,
+                       bar_format="{desc} {bar} [{elapsed}]")
             try:
                 yield prop
             finally:
