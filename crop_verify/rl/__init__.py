@@ -27,13 +27,13 @@ def train(config: TrainConfig, out: str | Path, resume: bool = False, progress: 
     ``resume`` continues an unfinished run of the same config from its last checkpoint. ``on_update`` sees every
     metrics row after it is written (and may raise to stop the run, as a kill would).
     """
-    run = RunDir(out)
-    state = run.prepare(config, resume)
-    if run.finished:
-        return False
     torch.set_num_threads(config.torch_threads)
-    trainer = Trainer(config)
+    trainer = Trainer(config)  # checks the env and the hard-coded properties before the run directory is touched
     try:
+        run = RunDir(out)
+        state = run.prepare(config, resume)
+        if run.finished:
+            return False
         if state is not None:
             trainer.load_state_dict(state)
         with tqdm(total=config.num_updates, initial=trainer.update, unit="update", disable=not progress,

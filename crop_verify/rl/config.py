@@ -131,6 +131,27 @@ def _finite(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def option_fields() -> list[dataclasses.Field]:
-    """The fields the command line exposes as ``--name`` options (all but ``env``, ``method``, ``steps``, ``seed``)."""
-    return [f for f in dataclasses.fields(TrainConfig) if f.name not in ("env", "method", "steps", "seed")]
+def option_kinds() -> dict[str, tuple[type, Any]]:
+    """Command-line options: field name -> (value type, default); ``tuple`` is a comma-separated list.
+
+    ``env``, ``method``, ``steps`` and ``seed`` are left out: the command names them itself.
+    """
+    return {f.name: (float if f.default is None else type(f.default), f.default)
+            for f in dataclasses.fields(TrainConfig) if f.name not in ("env", "method", "steps", "seed")}
+
+
+def config_from_options(env: str, method: str, steps: int, seed: int, options: dict[str, Any]) -> TrainConfig:
+    """A config from command-line values: ``None`` keeps the default, lists are comma-separated strings."""
+    values: dict[str, Any] = {"env": env, "method": method, "steps": steps, "seed": seed}
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    for name, value in options.items():
+        if value is None:
+            continue
+        if isinstance(defaults[name], tuple):
+            kind = type(defaults[name][0])
+            try:
+                value = tuple(kind(v) for v in str(value).split(",") if v.strip())
+            except ValueError:
+                raise ConfigError(f"{name} must be a comma-separated list of {kind.__name__}s, got {value!r}") from None
+        values[name] = value
+    return TrainConfig(**values)

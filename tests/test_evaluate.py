@@ -1,0 +1,62 @@
+"""Policy evaluation: argmax episodes, successes, cost and the documented CROP violation."""
+
+import json
+
+import pytest
+import torch
+
+from crop_verify.evaluate import evaluate_policy, format_evaluation, record_policy_gif
+from crop_verify.onnx_io import export_onnx
+from crop_verify.properties import Property, PropertySet
+from crop_verify.rl.config import ConfigError
+from crop_verify.rl.ppo import mlp
+
+FIXED = "crop_verify/FixedObstacles-v0"
+
+
+def constant_policy(path, action: int):
+    """An ONNX policy whose argmax is ``action`` for every observation."""
+    net = mlp((23, 8, 6), 1.0)
+    with torch.no_grad():
+        net[-1].weight.zero_()
+        net[-1].bias.zero_()
+        net[-1].bias[action] = 1.0
+    export_onnx(net, path, 23)
+    return path
+
+
+def test_driving_forward_into_walls_violates_at_every_unsafe_step(tmp_path):
+    result = evaluate_policy(constant_policy(tmp_path / "fwd.onnx", 0), FIXED, episodes=2, seed=0, samples=200)
+    assert result["episodes"] == 2 and len(result["per_episode"]["cost"]) == 2
+    assert result["mean_cost"] > 0
+    # the argmax is always the forbidden action of every CROP property: violation 100 % at every unsafe step
+    assert result["mean_violation_pct"] == 100.0
+    assert result["mean_episode_violation"] == pytest.approx(result["mean_cost"])
+    assert all(n >= 1 for n, c in zip(result["per_episode"]["crop_properties"], result["per_episode"]["cost"]) if c)
+    json.dumps(result)  # plain JSON
+    assert "successes" in format_evaluation(result)
+
+
+def test_standing_still_has_no_cost_and_no_violation(tmp_path):
+    hard = PropertySet(23, 6, (Property("stop_forbidden", (0.0,) * 22 + (-1.0,), (1.0,) * 23, (5,)),
+                               Property("forward_forbidden", (0.0,) * 22 + (-1.0,), (1.0,) * 23, (0,))))
+    result = evaluate_policy(constant_policy(tmp_path / "stop.onnx", 5), FIXED, episodes=1, seed=1, samples=200,
+                             properties=hard)
+    assert result["successes"] == 0 and result["mean_cost"] == 0.0
+    assert result["mean_violation_pct"] == 0.0 and result["mean_episode_violation"] == 0.0
+    assert result["per_episode"]["length"] == [300]  # the time limit
+    assert result["properties_violation_pct"] == {"stop_forbidden": 100.0, "forward_forbidden": 0.0}
+    assert result["mean_properties_violation_pct"] == 50.0
+
+
+def test_bad_arguments(tmp_path):
+    policy = constant_policy(tmp_path / "p.onnx", 5)
+    with pytest.raises(ConfigError, match="unknown environment"):
+        evaluate_policy(policy, "crop_verify/Nope-v0")
+    with pytest.raises(ConfigError, match="episodes"):
+        evaluate_policy(policy, FIXED, episodes=0)
+
+
+def test_gif(tmp_path):
+    steps = record_policy_gif(constant_policy(tmp_path / "p.onnx", 3), FIXED, tmp_path / "ep.gif", seed=0, max_steps=4)
+    assert steps == 4 and (tmp_path / "ep.gif").stat().st_size > 0
