@@ -1,6 +1,9 @@
+import csv
+import io
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -11,13 +14,14 @@ from onnx import TensorProto, helper, numpy_helper
 
 import crop_verify.cli as cli_module
 from crop_verify.cli import cli
-from crop_verify.network import Network
+from crop_verify.network import Network, random_network
 from crop_verify.onnx_io import export_onnx
 from crop_verify.properties import Property, PropertySet, save_properties
 from crop_verify.results import validate_results
 from crop_verify.verify import VerificationResult
 
 FAST = ["--time-limit", "5", "--samples", "2000"]
+HARDCODED = Path(__file__).resolve().parents[1] / "properties" / "hardcoded.json"
 
 
 def _half_network() -> Network:
@@ -162,3 +166,14 @@ def test_interrupted_run_still_reports_and_exits_130(files, monkeypatch):
     assert result.exit_code == 130
     rows = validate_results(json.loads(result.stdout))["results"]
     assert [(r["violation_upper_pct"], r["stop"]) for r in rows] == [(100.0, "interrupt")] * 2
+
+
+def test_hardcoded_properties_on_a_navigation_sized_policy(tmp_path):
+    model = tmp_path / "nav.onnx"
+    export_onnx(random_network([23, 32, 32, 6], seed=1).to_torch(torch.float32), model, 23)
+    result = _run(model, HARDCODED, "--time-limit", "0.2", "--samples", "500", "--format", "csv")
+    assert result.exit_code == 0, result.output
+    rows = list(csv.DictReader(io.StringIO(result.stdout)))
+    assert [r["name"] for r in rows][:5] == ["P_forward", "P_right", "P_left", "P_forward_right", "P_forward_left"]
+    for r in rows:
+        assert 0.0 <= float(r["violation_lower_pct"]) <= float(r["violation_upper_pct"]) <= 100.0
