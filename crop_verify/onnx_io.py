@@ -2,9 +2,10 @@
 
 ``load_onnx`` interprets the graph symbolically: every tensor is either a constant or an affine function
 ``A h + c`` of the current base (the network input, or the output of the last ReLU). Affine nodes (Gemm,
-MatMul, Add/Sub/Mul/Div by constants, shape-only nodes) compose into the pending layer, Relu closes it, and a
-final Softmax/LogSoftmax is dropped (it is monotone, so argmax and argmin are unchanged). External tensor data is
-read only from regular files inside the model's folder.
+MatMul, Add/Sub/Mul/Div by constants, shape-only nodes) compose into the pending layer, Relu closes it, shape
+arithmetic on constants (Shape, Gather, Concat, Cast) is evaluated, and a final Softmax/LogSoftmax is dropped
+(it is monotone, so argmax and argmin are unchanged). External tensor data is read only from regular files
+inside the model's folder.
 """
 
 from __future__ import annotations
@@ -50,6 +51,8 @@ class _Monotone:
 
 _SHAPE_OPS = {"Identity", "Flatten", "Reshape", "Squeeze", "Unsqueeze"}
 _ARITH_OPS = {"Add", "Sub", "Mul", "Div"}
+_CONSTANT_OPS = {"Gather", "Concat", "Cast"}  # shape arithmetic of exporters (x.view(x.size(0), -1))
+_FLOATS = {TensorProto.FLOAT, TensorProto.DOUBLE, TensorProto.FLOAT16}
 
 
 def _read_model(path: str | Path) -> onnx.ModelProto:
@@ -225,6 +228,19 @@ def _apply(node: onnx.NodeProto, args: list, opset: int, label: str,
     first = args[0] if args else None
     if op == "Constant":
         return _constant_node(node)
+    if op == "Shape":
+        start, end = attrs.get("start", 0), attrs.get("end", None)
+        return np.array(first.shape[start:end], dtype=np.int64)
+    if op == "Cast" and isinstance(first, _Affine) and attrs.get("to") in _FLOATS:
+        return first
+    if op in _CONSTANT_OPS:
+        if not all(isinstance(a, np.ndarray) for a in args):
+            raise OnnxError(f"unsupported op {op} on an input-dependent tensor in {label}")
+        if op == "Gather":
+            return np.asarray(np.take(args[0], args[1].astype(np.int64), axis=attrs.get("axis", 0)))
+        if op == "Concat":
+            return np.concatenate([np.atleast_1d(a) for a in args], axis=attrs.get("axis", 0))
+        return first.astype(helper.tensor_dtype_to_np_dtype(attrs["to"]))
     if op in _SHAPE_OPS:
         extra = args[1] if len(args) > 1 else None
         if isinstance(extra, _Affine):

@@ -131,6 +131,21 @@ def test_shape_nodes_constants_and_arithmetic(tmp_path):
     _agrees(path, lambda x: np.maximum(1.0 - 2.0 * x, 0.0) @ w.T.astype(np.float64))
 
 
+def test_exporter_shape_arithmetic_view_batch_minus_one(tmp_path):
+    w = np.random.default_rng(8).normal(size=(N_OUT, N_IN)).astype(np.float32)
+    nodes = [helper.make_node("Shape", ["x"], ["shape"]),
+             helper.make_node("Constant", [], ["zero"], value=_const("z", 0, np.int64)),
+             helper.make_node("Gather", ["shape", "zero"], ["batch"], axis=0),
+             helper.make_node("Unsqueeze", ["batch", "axes"], ["batch1"]),
+             helper.make_node("Concat", ["batch1", "minus_one"], ["target"], axis=0),
+             helper.make_node("Cast", ["target"], ["target64"], to=TensorProto.INT64),
+             helper.make_node("Cast", ["x"], ["xf"], to=TensorProto.FLOAT),
+             helper.make_node("Reshape", ["xf", "target64"], ["flat"]),
+             helper.make_node("Gemm", ["flat", "W"], ["y"], transB=1)]
+    inits = [_const("axes", [0], np.int64), _const("minus_one", [-1], np.int64), _const("W", w)]
+    _agrees(_save(tmp_path, nodes, inits, ["batch", 1, N_IN]), lambda x: x @ w.T.astype(np.float64))
+
+
 @pytest.mark.parametrize("op", ["Tanh", "Sigmoid"])
 def test_unsupported_op_names_op_and_node(tmp_path, op):
     nodes = [helper.make_node(op, ["x"], ["t"], name="squash"), helper.make_node("Gemm", ["t", "W"], ["y"])]
