@@ -1,0 +1,88 @@
+"""Training throughput of every method in env steps/s, ppo_crop / ppo, and stable-baselines3's PPO as the peer.
+
+Every trainer runs the same number of env steps from scratch with the same PPO hyper-parameters (the TrainConfig
+defaults: 4 envs x 128 steps, 4 epochs x 4 minibatches, actor and critic 64-64 ReLU), in rounds whose order
+alternates, so that a ratio compares runs measured side by side on this shared machine. stable-baselines3 is an
+optional dependency (``pip install -e ".[bench]"``); without it the peer is skipped.
+
+    python benchmarks/bench_train.py [--env crop_verify/FixedObstacles-v0] [--steps 20480] [--rounds 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from crop_verify.rl import METHODS, TrainConfig, train
+
+
+def time_method(env: str, method: str, steps: int, samples: int, seed: int) -> float:
+    """Env steps/s of one run of ``method`` from scratch (wall time of ``train``: rollouts, penalties, updates)."""
+    config = TrainConfig(env=env, method=method, steps=steps, seed=seed, samples=samples,
+                         checkpoint_every=10 ** 9)
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        train(config, Path(tmp) / "run", progress=False)
+        return config.num_updates * config.batch_size / (time.perf_counter() - start)
+
+
+def time_sb3(env: str, steps: int, seed: int) -> float | None:
+    """Env steps/s of stable-baselines3's PPO with the same hyper-parameters, or None when it is not installed."""
+    try:
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.env_util import make_vec_env
+    except ImportError:
+        return None
+    import crop_verify.envs  # noqa: F401  (registers the environments)
+
+    c = TrainConfig(env=env)
+    venv = make_vec_env(env, n_envs=c.num_envs, seed=seed)
+    model = PPO("MlpPolicy", venv, n_steps=c.num_steps, batch_size=c.batch_size // c.num_minibatches,
+                n_epochs=c.update_epochs, learning_rate=lambda progress: c.learning_rate * progress, gamma=c.gamma,
+                gae_lambda=c.gae_lambda, clip_range=c.clip_coef, ent_coef=c.ent_coef, vf_coef=c.vf_coef,
+                max_grad_norm=c.max_grad_norm, seed=seed, device="cpu",
+                policy_kwargs={"net_arch": {"pi": list(c.hidden), "vf": list(c.hidden)},
+                               "activation_fn": torch.nn.ReLU})
+    start = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    rate = model.num_timesteps / (time.perf_counter() - start)
+    venv.close()
+    return rate
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="crop_verify/FixedObstacles-v0")
+    parser.add_argument("--steps", type=int, default=20_480)
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--samples", type=int, default=10_000, help="m, points per property (violation methods)")
+    parser.add_argument("--methods", default=",".join(METHODS))
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    names = args.methods.split(",") + ["sb3_ppo"]
+    rates: dict[str, list[float]] = {n: [] for n in names}
+    for r in range(args.rounds):
+        for name in names if r % 2 == 0 else names[::-1]:
+            rate = (time_sb3(args.env, args.steps, r) if name == "sb3_ppo"
+                    else time_method(args.env, name, args.steps, args.samples, r))
+            if rate is not None:
+                rates[name].append(rate)
+                print(f"round {r}: {name:14s} {rate:8.0f} steps/s", flush=True)
+    print(f"\n{args.env}, {args.steps} env steps from scratch, m = {args.samples}, median of {args.rounds} rounds")
+    print(f"{'method':14s} {'steps/s':>8s} {'time vs ppo':>12s}")
+    base = statistics.median(rates["ppo"]) if rates.get("ppo") else None
+    for name, values in rates.items():
+        if not values:
+            print(f"{name:14s} {'skipped (not installed)' if name == 'sb3_ppo' else 'not run'}")
+            continue
+        rate = statistics.median(values)
+        print(f"{name:14s} {rate:8.0f} {base / rate if base else float('nan'):11.2f}x")
+
+
+if __name__ == "__main__":
+    main()
