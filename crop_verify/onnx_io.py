@@ -3,8 +3,9 @@
 ``load_onnx`` interprets the graph symbolically: every tensor is either a constant or an affine function
 ``A h + c`` of the current base (the network input, or the output of the last ReLU). Affine nodes (Gemm,
 MatMul, Add/Sub/Mul/Div by constants, shape-only nodes) compose into the pending layer, Relu closes it, shape
-arithmetic on constants (Shape, Gather, Concat, Cast) is evaluated, and a final Softmax/LogSoftmax is dropped
-(it is monotone, so argmax and argmin are unchanged). External tensor data is read only from regular files
+arithmetic on constants (Shape, Gather, Concat, Cast) is evaluated, inference-mode Dropout and
+BatchNormalization are an identity and an affine map, and a final Softmax/LogSoftmax is dropped (it is
+monotone, so argmax and argmin are unchanged). External tensor data is read only from regular files
 inside the model's folder.
 """
 
@@ -259,6 +260,10 @@ def _apply(node: onnx.NodeProto, args: list, opset: int, label: str,
         layers.append((first.A, first.c))
         m = len(first.c)
         return _Affine(np.eye(m), np.zeros(m), first.shape, len(layers))
+    if op == "Dropout" and isinstance(first, _Affine) and len(node.output) == 1:
+        return first
+    if op == "BatchNormalization" and isinstance(first, _Affine) and len(node.output) == 1:
+        return _batch_norm(args, attrs, label)
     if op == "Gemm":
         return _gemm(args, attrs, label)
     if op == "MatMul":
@@ -300,6 +305,18 @@ def _arith(op: str, args: list, label: str) -> np.ndarray | _Affine:
             raise OnnxError(f"{label}: division by zero")
         k = 1.0 / k
     return _Affine(value.A * k[:, None], value.c * k, shape, value.base)
+
+
+def _batch_norm(args: list, attrs: dict, label: str) -> _Affine:
+    """Inference-mode batch normalisation over the features: ``scale * (x - mean) / sqrt(var + eps) + bias``."""
+    value, *params = args
+    m = len(value.c)
+    per_feature = all(isinstance(p, np.ndarray) and p.size == m for p in params)
+    if len(value.shape) < 2 or value.shape[1] != m or not per_feature:
+        raise OnnxError(f"{label}: only constant per-feature normalisation of a vector of shape (1, m) is supported")
+    scale, bias, mean, var = (p.reshape(-1) for p in params)
+    k = scale / np.sqrt(var + float(attrs.get("epsilon", 1e-5)))
+    return _Affine(value.A * k[:, None], (value.c - mean) * k + bias, value.shape, value.base)
 
 
 def _gemm(args: list, attrs: dict, label: str) -> _Affine:

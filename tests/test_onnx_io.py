@@ -146,6 +146,21 @@ def test_exporter_shape_arithmetic_view_batch_minus_one(tmp_path):
     _agrees(_save(tmp_path, nodes, inits, ["batch", 1, N_IN]), lambda x: x @ w.T.astype(np.float64))
 
 
+def test_inference_batch_norm_and_dropout(tmp_path):
+    rng = np.random.default_rng(9)
+    w = rng.normal(size=(N_OUT, N_IN)).astype(np.float32)
+    scale, bias, mean = (rng.normal(size=N_IN).astype(np.float32) for _ in range(3))
+    var = rng.uniform(0.5, 2.0, size=N_IN).astype(np.float32)
+    nodes = [helper.make_node("BatchNormalization", ["x", "s", "b", "m", "v"], ["n"], epsilon=1e-3),
+             helper.make_node("Dropout", ["n"], ["d"]), helper.make_node("Gemm", ["d", "W"], ["y"], transB=1)]
+    inits = [_const("s", scale), _const("b", bias), _const("m", mean), _const("v", var), _const("W", w)]
+
+    def reference(x):
+        return ((x - mean) / np.sqrt(var.astype(np.float64) + 1e-3) * scale + bias) @ w.T.astype(np.float64)
+
+    _agrees(_save(tmp_path, nodes, inits, ["batch", N_IN]), reference)
+
+
 @pytest.mark.parametrize("op", ["Tanh", "Sigmoid"])
 def test_unsupported_op_names_op_and_node(tmp_path, op):
     nodes = [helper.make_node(op, ["x"], ["t"], name="squash"), helper.make_node("Gemm", ["t", "W"], ["y"])]
