@@ -3,7 +3,8 @@
 One row per property: the certified interval ``[violation_lower_pct, violation_upper_pct]`` (percent of the box's
 volume where the decision is forbidden), ``violation_pct`` its midpoint, and the sampled estimate beside it, never
 mixed. Renderings round the certified lower bound (and the sampled interval's) down and the upper bound up, so a
-printed interval still contains the computed one. Also the witnesses document (``crop-verify/witnesses``) written by ``--witnesses``.
+printed interval still contains the computed one. Also the witnesses document (``crop-verify/witnesses``)
+written by ``--witnesses``.
 """
 
 from __future__ import annotations
