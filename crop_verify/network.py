@@ -68,8 +68,8 @@ class Network:
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             lin = torch.nn.Linear(w.shape[1], w.shape[0], dtype=dtype)
             with torch.no_grad():
-                lin.weight.copy_(torch.from_numpy(w))
-                lin.bias.copy_(torch.from_numpy(b))
+                lin.weight.copy_(torch.tensor(w))
+                lin.bias.copy_(torch.tensor(b))
             layers.append(lin)
             if i < len(self.weights) - 1:
                 layers.append(torch.nn.ReLU())
