@@ -1,9 +1,10 @@
 """Speed of the navigation environments with random actions: steps/s in one process and in an 8-env SyncVectorEnv,
 the share of a step spent on ray casting, physics and the rest, and the numpy lidar against pymunk segment queries.
-The reference, measured in the same run, is a bare pymunk loop (one disc in a walled box, one space.step and 21
-segment queries per step, no gymnasium), so the ratios survive a noisy shared machine.
+Rates are per second of this process's CPU time (``time.process_time``), which a shared machine disturbs far less
+than wall time; the reference, measured right before each env, is a bare pymunk loop (one disc in a walled box, one
+space.step and 21 segment queries per step, no gymnasium).
 
-    python benchmarks/bench_envs.py [--steps 30000]
+    python benchmarks/bench_envs.py [--steps 30000] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -30,14 +31,14 @@ def reference(steps: int) -> float:
     space.add(body, pymunk.Circle(body, 0.105))
     rays = [(2.0 + 3.5 * np.cos(a), 2.0 + 3.5 * np.sin(a)) for a in np.linspace(-np.pi, np.pi, 21)]
     everything = pymunk.ShapeFilter()
-    t = time.perf_counter()
+    t = time.process_time()
     for i in range(steps):
         body.velocity = (0.01 * (i % 3 - 1), 0.0)
         space.step(0.1)
         x, y = body.position
         for end in rays:
             space.segment_query_first((x, y), end, 0.0, everything)
-    return steps / (time.perf_counter() - t)
+    return steps / (time.process_time() - t)
 
 
 def single(env_id: str, steps: int) -> float:
@@ -45,12 +46,12 @@ def single(env_id: str, steps: int) -> float:
     env = gym.make(env_id)
     env.reset(seed=0)
     actions = np.random.default_rng(0).integers(6, size=steps)
-    t = time.perf_counter()
+    t = time.process_time()
     for a in actions:
         _, _, terminated, truncated, _ = env.step(a)
         if terminated or truncated:
             env.reset()
-    return steps / (time.perf_counter() - t)
+    return steps / (time.process_time() - t)
 
 
 def vector(env_id: str, steps: int, n: int = 8) -> float:
@@ -58,10 +59,10 @@ def vector(env_id: str, steps: int, n: int = 8) -> float:
     envs = gym.vector.SyncVectorEnv([lambda: gym.make(env_id) for _ in range(n)])
     envs.reset(seed=0)
     actions = np.random.default_rng(0).integers(6, size=(steps // n, n))
-    t = time.perf_counter()
+    t = time.process_time()
     for a in actions:
         envs.step(a)
-    rate = len(actions) * n / (time.perf_counter() - t)
+    rate = len(actions) * n / (time.process_time() - t)
     envs.close()
     return rate
 
@@ -74,9 +75,9 @@ def breakdown(env_id: str, steps: int) -> dict[str, float]:
 
     def timed(name: str, fn: Callable) -> Callable:
         def wrapper(*args):
-            t = time.perf_counter()
+            t = time.process_time()
             out = fn(*args)
-            spent[name] += time.perf_counter() - t
+            spent[name] += time.process_time() - t
             return out
 
         return wrapper
@@ -88,9 +89,9 @@ def breakdown(env_id: str, steps: int) -> dict[str, float]:
     actions = np.random.default_rng(0).integers(6, size=steps)
     total = 0.0
     for a in actions:
-        t = time.perf_counter()
+        t = time.process_time()
         _, _, terminated, truncated, _ = env.step(a)
-        total += time.perf_counter() - t
+        total += time.process_time() - t
         if terminated or truncated:
             spent_before = dict(spent)
             env.reset()
@@ -110,34 +111,38 @@ def lidar_methods(env_id: str, calls: int) -> tuple[float, float, float]:
         env.step(int(rng.integers(6)))
         x, y = env.robot.position
         poses.append((x, y, env.robot.angle))
-    t = time.perf_counter()
+    t = time.process_time()
     for _ in range(calls):
         env._lidar()
-    numpy_us = 1e6 * (time.perf_counter() - t) / calls
+    numpy_us = 1e6 * (time.process_time() - t) / calls
     x, y, a = poses[-1]
-    t = time.perf_counter()
+    t = time.process_time()
     for _ in range(calls):
         pymunk_lidar(env.space, x, y, a)
-    pymunk_us = 1e6 * (time.perf_counter() - t) / calls
+    pymunk_us = 1e6 * (time.process_time() - t) / calls
     return numpy_us, pymunk_us, float(np.abs(env._lidar() - pymunk_lidar(env.space, x, y, a)).max())
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=30000)
+    parser.add_argument("--repeat", type=int, default=3, help="best of this many runs for every figure")
     args = parser.parse_args()
-    ref = reference(args.steps)
-    print(f"reference: bare pymunk loop with 21 segment queries: {ref:.0f} steps/s\n")
-    print(f"{'env':34s} {'1 env/s':>9s} {'x ref':>6s} {'8-env sync/s':>13s}  per step (us): rays / physics / rest")
+    n, r = args.steps, range(args.repeat)
+    print("steps per CPU second, random actions, best of each; 'x ref': the 1-env rate over the bare pymunk loop")
+    print("measured right before it; per step (us): ray casting / physics (cylinders and sub-steps) / the rest\n")
+    print(f"{'env':34s} {'ref/s':>7s} {'1 env/s':>8s} {'x ref':>6s} {'8-env sync/s':>13s}  rays / physics / rest (us)")
     for env_id in ENV_IDS:
-        parts = breakdown(env_id, args.steps)
+        ref = max(reference(n) for _ in r)
+        rate = max(single(env_id, n) for _ in r)
+        vec = max(vector(env_id, n) for _ in r)
+        parts = min((breakdown(env_id, n) for _ in r), key=lambda p: sum(p.values()))
         total = sum(parts.values())
         shares = " / ".join(f"{v:5.1f} ({100 * v / total:3.0f} %)" for v in parts.values())
-        rate = single(env_id, args.steps)
-        print(f"{env_id:34s} {rate:9.0f} {rate / ref:6.2f} {vector(env_id, args.steps):13.0f}  {shares}")
+        print(f"{env_id:34s} {ref:7.0f} {rate:8.0f} {rate / ref:6.2f} {vec:13.0f}  {shares}")
     print("\nlidar per 21-ray scan (us): numpy / pymunk segment_query_first, ratio, max |difference| (m)")
     for env_id in ENV_IDS:
-        numpy_us, pymunk_us, diff = lidar_methods(env_id, 5000)
+        numpy_us, pymunk_us, diff = min((lidar_methods(env_id, 5000) for _ in r), key=lambda t: t[0])
         print(f"{env_id:34s} {numpy_us:6.1f} / {pymunk_us:6.1f}  {pymunk_us / numpy_us:4.2f}x  {diff:.1e}")
 
 
