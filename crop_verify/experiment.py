@@ -35,7 +35,7 @@ ENVS = ("crop_verify/FixedObstacles-v0", "crop_verify/DynamicObstacles-v0", "cro
 BOUNDS = ("ibp", "crown")
 EXPERIMENT_FILE = "experiment.json"
 SUMMARY_FILE = "summary.json"
-TRAIN_COMMAND = (sys.executable, "-m", "crop_verify", "train")
+TRAIN_COMMAND = (sys.executable, "-m", "crop_verify", "train", "--quiet")
 POST_COMMAND = (sys.executable, "-m", "crop_verify.experiment")
 POST_STEPS = {"verify": "verification.json", "evaluate": "evaluation.json"}
 

@@ -196,11 +196,12 @@ class Table:
 
 
 def _bold_best(cells: list[Stat], higher: bool) -> list[Stat]:
-    means = [c.mean if c.values else math.nan for c in cells]
-    if all(math.isnan(m) for m in means):
+    """Bold the best mean (every cell that ties it), unless all cells tie."""
+    means = [c.mean for c in cells if c.values]
+    if len(set(means)) < 2:
         return cells
-    best = np.nanargmax(means) if higher else np.nanargmin(means)
-    return [Stat(c.values, c.width, i == best) for i, c in enumerate(cells)]
+    best = max(means) if higher else min(means)
+    return [Stat(c.values, c.width, bool(c.values) and c.mean == best) for c in cells]
 
 
 # ---------------------------------------------------------------- the numbers
@@ -736,7 +737,9 @@ def _figures(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[s
     panels = curve_panels(runs, envs, methods, list(TRAIN_METRICS), window)
     if panels:
         caption = (f"Mean over seeds (line) and ± one std (band) vs env steps; each seed smoothed by a trailing "
-                   f"mean of {window} updates; dashed: LPPO's cost limit.")
+                   f"mean of {window} updates; dashed: LPPO's cost limit. Violation: each method's training "
+                   "violation (ppo_violation: the hard-coded properties; the others: CROP's collected properties, "
+                   "logged for ppo, ppo_cost and lppo only with the trainer's --monitor-violation).")
         limits = {(e, "mean_episode_cost"): (x, f"lppo cost limit {fmt(x)}") for e, x in cost_limits.items()
                   if "lppo" in methods}
         fig = plots.curves(panels, envs, list(TRAIN_METRICS), methods, labels, TRAIN_METRICS, "env steps", COLOURS,
