@@ -1,0 +1,362 @@
+"""Bound rules: interval (IBP) and CROWN-style linear bounds on batches of boxes, and half-space volumes.
+
+Everything here works on a ``BoundNet``: a ``Network`` with a spec matrix folded into its last layer and the
+input box mapped onto the unit cube of its free dimensions, in float64 torch tensors. A batch of boxes is a pair
+``lower, upper`` of shape (B, d) inside [0, 1]^d. The bounds are sound up to ``BoundNet.delta``, a margin that
+exceeds the floating-point error of every computation here (docs/verifier.md gives the argument); callers decide
+a sign only when a bound clears it. The branch-and-bound driver that uses these rules lives in ``verify.py``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from crop_verify.network import Network
+
+UNIT = 2.0 ** -53  # unit roundoff of float64
+DTYPE = torch.float64
+
+
+@dataclass(frozen=True)
+class BoundNet:
+    """A network over unit coordinates ``u`` in [0, 1]^d: ``x = x0 + P u`` folded into the first layer.
+
+    ``free`` are the input dimensions that ``u`` spans (width > 0 and used by the first layer); the others are
+    fixed at ``x0``. The last layer computes the spec rows. ``delta`` bounds the floating-point error of any
+    bound computed on a sub-box of the unit cube.
+    """
+
+    weights: tuple[Tensor, ...]
+    biases: tuple[Tensor, ...]
+    abs_weights: tuple[Tensor, ...]
+    interval_weights: tuple[Tensor, ...]
+    interval_biases: tuple[Tensor, ...]
+    free: np.ndarray
+    x0: np.ndarray
+    width: np.ndarray
+    delta: float
+
+    @classmethod
+    def from_network(cls, net: Network, lower: np.ndarray, upper: np.ndarray,
+                     spec: np.ndarray | None = None) -> BoundNet:
+        """Fold the box ``[lower, upper]`` (input space) and the spec rows (``spec @ outputs``) into ``net``."""
+        lower = np.asarray(lower, dtype=np.float64).reshape(-1)
+        upper = np.asarray(upper, dtype=np.float64).reshape(-1)
+        if lower.shape != upper.shape or lower.shape[0] != net.input_size or np.any(lower > upper):
+            raise ValueError(f"box of {lower.shape[0]} inputs does not fit a network of {net.input_size} inputs")
+        width = upper - lower
+        free = np.flatnonzero((width > 0) & np.any(net.weights[0] != 0, axis=0))
+        weights = [np.array(w) for w in net.weights]
+        biases = [np.array(b) for b in net.biases]
+        biases[0] = biases[0] + weights[0] @ lower
+        weights[0] = weights[0][:, free] * width[free]
+        if spec is not None:
+            spec = np.asarray(spec, dtype=np.float64).reshape(-1, net.output_size)
+            biases[-1] = spec @ biases[-1]
+            weights[-1] = spec @ weights[-1]
+        magnitude = max(_magnitude(net.weights, net.biases, np.maximum(np.abs(lower), np.abs(upper)), spec),
+                        _magnitude(weights, biases, np.ones(len(free))))
+        layers = len(weights)
+        widest = max(w.shape[0] for w in weights) + max(w.shape[1] for w in weights)
+        delta = 1024.0 * layers * 2.0 ** layers * (widest + 3) * 2 * UNIT * magnitude
+        ws = tuple(torch.from_numpy(np.ascontiguousarray(w)) for w in weights)
+        bs = tuple(torch.from_numpy(b) for b in biases)
+        interval = tuple(torch.cat([torch.cat([w.clamp(min=0).T, w.clamp(max=0).T], 1),
+                                    torch.cat([w.clamp(max=0).T, w.clamp(min=0).T], 1)]) for w in ws)
+        return cls(ws, bs, tuple(w.abs() for w in ws), interval, tuple(torch.cat([b, b]) for b in bs),
+                   free, lower, width, float(delta))
+
+    @property
+    def input_size(self) -> int:
+        return self.weights[0].shape[1]
+
+    @property
+    def output_size(self) -> int:
+        return self.weights[-1].shape[0]
+
+    def to_input(self, u: np.ndarray) -> np.ndarray:
+        """Input-space points (..., n) of unit coordinates ``u`` (..., d); fixed dimensions at ``x0``."""
+        u = np.asarray(u, dtype=np.float64)
+        x = np.broadcast_to(self.x0, (*u.shape[:-1], self.x0.shape[0])).copy()
+        x[..., self.free] = self.x0[self.free] + self.width[self.free] * u
+        return x
+
+    def forward(self, u: Tensor) -> Tensor:
+        """Spec rows at unit points ``u`` (N, d): the plain float64 forward pass, for tests."""
+        h = u
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = h @ w.T + b
+            if i < len(self.weights) - 1:
+                h = h.clamp(min=0)
+        return h
+
+
+def _magnitude(weights, biases, x_abs: np.ndarray, spec: np.ndarray | None = None) -> float:
+    """Largest entry of the absolute-value network at ``x_abs``: bounds every term of every bound computation."""
+    m = np.asarray(x_abs, dtype=np.float64)
+    for w, b in zip(weights, biases):
+        m = np.abs(w) @ m + np.abs(b)
+    if spec is not None:
+        m = np.abs(spec) @ m
+    return float(m.max(initial=0.0))
+
+
+@dataclass(frozen=True)
+class IntervalBounds:
+    """Bounds on a batch of B boxes: spec rows ``lower <= f <= upper`` (B, m), pre-activations per hidden layer."""
+
+    lower: Tensor
+    upper: Tensor
+    pre_lower: tuple[Tensor, ...]
+    pre_upper: tuple[Tensor, ...]
+
+
+@dataclass(frozen=True)
+class LinearBounds(IntervalBounds):
+    """CROWN bounds: also linear functions ``lower_A u + lower_c <= f(u) <= upper_A u + upper_c`` on each box.
+
+    ``lower_A``/``upper_A`` are (B, m, d), ``lower_c``/``upper_c`` (B, m). For the branching heuristics:
+    ``pre_spread[k]`` (B, n_k, d) is |input coefficient| x box radius of the lower bound of each pre-activation
+    of hidden layer ``k`` (how much each input dimension widens it), except ``pre_spread[0]``, which is None: it
+    is ``|W_0| x radius``, cheaper to apply than to store; ``relu_coef[k]`` (B, 2m, n_k) the
+    coefficient with which each ReLU of layer ``k`` enters the bound of each spec row (rows ``0..m-1`` from the
+    lower bounds, ``m..2m-1`` from the upper bounds, negated); ``gap[k]`` (B, n_k) the height of each ReLU's
+    triangle relaxation (0 for stable ReLUs).
+    """
+
+    lower_A: Tensor
+    lower_c: Tensor
+    upper_A: Tensor
+    upper_c: Tensor
+    pre_spread: tuple[Tensor | None, ...]
+    relu_coef: tuple[Tensor, ...]
+    gap: tuple[Tensor, ...]
+
+
+def ibp(net: BoundNet, lower: Tensor, upper: Tensor) -> IntervalBounds:
+    """Interval bound propagation: ``[lo, hi] @ [[W+, W-], [W-, W+]]^T + b`` gives both ends in one product."""
+    bounds = torch.cat([lower, upper], dim=1)
+    pre_lower, pre_upper = [], []
+    last = len(net.weights) - 1
+    for i, (mat, bias) in enumerate(zip(net.interval_weights, net.interval_biases)):
+        z = torch.addmm(bias, bounds, mat)
+        n = z.shape[1] // 2
+        if i == last:
+            return IntervalBounds(z[:, :n], z[:, n:], tuple(pre_lower), tuple(pre_upper))
+        pre_lower.append(z[:, :n])
+        pre_upper.append(z[:, n:])
+        bounds = z.clamp(min=0)
+    raise AssertionError("unreachable")
+
+
+def relaxation(lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """ReLU relaxation on [lo, hi]: ``alpha z <= relu(z) <= s z + t``; adaptive lower slope (1 iff hi >= -lo)."""
+    unstable = (lo < 0) & (hi > 0)
+    alpha = (hi + lo >= 0).to(lo.dtype)
+    s = torch.where(unstable, hi / torch.where(unstable, hi - lo, 1.0), (lo >= 0).to(lo.dtype))
+    t = torch.where(unstable, -s * lo, 0.0)
+    return alpha, s, t
+
+
+def _first_layer_rows(net: BoundNet, relax: tuple[Tensor, Tensor, Tensor], zc0: Tensor, radius: Tensor
+                      ) -> tuple[Tensor, Tensor, Tensor]:
+    """Lower and upper CROWN bounds (R, B) of the pre-activations of layer 1, and their spread (R, B, d).
+
+    With ``p = (alpha+s)/2``, ``q = (alpha-s)/2``: ``W+ diag(alpha) + W- diag(s) = W diag(p) + |W| diag(q)``, so two
+    plain matrix products by row-scaled copies of the first layer give the lower and the upper coefficients
+    (``P + Q`` and ``P - Q``), already multiplied by the box radius for concretisation.
+    """
+    alpha, s, t = relax
+    w, aw, b = net.weights[1], net.abs_weights[1], net.biases[1]
+    p, q = (alpha + s) / 2, (alpha - s) / 2
+    n0, batch, d = p.shape[1], p.shape[0], radius.shape[1]
+    wr = net.weights[0].unsqueeze(1) * radius.unsqueeze(0)
+    big_p = (w @ (p.T.contiguous().unsqueeze(-1) * wr).view(n0, -1)).view(-1, batch, d)
+    big_q = (aw @ (q.T.contiguous().unsqueeze(-1) * wr).view(n0, -1)).view(-1, batch, d)
+    base = b.unsqueeze(1) + w @ (p * zc0).T
+    qz = aw @ (q * zc0).T
+    lower_coef = big_p.add_(big_q)
+    upper_coef = big_q.mul_(-2).add_(lower_coef)
+    spread = lower_coef.abs_()
+    lower = base + qz + w.clamp(max=0) @ t.T - spread.sum(-1)
+    upper = base - qz + w.clamp(min=0) @ t.T + upper_coef.abs_().sum(-1)
+    return lower, upper, spread
+
+
+def _back_to_first(net: BoundNet, k: int, relax: list[tuple[Tensor, Tensor, Tensor]], keep_relu: bool
+                   ) -> tuple[Tensor, Tensor, list[Tensor]]:
+    """Linear lower bounds of the rows ``[W_k; -W_k]`` (upper bounds are minus the second half), k >= 1.
+
+    Back-substitutes through the relaxed ReLUs of layers ``k-1 .. 0``. Returns the coefficient on the
+    pre-activations of layer 0 (2R, B, n_0), the offset (2R, B) without layer 0's bias, and, if ``keep_relu``,
+    the coefficient at each ReLU (2R, B, n_j), layer 0 first.
+    """
+    w, b = net.weights[k], net.biases[k]
+    alpha, s, t = relax[k - 1]
+    relu_coefs: list[Tensor] = []
+    if keep_relu or k == 1:
+        rows = torch.cat([w, -w]).unsqueeze(1)
+        coef = rows * torch.where(rows >= 0, alpha, s)
+        offset = torch.cat([b, -b]).unsqueeze(1) + rows.squeeze(1).clamp(max=0) @ t.T
+        relu_coefs.append(rows.expand(-1, alpha.shape[0], -1))
+        if k > 1:
+            offset = offset + coef @ net.biases[k - 1]
+            coef = coef @ net.weights[k - 1]
+    else:
+        w_prev = net.weights[k - 1]
+        p, q = (alpha + s) / 2, (alpha - s) / 2
+        n, batch, n_prev = w_prev.shape[0], alpha.shape[0], w_prev.shape[1]
+        big_p = (w @ (p.T.unsqueeze(-1) * w_prev.unsqueeze(1)).reshape(n, -1)).view(-1, batch, n_prev)
+        big_q = (net.abs_weights[k] @ (q.T.unsqueeze(-1) * w_prev.unsqueeze(1)).reshape(n, -1)).view(-1, batch, n_prev)
+        coef = torch.cat([big_p + big_q, big_q - big_p])
+        op, oq = w @ (p * net.biases[k - 1]).T, net.abs_weights[k] @ (q * net.biases[k - 1]).T
+        offset = torch.cat([b.unsqueeze(1) + op + oq + w.clamp(max=0) @ t.T,
+                            -b.unsqueeze(1) - op + oq - w.clamp(min=0) @ t.T])
+    for j in range(k - 2, -1, -1):
+        alpha, s, t = relax[j]
+        if keep_relu:
+            relu_coefs.append(coef)
+        neg = coef.clamp(max=0)
+        offset = offset + torch.einsum("rbn,bn->rb", neg, t)
+        coef = coef * alpha + neg * (s - alpha)
+        if j:
+            offset = offset + coef @ net.biases[j]
+            coef = (coef.reshape(-1, coef.shape[-1]) @ net.weights[j]).view(coef.shape[0], coef.shape[1], -1)
+    return coef, offset, relu_coefs[::-1]
+
+
+def crown(net: BoundNet, lower: Tensor, upper: Tensor) -> LinearBounds:
+    """CROWN bounds on a batch of boxes, with every intermediate layer bounded by CROWN too (and by IBP)."""
+    center, radius = (lower + upper) / 2, (upper - lower) / 2
+    batch, d = lower.shape
+    last = len(net.weights) - 1
+    w0, b0 = net.weights[0], net.biases[0]
+    zc0, zr0 = torch.addmm(b0, center, w0.T), radius @ net.abs_weights[0].T
+    if last == 0:
+        return LinearBounds(zc0 - zr0, zc0 + zr0, (), (), w0.expand(batch, -1, -1), b0.expand(batch, -1),
+                            w0.expand(batch, -1, -1), b0.expand(batch, -1), (), (), ())
+    pre_lower, pre_upper = [zc0 - zr0], [zc0 + zr0]
+    spreads: list[Tensor | None] = [None]
+    relax = [relaxation(pre_lower[0], pre_upper[0])]
+    for k in range(1, last):
+        if k == 1:
+            lo, hi, spread = _first_layer_rows(net, relax[0], zc0, radius)
+        else:
+            coef, offset, _ = _back_to_first(net, k, relax, keep_relu=False)
+            x = (coef.reshape(-1, coef.shape[-1]) @ w0).view(coef.shape[0], batch, d).mul_(radius)
+            bound = offset + torch.einsum("rbn,bn->rb", coef, zc0)
+            n = net.weights[k].shape[0]
+            spread = x[:n].abs_()
+            lo = bound[:n] - spread.sum(-1)
+            hi = -(bound[n:] - x[n:].abs().sum(-1))
+        a_lo, a_hi = pre_lower[-1].clamp(min=0), pre_upper[-1].clamp(min=0)
+        ic = torch.addmm(net.biases[k], (a_lo + a_hi) / 2, net.weights[k].T)
+        ir = ((a_hi - a_lo) / 2) @ net.abs_weights[k].T
+        pre_lower.append(torch.maximum(lo.T, ic - ir))
+        pre_upper.append(torch.minimum(hi.T, ic + ir))
+        spreads.append(spread.transpose(0, 1))
+        relax.append(relaxation(pre_lower[-1], pre_upper[-1]))
+    coef, offset, relu_coef = _back_to_first(net, last, relax, keep_relu=True)
+    offset = offset + coef @ b0
+    coef = (coef.reshape(-1, coef.shape[-1]) @ w0).view(coef.shape[0], batch, d)
+    bound = offset + torch.einsum("rbd,bd->rb", coef, center) - torch.einsum("rbd,bd->rb", coef.abs(), radius)
+    m = net.weights[last].shape[0]
+    a_lo, a_hi = pre_lower[-1].clamp(min=0), pre_upper[-1].clamp(min=0)
+    ic = torch.addmm(net.biases[last], (a_lo + a_hi) / 2, net.weights[last].T)
+    ir = ((a_hi - a_lo) / 2) @ net.abs_weights[last].T
+    return LinearBounds(
+        lower=torch.maximum(bound[:m].T, ic - ir), upper=torch.minimum(-bound[m:].T, ic + ir),
+        pre_lower=tuple(pre_lower), pre_upper=tuple(pre_upper),
+        lower_A=coef[:m].transpose(0, 1), lower_c=offset[:m].T,
+        upper_A=-coef[m:].transpose(0, 1), upper_c=-offset[m:].T,
+        pre_spread=tuple(spreads), relu_coef=tuple(c.transpose(0, 1) for c in relu_coef),
+        gap=tuple(r[2] for r in relax))
+
+
+def sensitivity(net: BoundNet, pre_upper: tuple[Tensor, ...]) -> Tensor:
+    """Upper bounds (B, m, d) on |d f_r / d u_j| over each box, from IBP's pre-activation bounds (dead ReLUs cut)."""
+    coef = net.abs_weights[-1].unsqueeze(0)
+    for j in range(len(pre_upper) - 1, -1, -1):
+        coef = (coef * (pre_upper[j] > 0).to(coef.dtype).unsqueeze(1)) @ net.abs_weights[j]
+    return coef.expand(pre_upper[0].shape[0] if pre_upper else 1, -1, -1)
+
+
+_FACTORIALS = torch.tensor([float(math.factorial(i)) for i in range(19)], dtype=DTYPE)
+
+
+@lru_cache(maxsize=16)
+def _subsets(k: int) -> tuple[Tensor, Tensor]:
+    """All subsets of k dimensions: membership (2^k, k) as float64 and the inclusion-exclusion signs (2^k,)."""
+    members = torch.tensor([[(s >> j) & 1 for j in range(k)] for s in range(1 << k)], dtype=DTYPE)
+    return members, 1.0 - 2.0 * (members.sum(-1) % 2)
+
+
+def _uniform_sum_tail(a: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
+    """Rigorous bounds on P(sum_j a_j t_j >= tau), t uniform on [0,1]^k, for a (N, k) sorted descending, a_0 = 1.
+
+    Inclusion-exclusion over the 2^k vertices, evaluated at ``min(tau, sum a - tau)`` (the distribution is
+    symmetric) to limit cancellation, with an explicit bound on the rounding error of the alternating sum.
+    Zero coefficients are left out (their subsets get weight 0); rows without any give [0, 1].
+    """
+    k = a.shape[1]
+    members, signs = _subsets(k)
+    active = a > 0
+    kr = active.sum(-1).to(DTYPE)
+    total = a.sum(-1)
+    sym = tau > total / 2
+    tp = torch.where(sym, total - tau, tau).clamp(min=-1.0)
+    corner = a @ members.T
+    valid = ((~active).to(DTYPE) @ members.T) == 0
+    x = (tp.unsqueeze(-1) - corner).clamp(min=0)
+    terms = torch.where(valid, x.pow(kr.unsqueeze(-1)) * signs, 0.0)
+    denom = _FACTORIALS[kr.long()] * torch.where(active, a, 1.0).prod(-1)
+    cdf = terms.sum(-1) / denom
+    e = (2 * k + 8) * UNIT * (tp.abs() + total)
+    top = tp.clamp(min=0) + e
+    err = 2 * (2 ** k * kr * top.pow((kr - 1).clamp(min=0)) * e
+               + (4 ** k + 2 ** k * (kr + 1)) * UNIT * top.pow(kr)) / denom
+    err = err * (1 + 64 * UNIT) + 1e-300
+    c_lo, c_hi = (cdf - err).clamp(0, 1), (cdf + err).clamp(0, 1)
+    lo = torch.where(sym, c_lo, 1 - c_hi)
+    hi = torch.where(sym, c_hi, 1 - c_lo)
+    none = kr == 0
+    return torch.where(none, 0.0, lo), torch.where(none, 1.0, hi)
+
+
+def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 2, 4, 8)) -> tuple[Tensor, Tensor]:
+    """Rigorous bounds [lo, hi] on the share of the unit cube [0,1]^d where ``coef . t + offset >= 0``.
+
+    For each k in ``ks``, the k largest coefficients are handled exactly by inclusion-exclusion and the rest
+    are moved into an interval for the offset (sound by monotonicity); the tightest of the bounds is kept.
+    ``coef`` (N, d), ``offset`` (N,). Exact (up to rounding) when at most ``max(ks)`` coefficients are nonzero.
+    """
+    n, d = coef.shape
+    a = coef.abs()
+    tau = -(offset + coef.clamp(max=0).sum(-1))
+    total = a.sum(-1)
+    lo = (tau <= 0).to(DTYPE)
+    hi = (tau <= total * (1 + (d + 4) * 2 * UNIT)).to(DTYPE)
+    if d == 0 or n == 0:
+        return lo, hi
+    a_sorted = a.sort(dim=-1, descending=True).values
+    suffix = a_sorted.flip(-1).cumsum(-1).flip(-1) * (1 + (d + 4) * 2 * UNIT)
+    scale = torch.where(a_sorted[:, 0] > 0, a_sorted[:, 0], 1.0)
+    for k in sorted({min(k, d) for k in ks}):
+        rest = suffix[:, k] if k < d else torch.zeros_like(tau)
+        top = a_sorted[:, :k] / scale.unsqueeze(-1)
+        t_lo, _ = _uniform_sum_tail(top, tau / scale)
+        _, t_hi = _uniform_sum_tail(top, (tau - rest) / scale)
+        lo, hi = torch.maximum(lo, t_lo), torch.minimum(hi, t_hi)
+    return lo, hi
+
+
+def exact_share_possible(coef: Tensor, ks: tuple[int, ...] = (1, 2, 4, 8)) -> Tensor:
+    """Whether ``halfspace_share`` handles every nonzero coefficient of a row exactly (N,)."""
+    return (coef != 0).sum(-1) <= max(ks)
+

@@ -1,0 +1,531 @@
+"""Certified violation bounds: branch and bound over input boxes, anytime, with exact volume accounting.
+
+The property's box is mapped onto the unit cube of its free dimensions (``bounds.BoundNet``) and bisected at
+midpoints, each box on its own dimension, so every box is a dyadic box of volume exactly ``2^-depth``. The boxes
+with the most undecided volume are bounded first, in fixed-size chunks. A box is violating when some forbidden
+action certainly beats every allowed one, safe when every forbidden action is certainly beaten; an undecided box
+gets partial credit from the volumes of the half-spaces where its linear bounds are non-negative, which is exact
+where the network is affine on the box. Decided volume is counted exactly (integers per depth), partial credit
+in float64 rounded down, so the reported ``[lower_pct, upper_pct]`` always contains the true violation.
+docs/verifier.md describes the algorithm and the soundness argument.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from fractions import Fraction
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from crop_verify.bounds import DTYPE, UNIT, BoundNet, crown, exact_share_possible, halfspace_share, ibp, sensitivity
+from crop_verify.network import Network
+from crop_verify.properties import Property
+
+BOUNDS = ("ibp", "crown")
+BRANCHINGS = ("smart", "influence", "widest")
+STOPS = ("decided", "tolerance", "time", "interrupt")
+CHUNK = {"ibp": 16384, "crown": 512}  # boxes per bound call inside a step: sized for the CPU caches
+CLOSE_GAP = 1e-6  # an undecided box whose certified share is known to within this is not split further
+MIN_WIDTH = 2.0 ** -52  # narrower unit-coordinate sides are not split (keeps every midpoint exact)
+MAX_WITNESSES = 200_000
+EXACT_KS = (1, 2, 4, 8)  # half-space volume options where every ReLU is stable (the share can be exact)
+CHEAP_KS = (1, 2, 4)  # and elsewhere, where the linear bounds are loose anyway
+
+Progress = Callable[[float, float], None]
+
+
+@dataclass(frozen=True)
+class VerifyOptions:
+    """How to verify: bound rule, split-dimension rule and the anytime stop rules."""
+
+    bounds: str = "crown"
+    branching: str = "smart"
+    tolerance_pct: float = 0.01
+    time_limit: float = 60.0
+    batch_size: int = 4096
+    max_boxes: int = 2_000_000
+    witnesses: bool = False
+
+    def __post_init__(self) -> None:
+        if self.bounds not in BOUNDS:
+            raise ValueError(f"verify options: 'bounds' must be one of {list(BOUNDS)}, got {self.bounds!r}")
+        if self.branching not in BRANCHINGS:
+            raise ValueError(f"verify options: 'branching' must be one of {list(BRANCHINGS)}, got {self.branching!r}")
+        if not _real(self.tolerance_pct) or not 0 <= self.tolerance_pct <= 100:
+            raise ValueError(f"verify options: 'tolerance_pct' must be in [0, 100] percentage points, "
+                             f"got {self.tolerance_pct!r}")
+        if not _real(self.time_limit) or math.isnan(self.time_limit) or self.time_limit <= 0:
+            raise ValueError(f"verify options: 'time_limit' must be a positive number of seconds, "
+                             f"got {self.time_limit!r}")
+        for key, low in (("batch_size", 2), ("max_boxes", 1)):
+            value = getattr(self, key)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise ValueError(f"verify options: {key!r} must be an integer >= {low}, got {value!r}")
+        if self.max_boxes < self.batch_size:
+            raise ValueError(f"verify options: 'max_boxes' ({self.max_boxes}) must be at least 'batch_size' "
+                             f"({self.batch_size})")
+        if not isinstance(self.witnesses, bool):
+            raise ValueError(f"verify options: 'witnesses' must be true or false, got {self.witnesses!r}")
+
+
+def _real(value: object) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+
+
+@dataclass(frozen=True)
+class VerificationResult:
+    """Certified bounds on the violation percentage of one property, and how the search ended.
+
+    ``status`` is "exact" when no box is left undecided (``upper_pct - lower_pct`` is then rounding-level, at
+    most 1e-4 points), else "bounded". ``split_counts`` (n,) counts the splits per input dimension;
+    ``stats`` holds further counters (decided, closed, evicted and open boxes, largest depth).
+    """
+
+    name: str
+    lower_pct: float
+    upper_pct: float
+    status: str
+    stop: str
+    boxes: int
+    seconds: float
+    bounds: str
+    violating_boxes: np.ndarray | None = None
+    split_counts: np.ndarray | None = None
+    stats: Mapping[str, int] = field(default_factory=dict)
+
+
+def spec_matrix(num_outputs: int, forbidden: Iterable[int], decision: str = "argmax") -> np.ndarray:
+    """Rows ``y_k - y_j`` (k forbidden, j allowed), grouped by k: a point violates iff some group is all >= 0.
+
+    For ``argmin`` the outputs are negated. Shape (|F| * |not F|, num_outputs).
+    """
+    forbidden = sorted(set(int(a) for a in forbidden))
+    allowed = [j for j in range(num_outputs) if j not in forbidden]
+    sign = -1.0 if decision == "argmin" else 1.0
+    spec = np.zeros((len(forbidden) * len(allowed), num_outputs))
+    for g, k in enumerate(forbidden):
+        for i, j in enumerate(allowed):
+            spec[g * len(allowed) + i, k] += sign
+            spec[g * len(allowed) + i, j] -= sign
+    return spec
+
+
+class _Ledger:
+    """Certified volumes (shares of the box) as exact rationals.
+
+    Decided boxes are counted per depth (exact); partial credits are float sums rounded down by their error.
+    """
+
+    def __init__(self) -> None:
+        self.counts = {"violating": np.zeros(0, dtype=np.int64), "safe": np.zeros(0, dtype=np.int64)}
+        self.credit = {"violating": Fraction(0), "safe": Fraction(0)}
+
+    def add_boxes(self, kind: str, depth: np.ndarray) -> None:
+        if depth.size:
+            counts = np.bincount(depth)
+            old = self.counts[kind]
+            size = max(old.size, counts.size)
+            self.counts[kind] = np.pad(old, (0, size - old.size)) + np.pad(counts, (0, size - counts.size))
+
+    def add_credit(self, kind: str, value: np.ndarray) -> None:
+        self.credit[kind] += rounded_down_sum(value)
+
+    def total(self, kind: str, frontier: Fraction = Fraction(0)) -> Fraction:
+        counts = self.counts[kind]
+        top = counts.size - 1
+        exact = Fraction(sum(int(c) << (top - d) for d, c in enumerate(counts) if c), 1 << max(top, 0))
+        return exact + self.credit[kind] + frontier
+
+
+def rounded_down_sum(values: np.ndarray | Tensor) -> Fraction:
+    """A rational lower bound on the exact sum of non-negative floats (0 stays exactly 0)."""
+    values = values.numpy() if isinstance(values, Tensor) else np.asarray(values)
+    n = values.size
+    total = float(values.sum()) if n else 0.0
+    if total == 0:
+        return Fraction(0)
+    down = Fraction(total) * (1 - Fraction(2 * (n + 2), 2 ** 53)) - Fraction(n, 2 ** 1074)
+    return max(down, Fraction(0))
+
+
+def _pct(q: Fraction, up: bool) -> float:
+    """100 q as a float rounded outward."""
+    exact = 100 * q
+    value = float(exact)
+    if up and Fraction(value) < exact:
+        value = math.nextafter(value, math.inf)
+    if not up and Fraction(value) > exact:
+        value = math.nextafter(value, -math.inf)
+    return min(max(value, 0.0), 100.0)
+
+
+class _Frontier:
+    """The open boxes, in a pool of slots reused as boxes leave; the most undecided are taken first."""
+
+    def __init__(self, d: int, capacity: int, limit: int) -> None:
+        self.d, self.limit = d, limit
+        self.n = 0
+        self.free = torch.empty(0, dtype=torch.int64)
+        self._allocate(capacity)
+
+    def _allocate(self, capacity: int) -> None:
+        old = getattr(self, "lo", None)
+        fields = {"lo": (self.d,), "hi": (self.d,), "vlo": (), "vsafe": (), "prio": ()}
+        for name, shape in fields.items():
+            new = torch.zeros((capacity, *shape), dtype=DTYPE)
+            if old is not None:
+                new[: self.n] = getattr(self, name)[: self.n]
+            setattr(self, name, new)
+        for name in ("depth", "dim"):
+            new = torch.zeros(capacity, dtype=torch.int64)
+            if old is not None:
+                new[: self.n] = getattr(self, name)[: self.n]
+            setattr(self, name, new)
+        self.capacity = capacity
+
+    @property
+    def alive(self) -> int:
+        return self.n - self.free.numel()
+
+    def push(self, lo: Tensor, hi: Tensor, depth: Tensor, dim: Tensor, vlo: Tensor, vsafe: Tensor,
+             prio: Tensor) -> None:
+        k = lo.shape[0]
+        reuse = min(k, self.free.numel())
+        extra = k - reuse
+        if self.n + extra > self.capacity:
+            self._allocate(min(max(2 * self.capacity, self.n + extra), self.limit))
+        slots = torch.cat([self.free[:reuse], torch.arange(self.n, self.n + extra)])
+        self.free = self.free[reuse:]
+        self.n += extra
+        self.lo[slots], self.hi[slots], self.depth[slots], self.dim[slots] = lo, hi, depth, dim
+        self.vlo[slots], self.vsafe[slots], self.prio[slots] = vlo, vsafe, prio
+
+    def take(self, k: int, largest: bool = True) -> tuple[Tensor, ...]:
+        """Remove the k boxes of largest (or smallest) priority; returns lo, hi, depth, dim, vlo, vsafe."""
+        prio = self.prio[: self.n]
+        if not largest:
+            prio = torch.where(torch.isinf(prio), math.inf, prio)
+        idx = torch.topk(prio, k, largest=largest, sorted=False).indices
+        out = (self.lo[idx], self.hi[idx], self.depth[idx], self.dim[idx], self.vlo[idx], self.vsafe[idx])
+        self.vlo[idx] = 0.0
+        self.vsafe[idx] = 0.0
+        self.prio[idx] = -math.inf
+        self.free = torch.cat([self.free, idx])
+        return out
+
+    def credits(self) -> tuple[Fraction, Fraction]:
+        return rounded_down_sum(self.vlo[: self.n]), rounded_down_sum(self.vsafe[: self.n])
+
+
+@dataclass
+class _Assessment:
+    """What the driver needs to know about a batch of bounded boxes (all (B,) tensors)."""
+
+    verdict: Tensor  # 1 violating, 2 safe, 0 undecided
+    share_lo: Tensor
+    share_hi: Tensor
+    closable: Tensor
+    dim: Tensor
+    splittable: Tensor
+
+
+class _Search:
+    """One property's branch and bound."""
+
+    def __init__(self, net: BoundNet, groups: int, rows: int, options: VerifyOptions) -> None:
+        self.net, self.groups, self.rows, self.options = net, groups, rows, options
+        self.d = net.input_size
+        self.ledger = _Ledger()
+        self.frontier = _Frontier(self.d, min(options.max_boxes, 1 << 16), options.max_boxes)
+        self.root_width = torch.from_numpy(net.width[net.free].copy())
+        self.split_counts = torch.zeros(self.d, dtype=torch.int64)
+        self.boxes = 0
+        self.lower, self.upper = Fraction(0), Fraction(1)
+        self.complete = True
+        self.stats = {"violating_boxes": 0, "safe_boxes": 0, "closed_boxes": 0, "evicted_boxes": 0, "max_depth": 0}
+        self.witnesses: list[Tensor] = []
+        self.witnesses_dropped = 0
+
+    def start(self) -> None:
+        zeros = torch.zeros(1, self.d, dtype=DTYPE)
+        self._process(zeros, torch.ones(1, self.d, dtype=DTYPE), torch.zeros(1, dtype=torch.int64))
+
+    def step(self, most: int) -> None:
+        """Split up to ``most`` of the most undecided open boxes (at most half a batch) and bound the halves."""
+        options, frontier = self.options, self.frontier
+        k = max(1, min(frontier.alive, options.batch_size // 2, most))
+        overflow = frontier.alive + k - options.max_boxes
+        if overflow > 0:
+            self._evict(overflow)
+            k = min(frontier.alive, k)
+        lo, hi, depth, dim, _, _ = frontier.take(k)
+        rows = torch.arange(k)
+        mid = (lo[rows, dim] + hi[rows, dim]) / 2
+        left_hi, right_lo = hi.clone(), lo.clone()
+        left_hi[rows, dim] = mid
+        right_lo[rows, dim] = mid
+        self.split_counts += torch.bincount(dim, minlength=self.d)
+        self._process(torch.cat([lo, right_lo]), torch.cat([left_hi, hi]), torch.cat([depth, depth]) + 1)
+
+    def _evict(self, count: int) -> None:
+        """Close the least undecided open boxes at their partial credit (the frontier is at its cap)."""
+        _, _, _, _, vlo, vsafe = self.frontier.take(count, largest=False)
+        self.ledger.add_credit("violating", vlo)
+        self.ledger.add_credit("safe", vsafe)
+        self.stats["evicted_boxes"] += count
+        self.complete = False
+
+    def _process(self, lo: Tensor, hi: Tensor, depth: Tensor) -> None:
+        chunk = CHUNK[self.options.bounds]
+        parts = [self._assess(lo[i:i + chunk], hi[i:i + chunk]) for i in range(0, lo.shape[0], chunk)]
+        a = _Assessment(*(torch.cat([getattr(p, f) for p in parts]) for f in _Assessment.__dataclass_fields__))
+        self.boxes += lo.shape[0]
+        self.stats["max_depth"] = max(self.stats["max_depth"], int(depth.max()))
+        depth_np = depth.numpy()
+        violating, safe = a.verdict == 1, a.verdict == 2
+        self.ledger.add_boxes("violating", depth_np[violating.numpy()])
+        self.ledger.add_boxes("safe", depth_np[safe.numpy()])
+        self.stats["violating_boxes"] += int(violating.sum())
+        self.stats["safe_boxes"] += int(safe.sum())
+        if self.options.witnesses and violating.any():
+            self._keep_witnesses(lo[violating], hi[violating])
+        undecided = a.verdict == 0
+        scale = torch.ldexp(torch.ones_like(a.share_lo), -depth)
+        vlo, vsafe = a.share_lo * scale, (1 - a.share_hi) * scale
+        close = undecided & (a.closable | ~a.splittable)
+        if close.any():
+            self.ledger.add_credit("violating", vlo[close])
+            self.ledger.add_credit("safe", vsafe[close])
+            self.stats["closed_boxes"] += int(close.sum())
+            if bool((~a.splittable[close] & (a.share_hi - a.share_lo > CLOSE_GAP)[close]).any()):
+                self.complete = False
+        keep = undecided & ~close
+        if keep.any():
+            gap = (a.share_hi - a.share_lo)[keep]
+            prio = torch.log2(gap) - depth[keep].to(DTYPE)
+            self.frontier.push(lo[keep], hi[keep], depth[keep], a.dim[keep], vlo[keep], vsafe[keep], prio)
+        self._update()
+
+    def _keep_witnesses(self, lo: Tensor, hi: Tensor) -> None:
+        room = MAX_WITNESSES - sum(w.shape[0] for w in self.witnesses)
+        self.witnesses_dropped += max(0, lo.shape[0] - room)
+        if room > 0:
+            self.witnesses.append(torch.stack([lo[:room], hi[:room]], dim=1))
+
+    def _update(self) -> None:
+        """Recompute the certified bounds; keep the best seen (each one is sound, so their intersection is)."""
+        vlo, vsafe = self.frontier.credits()
+        lower = self.ledger.total("violating", vlo)
+        upper = 1 - self.ledger.total("safe", vsafe)
+        self.lower, self.upper = max(self.lower, lower), min(self.upper, upper)
+        if self.lower > self.upper:
+            raise RuntimeError(f"verifier: certified lower {float(self.lower)} exceeds upper {float(self.upper)}")
+
+    def _assess(self, lo: Tensor, hi: Tensor) -> _Assessment:
+        """Bound a chunk of boxes and classify them; shares, closability and split dimension for undecided ones."""
+        net, options = self.net, self.options
+        b = crown(net, lo, hi) if options.bounds == "crown" else ibp(net, lo, hi)
+        batch, groups, rows = lo.shape[0], self.groups, self.rows
+        row_true, row_false = b.lower >= net.delta, b.upper < -net.delta
+        t3, f3 = row_true.view(batch, groups, rows), row_false.view(batch, groups, rows)
+        group_false = f3.any(-1)
+        violating, safe = t3.all(-1).any(-1), group_false.all(-1)
+        undecided = ~(violating | safe)
+        need3 = undecided[:, None, None] & ~group_false[:, :, None] & ~t3 & ~f3
+        need = need3.reshape(batch, -1)
+        p_lo, p_hi = row_true.to(DTYPE), (~row_false).to(DTYPE)
+        width = hi - lo
+        stable = torch.ones(batch, dtype=torch.bool)
+        for pl, pu in zip(b.pre_lower, b.pre_upper):
+            stable &= ((pl >= 0) | (pu <= 0)).all(-1)
+        exact = torch.zeros(batch, dtype=torch.bool)
+        if options.bounds == "crown" and bool(need.any()):
+            bi, ri = need.nonzero(as_tuple=True)
+            affine = stable[bi]
+            for rows_of, ks in ((affine, EXACT_KS), (~affine, CHEAP_KS)):
+                if not bool(rows_of.any()):
+                    continue
+                i, r = bi[rows_of], ri[rows_of]
+                low_coef = b.lower_A[i, r] * width[i]
+                offset = b.lower_c[i, r] + (b.lower_A[i, r] * lo[i]).sum(-1) - net.delta
+                p_lo[i, r] = halfspace_share(low_coef, offset, ks)[0]
+                high_coef = b.upper_A[i, r] * width[i]
+                offset = b.upper_c[i, r] + (b.upper_A[i, r] * lo[i]).sum(-1) + net.delta
+                p_hi[i, r] = halfspace_share(high_coef, offset, ks)[1]
+                if ks is EXACT_KS:
+                    ok = exact_share_possible(low_coef, ks) & exact_share_possible(high_coef, ks)
+                    exact[i] = True
+                    exact[i[~ok]] = False
+        share_lo, share_hi = _combine(p_lo.view(batch, groups, rows), p_hi.view(batch, groups, rows), need3)
+        single = need.sum(-1) == 1
+        closable = (share_hi - share_lo <= CLOSE_GAP) | (stable & single & exact)
+        splittable = width >= MIN_WIDTH
+        dim = self._split_dim(b, need, width, splittable)
+        return _Assessment(torch.where(violating, 1, torch.where(safe, 2, 0)), share_lo, share_hi, closable, dim,
+                           splittable.any(-1))
+
+    def _split_dim(self, b, need: Tensor, width: Tensor, splittable: Tensor) -> Tensor:
+        """The dimension to bisect each box on, by the branching rule; never an unsplittable one."""
+        widest = torch.where(splittable, width * self.root_width, -1.0)
+        branching = self.options.branching
+        if self.d == 0:
+            return torch.zeros(width.shape[0], dtype=torch.int64)
+        if branching == "widest" or not bool(need.any()):
+            return widest.argmax(-1)
+        rows = need.to(DTYPE)
+        if self.options.bounds == "crown":
+            score = torch.einsum("bm,bmd->bd", rows, b.lower_A.abs() + b.upper_A.abs()) * width
+            if branching == "smart":
+                score = score + self._relu_credit(b, torch.cat([rows, rows], -1), width)
+        else:
+            score = torch.einsum("bm,bmd->bd", rows, sensitivity(self.net, b.pre_upper)) * width
+        score = torch.where(splittable, score, -1.0)
+        best = score.argmax(-1)
+        return torch.where(score.amax(-1) > 0, best, widest.argmax(-1))
+
+    def _relu_credit(self, b, rows: Tensor, width: Tensor) -> Tensor:
+        """Credit each unstable ReLU's relaxation gap, weighted by its coefficient in the undecided rows' bounds,
+        to the input dimensions in proportion to their share of the ReLU's pre-activation range."""
+        radius = width / 2
+        credit = torch.zeros_like(width)
+        abs_w0 = self.net.abs_weights[0]
+        for k, (gap, coef) in enumerate(zip(b.gap, b.relu_coef)):
+            score = gap * torch.einsum("br,brn->bn", rows, coef.abs())
+            if k == 0:
+                norm = radius @ abs_w0.T
+                credit += radius * (torch.where(norm > 0, score / norm, 0.0) @ abs_w0)
+            else:
+                spread = b.pre_spread[k]
+                norm = spread.sum(-1)
+                credit += torch.einsum("bn,bnd->bd", torch.where(norm > 0, score / norm, 0.0), spread)
+        return credit
+
+    def witness_boxes(self) -> np.ndarray:
+        """The certified violating boxes kept, in input space: (k, 2, n) rows of lower and upper bounds."""
+        n = self.net.x0.shape[0]
+        if not self.witnesses:
+            return np.zeros((0, 2, n))
+        unit = torch.cat(self.witnesses).numpy()
+        out = np.empty((unit.shape[0], 2, n))
+        out[:, 0], out[:, 1] = self.net.to_input(unit[:, 0]), self.net.to_input(unit[:, 1])
+        ignored = np.setdiff1d(np.flatnonzero(self.net.width > 0), self.net.free)
+        out[:, 1, ignored] = self.net.x0[ignored] + self.net.width[ignored]
+        return out
+
+
+def _combine(p_lo: Tensor, p_hi: Tensor, need: Tensor) -> tuple[Tensor, Tensor]:
+    """Box shares from row shares (B, G, J): a group is a conjunction of rows, the violation a union of groups.
+
+    Conjunction: lower by Bonferroni (1 - sum of complements), upper by the minimum; union: lower by the maximum,
+    upper by the sum. A single active row passes through exactly; sums of several get a rounding margin.
+    """
+    active = need.sum(-1)
+    rows = p_lo.shape[-1]
+    bonferroni = (1 - (1 - p_lo).sum(-1) - 2 * (rows + 2) * UNIT).clamp(min=0)
+    group_lo = torch.where(active > 1, bonferroni, p_lo.amin(-1))
+    group_hi = p_hi.amin(-1)
+    several = (group_hi > 0).sum(-1) > 1
+    box_hi = (group_hi.sum(-1) * torch.where(several, 1 + 2 * (p_hi.shape[1] + 2) * UNIT, 1.0)).clamp(max=1)
+    return group_lo.amax(-1), box_hi
+
+
+def verify_property(net: Network, prop: Property, options: VerifyOptions = VerifyOptions(),
+                    progress: Progress | None = None) -> VerificationResult:
+    """Certified bounds on the share of ``prop``'s box (in %) where ``net`` decides a forbidden action.
+
+    Runs until nothing is undecided, the gap is within ``options.tolerance_pct`` (and the lower bound is above 0:
+    a run never stops at [0, small] short of proving 0), the time limit, or Ctrl-C (stop "interrupt"). Every
+    stop returns sound bounds.
+    """
+    return _verify(net, prop, options, progress, first_pass_only=False)
+
+
+def verify_properties(net: Network, props: Iterable[Property], options: VerifyOptions = VerifyOptions(),
+                      progress: Progress | None = None) -> list[VerificationResult]:
+    """``verify_property`` for each property; after a Ctrl-C the rest get only their first bounding pass."""
+    results: list[VerificationResult] = []
+    interrupted = False
+    for prop in props:
+        result = _verify(net, prop, options, progress, first_pass_only=interrupted)
+        interrupted = interrupted or result.stop == "interrupt"
+        results.append(result)
+    return results
+
+
+def _verify(net: Network, prop: Property, options: VerifyOptions, progress: Progress | None,
+            first_pass_only: bool) -> VerificationResult:
+    start = time.perf_counter()
+    if prop.input_size != net.input_size:
+        raise ValueError(f"property {prop.name!r} has {prop.input_size} inputs, the network {net.input_size}")
+    bad = [a for a in prop.forbidden_actions if not 0 <= a < net.output_size]
+    if bad:
+        raise ValueError(f"property {prop.name!r}: forbidden actions {bad} out of range for {net.output_size} outputs")
+    lower, upper = np.array(prop.lower), np.array(prop.upper)
+    spec, groups, rows = _spec(net, prop)
+    if spec is None:
+        boxes = np.stack([lower, upper])[None] if options.witnesses else None
+        return VerificationResult(prop.name, 100.0, 100.0, "exact", "decided", 0, time.perf_counter() - start,
+                                  options.bounds, boxes, np.zeros(net.input_size, dtype=np.int64), {})
+    bnet = BoundNet.from_network(net, lower, upper, spec)
+    search = _Search(bnet, groups, rows, options)
+    stop = "interrupt" if first_pass_only else None
+    last_report, rate = start, None
+    try:
+        with torch.inference_mode():
+            search.start()
+            while stop is None:
+                lower_pct, upper_pct = _pct(search.lower, False), _pct(search.upper, True)
+                now = time.perf_counter()
+                if progress is not None and now - last_report >= 0.1:
+                    progress(lower_pct, upper_pct)
+                    last_report = now
+                if search.frontier.alive == 0:
+                    stop = "decided" if search.complete else "tolerance"
+                elif lower_pct > 0 and upper_pct - lower_pct <= options.tolerance_pct:
+                    stop = "tolerance"
+                elif now - start >= options.time_limit:
+                    stop = "time"
+                else:
+                    most = options.batch_size if rate is None else int(rate * (options.time_limit - (now - start)) / 2)
+                    before = search.boxes
+                    search.step(most)
+                    rate = (search.boxes - before) / max(time.perf_counter() - now, 1e-6)
+    except KeyboardInterrupt:
+        stop = "interrupt"
+    lower_pct, upper_pct = _pct(search.lower, False), _pct(search.upper, True)
+    if progress is not None:
+        progress(lower_pct, upper_pct)
+    exact = search.frontier.alive == 0 and search.complete
+    split_counts = np.zeros(net.input_size, dtype=np.int64)
+    split_counts[bnet.free] = search.split_counts.numpy()
+    stats = dict(search.stats, open_boxes=search.frontier.alive, witnesses_dropped=search.witnesses_dropped)
+    return VerificationResult(prop.name, lower_pct, upper_pct, "exact" if exact else "bounded", stop, search.boxes,
+                              time.perf_counter() - start, options.bounds,
+                              search.witness_boxes() if options.witnesses else None, split_counts, stats)
+
+
+def _spec(net: Network, prop: Property) -> tuple[np.ndarray | None, int, int]:
+    """The property's spec rows and their grouping; None when every point violates.
+
+    A row that is identically zero (a forbidden and an allowed output with equal last-layer weights) always
+    holds (ties violate), so it is replaced by another row of its group; a group of only such rows means
+    every point violates.
+    """
+    spec = spec_matrix(net.output_size, prop.forbidden_actions, prop.decision)
+    groups = len(set(prop.forbidden_actions))
+    rows = spec.shape[0] // groups if groups else 0
+    if rows == 0:
+        return None, groups, rows
+    zero = np.all(spec @ net.weights[-1] == 0, axis=1) & (spec @ net.biases[-1] == 0)
+    spec = spec.reshape(groups, rows, -1)
+    zero = zero.reshape(groups, rows)
+    for g in range(groups):
+        if zero[g].all():
+            return None, groups, rows
+        spec[g, zero[g]] = spec[g, np.flatnonzero(~zero[g])[0]]
+    return spec.reshape(groups * rows, -1), groups, rows

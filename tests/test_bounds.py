@@ -1,0 +1,142 @@
+"""Bound rules: IBP and CROWN enclose the network, the ReLU relaxation is valid, half-space volumes are rigorous."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from crop_verify.bounds import BoundNet, crown, halfspace_share, ibp, relaxation
+from crop_verify.network import Network, random_network
+
+
+def _boxes(d: int, batch: int, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    a = torch.rand(batch, d, generator=gen, dtype=torch.float64)
+    b = torch.rand(batch, d, generator=gen, dtype=torch.float64) ** 3
+    lo = a * (1 - b)
+    return lo, lo + b * torch.rand(batch, 1, generator=gen, dtype=torch.float64)
+
+
+def _samples(lo: torch.Tensor, hi: torch.Tensor, count: int, gen: torch.Generator) -> torch.Tensor:
+    t = torch.rand(lo.shape[0], count, lo.shape[1], generator=gen, dtype=torch.float64)
+    t[:, :2] = torch.tensor([0.0, 1.0], dtype=torch.float64).view(1, 2, 1)  # two corners
+    return lo[:, None] + (hi - lo)[:, None] * t
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.integers(1, 12), min_size=1, max_size=4), st.integers(1, 5), st.integers(2, 5),
+       st.integers(0, 10_000), st.floats(0.1, 3.0))
+def test_ibp_and_crown_enclose_sampled_outputs(hidden, inputs, outputs, seed, scale):
+    net = random_network([inputs, *hidden, outputs], seed=seed, scale=scale)
+    rng = np.random.default_rng(seed)
+    spec = rng.normal(size=(3, outputs))
+    lower = rng.uniform(-2, 0, inputs)
+    bnet = BoundNet.from_network(net, lower, lower + rng.uniform(0, 2, inputs), spec)
+    gen = torch.Generator().manual_seed(seed)
+    lo, hi = _boxes(bnet.input_size, 16, gen)
+    u = _samples(lo, hi, 300, gen)
+    f = bnet.forward(u.reshape(-1, bnet.input_size)).reshape(16, 300, -1)
+    tol = bnet.delta
+    ib, cr = ibp(bnet, lo, hi), crown(bnet, lo, hi)
+    for bound in (ib, cr):
+        assert torch.all(f >= bound.lower[:, None] - tol) and torch.all(f <= bound.upper[:, None] + tol)
+    assert torch.all(cr.upper - cr.lower <= ib.upper - ib.lower + tol)
+    lin_lo = torch.einsum("bmd,bsd->bsm", cr.lower_A, u) + cr.lower_c[:, None]
+    lin_hi = torch.einsum("bmd,bsd->bsm", cr.upper_A, u) + cr.upper_c[:, None]
+    assert torch.all(f >= lin_lo - tol) and torch.all(f <= lin_hi + tol)
+    h = u.reshape(-1, bnet.input_size)
+    for k in range(len(hidden)):
+        h = h @ bnet.weights[k].T + bnet.biases[k]
+        z = h.reshape(16, 300, -1)
+        for bound in (ib, cr):
+            assert torch.all(z >= bound.pre_lower[k][:, None] - tol)
+            assert torch.all(z <= bound.pre_upper[k][:, None] + tol)
+        h = h.clamp(min=0)
+
+
+def test_crown_is_much_tighter_than_ibp_on_a_wide_network():
+    net = random_network([23, 64, 64, 6], seed=3)
+    bnet = BoundNet.from_network(net, np.zeros(23), np.ones(23), np.eye(6)[:5] - np.eye(6)[1:])
+    gen = torch.Generator().manual_seed(0)
+    lo = torch.rand(256, 23, generator=gen, dtype=torch.float64) * 0.9
+    ib, cr = ibp(bnet, lo, lo + 0.1), crown(bnet, lo, lo + 0.1)
+    assert (ib.upper - ib.lower).mean() > 3 * (cr.upper - cr.lower).mean()
+
+
+@given(st.floats(-5, 5), st.floats(0, 5), st.integers(0, 1000))
+def test_relaxation_is_valid(lo, width, seed):
+    lo_t, hi_t = torch.tensor([lo], dtype=torch.float64), torch.tensor([lo + width], dtype=torch.float64)
+    alpha, s, t = relaxation(lo_t, hi_t)
+    z = torch.linspace(lo, lo + width, 101, dtype=torch.float64)
+    relu = z.clamp(min=0)
+    assert 0 <= alpha.item() <= 1
+    assert torch.all(alpha * z <= relu + 1e-12) and torch.all(relu <= s * z + t + 1e-12 * (1 + abs(lo)))
+
+
+def test_bound_net_folds_the_box_fixed_and_ignored_inputs():
+    w1 = np.array([[1.0, 2.0, 0.0, -1.0], [0.5, 0.0, 0.0, 1.0]])
+    net = Network((w1, np.array([[1.0, -1.0]])), (np.zeros(2), np.zeros(1)))
+    lower, upper = np.array([0.0, 0.3, -1.0, -1.0]), np.array([1.0, 0.3, 1.0, 2.0])
+    bnet = BoundNet.from_network(net, lower, upper)
+    assert bnet.free.tolist() == [0, 3]  # 1 is fixed, 2 is ignored by the network
+    u = np.random.default_rng(0).random((50, 2))
+    x = bnet.to_input(u)
+    assert np.all(x[:, 1] == 0.3) and np.allclose(x[:, [0, 3]], lower[[0, 3]] + u * (upper - lower)[[0, 3]])
+    assert np.allclose(bnet.forward(torch.from_numpy(u)).numpy(), net.forward(x), atol=1e-12)
+    assert 0 < bnet.delta < 1e-9
+
+
+def _mc_share(coef: torch.Tensor, offset: torch.Tensor, count: int, seed: int) -> torch.Tensor:
+    t = torch.rand(count, coef.shape[1], generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    return ((t @ coef.T + offset) >= 0).to(torch.float64).mean(0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(1, 10), st.integers(0, 10_000), st.floats(0.0, 4.0))
+def test_halfspace_share_encloses_monte_carlo(d, seed, spread):
+    gen = torch.Generator().manual_seed(seed)
+    coef = torch.randn(40, d, generator=gen, dtype=torch.float64) * 10 ** (
+        -spread * torch.rand(40, d, generator=gen, dtype=torch.float64))
+    coef[0, 0] = 0.0
+    offset = (torch.rand(40, generator=gen, dtype=torch.float64) - 0.5) * coef.abs().sum(-1) * 1.5
+    lo, hi = halfspace_share(coef, offset)
+    assert torch.all((lo >= 0) & (lo <= hi) & (hi <= 1))
+    n = 40_000
+    mc = _mc_share(coef, offset, n, seed)
+    margin = 5 * math.sqrt(0.25 / n)
+    assert torch.all(mc >= lo - margin) and torch.all(mc <= hi + margin)
+    if d <= 8:  # every coefficient handled exactly; only rounding remains, unless coefficients span many decades
+        assert torch.median(hi - lo) < 1e-6
+
+
+def test_halfspace_share_closed_forms():
+    coef = torch.tensor([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0], [2.0, 0.0, 0.0], [1.0, -1.0, 0.0], [0.0, 0.0, 0.0],
+                         [0.0, 0.0, 0.0], [1.0, 1.0, 1.0]], dtype=torch.float64)
+    offset = torch.tensor([-2.5, -1.5, -0.5, 0.0, 0.0, -1e-300, 0.5], dtype=torch.float64)
+    truth = torch.tensor([1 / 48, 0.5, 0.75, 0.5, 1.0, 0.0, 1.0], dtype=torch.float64)
+    lo, hi = halfspace_share(coef, offset)
+    assert torch.all(lo <= truth) and torch.all(truth <= hi) and torch.all(hi - lo < 1e-12)
+    assert lo[4] == 1.0 and hi[5] == 0.0 and lo[6] == 1.0
+
+
+def test_halfspace_share_many_dimensions_moves_the_rest_into_the_offset():
+    gen = torch.Generator().manual_seed(1)
+    coef = torch.randn(200, 23, generator=gen, dtype=torch.float64)
+    coef[:, :3] *= 20  # a few dominant inputs, as in trained policies
+    offset = torch.randn(200, generator=gen, dtype=torch.float64) * 5
+    lo, hi = halfspace_share(coef, offset)
+    mc = _mc_share(coef, offset, 100_000, 2)
+    margin = 5 * math.sqrt(0.25 / 100_000)
+    assert torch.all(mc >= lo - margin) and torch.all(mc <= hi + margin)
+    assert (hi - lo).mean() < 0.2
+
+
+@pytest.mark.parametrize("scale", [1e-8, 1.0, 1e8])
+def test_halfspace_share_is_scale_invariant(scale):
+    coef = torch.tensor([[0.3, 0.5, 0.9, 0.2]], dtype=torch.float64)
+    lo, hi = halfspace_share(coef * scale, torch.tensor([-0.7], dtype=torch.float64) * scale)
+    ref_lo, ref_hi = halfspace_share(coef, torch.tensor([-0.7], dtype=torch.float64))
+    assert torch.allclose(lo, ref_lo, atol=1e-12) and torch.allclose(hi, ref_hi, atol=1e-12)
+    assert hi - lo < 1e-12
