@@ -13,7 +13,7 @@ from crop_verify.rl.penalties import (
     HardcodedViolation,
     Lagrange,
     Penalty,
-    interval_decisions,
+    bound_decisions,
 )
 from crop_verify.rl.ppo import mlp
 
@@ -106,7 +106,7 @@ def test_crop_violation_snapshots_a_property_before_and_after_a_merge():
     assert out[1, 0] == pytest.approx(0.4 / 0.61, abs=0.04)
 
 
-def test_interval_decisions_agree_with_sampling():
+def test_bound_decisions_agree_with_sampling():
     torch.manual_seed(0)
     net = mlp((N, 32, 32, A), 1.0)
     lower = torch.rand(300, N)
@@ -114,7 +114,7 @@ def test_interval_decisions_agree_with_sampling():
     forbidden = torch.zeros(300, A, dtype=torch.bool)
     forbidden[torch.arange(300), torch.randint(0, A, (300,))] = True
     forbidden[:100, 5] = True
-    safe, violated = interval_decisions(net, lower, upper, forbidden)
+    safe, violated = bound_decisions(net, lower, upper, forbidden)
     counts = violation_counts(net, lower, upper, forbidden, 500)
     assert (safe | violated).any() and not (safe & violated).any()
     assert (counts[safe] == 0).all() and (counts[violated] == 500).all()

@@ -206,8 +206,10 @@ class Trainer:
 
         adv, ret = gae(torch.from_numpy(rewards - penalties).float(), values,
                        shifted(values, final_values, last_values[0]), term, end, c.gamma, c.gae_lambda)
-        cadv, cret = gae(torch.from_numpy(costs).float(), cost_values,
-                         shifted(cost_values, final_cost_values, last_values[1]), term, end, c.gamma, c.gae_lambda)
+        cadv, cret = torch.zeros_like(adv), torch.zeros_like(ret)
+        if self.lagrange is not None:
+            cadv, cret = gae(torch.from_numpy(costs).float(), cost_values,
+                             shifted(cost_values, final_cost_values, last_values[1]), term, end, c.gamma, c.gae_lambda)
         return {"obs": torch.from_numpy(obs), "actions": torch.from_numpy(actions), "logprobs": logprobs,
                 "advantages": adv, "returns": ret, "values": values, "cost_advantages": cadv, "cost_returns": cret,
                 "cost_values": cost_values, "rewards": torch.from_numpy(rewards), "costs": torch.from_numpy(costs),
