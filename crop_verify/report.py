@@ -12,7 +12,6 @@ import csv
 import io
 import json
 import math
-import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -430,7 +429,8 @@ def _smooth(y: np.ndarray, window: int) -> np.ndarray:
 
 def curve(runs: Sequence[RunRecord], column: str, window: int, points: int = 200) -> plots.Curve | None:
     """Mean and std over seeds of ``column`` vs env steps, each seed smoothed (trailing mean of ``window``
-    updates) and interpolated onto the env-step range all seeds cover."""
+    updates, empty cells skipped) and interpolated onto the env-step range all seeds cover; NaN where a seed has
+    no value yet (before its first episode ends)."""
     series = []
     for r in runs:
         x, y = r.metrics.get("env_steps"), r.metrics.get(column)
@@ -443,11 +443,8 @@ def curve(runs: Sequence[RunRecord], column: str, window: int, points: int = 200
     start, stop = max(s[0][0] for s in series), min(s[0][-1] for s in series)
     grid = np.linspace(start, stop, points) if stop > start else np.array([start])
     ys = np.array([np.interp(grid, x, y) for x, y in series])
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # columns where no seed has a value yet (no episode ended)
-        mean = np.nanmean(ys, axis=0)
-        std = np.nanstd(ys, axis=0, ddof=1) if len(ys) > 1 else np.zeros(len(grid))
-    return grid, mean, np.nan_to_num(std)
+    std = ys.std(axis=0, ddof=1) if len(ys) > 1 else np.zeros(len(grid))
+    return grid, ys.mean(axis=0), std
 
 
 def curve_panels(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str], columns: Sequence[str],

@@ -19,6 +19,7 @@ from crop_verify.report import (
     ReportError,
     Stat,
     Table,
+    _bold_best,
     build_report,
     claim_best,
     claim_cost_limit,
@@ -223,10 +224,17 @@ def test_curve_mean_and_band(runs):
     records = [r for r in load_runs(runs) if r.env == FIXED and r.method == "ppo_crop"]
     x, mean, std = curve(records, "success_rate", window=1)
     assert x[0] == 512 + 3 and x[-1] == 40 * 512 and len(x) == 200
-    assert mean[-1] == pytest.approx(0.9, abs=0.05) and np.all(std >= 0)
+    assert mean[-1] == pytest.approx(0.9, abs=0.05) and np.all(std[np.isfinite(mean)] >= 0)
     assert np.isnan(mean[0]) and np.isfinite(mean[x >= 3 * 512 + 3]).all()
     _, smoothed, _ = curve(records, "success_rate", window=5)
     assert np.isfinite(smoothed[x >= 3 * 512 + 3]).all()
+
+
+def test_best_is_bold_with_ties_and_not_when_all_tie():
+    cells = [Stat((1.0, 2.0)), Stat((0.5,)), Stat(()), Stat((0.5, 0.5))]
+    assert [c.bold for c in _bold_best(cells, higher=False)] == [False, True, False, True]
+    assert [c.bold for c in _bold_best(cells, higher=True)] == [True, False, False, False]
+    assert not any(c.bold for c in _bold_best([Stat((0.0,)), Stat((0.0, 0.0))], higher=True))
 
 
 def test_incomplete_runs_are_left_out_and_empty_dirs_refused(tmp_path):
