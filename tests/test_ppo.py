@@ -142,6 +142,20 @@ def test_every_method_runs_end_to_end(tmp_path):
             assert rows[-1]["lambda"] == ""
 
 
+def test_monitor_violation_logs_crop_violation_without_a_penalty():
+    trainer = Trainer(tiny_config(method="ppo_cost", cost_coef=0.0))
+    assert "mean_violation" not in trainer.rollout()["stats"]
+    trainer.close()
+    trainer = Trainer(tiny_config(method="lppo", monitor_violation=True))
+    batch = trainer.rollout()
+    assert batch["stats"]["properties_used"] >= 1 and not batch["penalties"].any()
+    trainer.close()
+    trainer = Trainer(tiny_config(method="ppo_cost", cost_coef=2.0, monitor_violation=True))
+    batch = trainer.rollout()
+    assert "mean_violation" in batch["stats"] and (batch["penalties"] == 2.0 * batch["costs"]).all()
+    trainer.close()
+
+
 def test_export_round_trips_through_onnxruntime(tmp_path):
     assert train(tiny_config(), tmp_path / "run", progress=False)
     trainer = Trainer(tiny_config())

@@ -110,6 +110,32 @@ class CostPenalty(Penalty):
 
 
 @dataclass
+class PenaltySum(Penalty):
+    """Several penalties at once (``ppo_cost`` with a violation monitor): summed, their statistics merged."""
+
+    parts: tuple[Penalty, ...]
+
+    def record(self, t: int, env: int, state: np.ndarray, buffer: CropBuffer) -> None:
+        for part in self.parts:
+            part.record(t, env, state, buffer)
+
+    def penalties(self, policy: torch.nn.Sequential, costs: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
+        total, stats = np.zeros_like(costs), {}
+        for part in self.parts:
+            out, part_stats = part.penalties(policy, costs)
+            total += out
+            stats.update(part_stats)
+        return total, stats
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"parts": [part.state_dict() for part in self.parts]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for part, part_state in zip(self.parts, state["parts"]):
+            part.load_state_dict(part_state)
+
+
+@dataclass
 class ViolationPenalty(Penalty):
     """Sampled violation at unsafe steps. Subclasses say which boxes (rows) each recorded step uses."""
 

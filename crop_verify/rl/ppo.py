@@ -22,7 +22,7 @@ from torch import nn
 from crop_verify.crop import CropCollector, CropRule
 from crop_verify.properties import PropertySet, load_properties
 from crop_verify.rl.config import ConfigError, TrainConfig
-from crop_verify.rl.penalties import CostPenalty, CropViolation, HardcodedViolation, Lagrange, Penalty
+from crop_verify.rl.penalties import CostPenalty, CropViolation, HardcodedViolation, Lagrange, Penalty, PenaltySum
 
 METRIC_COLUMNS = ("update", "env_steps", "episodes", "success_rate", "mean_episode_cost", "mean_violation",
                   "properties_used", "buffer_size", "lambda", "policy_loss", "value_loss", "entropy", "steps_per_s",
@@ -98,17 +98,17 @@ def make_envs(env_id: str, num_envs: int) -> gym.vector.SyncVectorEnv:
 
 
 def make_penalty(config: TrainConfig, num_actions: int, input_size: int) -> Penalty:
-    """The method's penalty (``ppo_violation`` loads ``config.hardcoded``)."""
+    """The method's penalty (``ppo_violation`` loads ``config.hardcoded``); ``monitor_violation`` adds CROP's
+    violation with coefficient 0 to the methods without a violation penalty."""
     violation = {"coef": config.violation_coef, "samples": config.samples, "seed": config.seed}
-    if config.method == "ppo_cost":
-        return CostPenalty(config.cost_coef)
     if config.method == "ppo_violation":
         return HardcodedViolation(**violation, properties=_hardcoded(config.hardcoded, num_actions, input_size))
     if config.method == "ppo_crop":
         return CropViolation(**violation, num_actions=num_actions)
+    base = CostPenalty(config.cost_coef) if config.method == "ppo_cost" else Penalty()
     if config.monitor_violation:
-        return CropViolation(coef=0.0, samples=config.samples, seed=config.seed, num_actions=num_actions)
-    return Penalty()
+        return PenaltySum((base, CropViolation(**{**violation, "coef": 0.0}, num_actions=num_actions)))
+    return base
 
 
 def _hardcoded(path: str, num_actions: int, input_size: int) -> PropertySet:
