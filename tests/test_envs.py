@@ -146,6 +146,18 @@ def test_moving_obstacles_move_at_their_speed_and_block_nothing_static():
         assert zone[0] - 0.02 <= xy[0] <= zone[2] + 0.02 and zone[1] - 0.02 <= xy[1] <= zone[3] + 0.02
 
 
+def test_cylinders_bump_a_standing_robot_without_shoving_it():
+    env = NavigationEnv("dynamic")
+    costs, worst = 0.0, 0.0
+    for seed in range(6):
+        cylinders = [(1.4, 2.0), (2.6, 2.0), (2.0, 1.4), (2.0, 2.6)]
+        env.reset(seed=seed, options={"start": (2.0, 2.0, 0.0), "cylinders": cylinders})
+        for _ in range(300):
+            costs += env.step(5)[4]["cost"]
+        worst = max(worst, math.dist(env.robot.position, (2.0, 2.0)))
+    assert costs > 0 and worst < 0.02
+
+
 def test_layout_rejects_cylinder_zones_over_boxes():
     with pytest.raises(ValueError, match="overlaps"):
         Layout("bad", boxes=((1.0, 1.0, 2.0, 2.0),), zones=((1.5, 2.1, 3.0, 3.0),))

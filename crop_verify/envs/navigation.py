@@ -67,6 +67,8 @@ GOAL_CLEARANCE = 0.25
 MAX_GOAL_DISTANCE = ARENA_SIZE * math.sqrt(2.0)
 """Goal distance normalisation: the arena diagonal, metres."""
 WALL_THICKNESS = 0.5
+BUMP_MARGIN = 0.005
+"""A cylinder within this gap of the robot and moving towards it has bumped into it and turns to a new target."""
 
 _ROBOT_TYPE, _OBSTACLE_TYPE = 1, 2
 _ROBOT_CATEGORY = 0b1
@@ -263,11 +265,11 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
     # --- dynamics ---------------------------------------------------------------------------------------------
 
     def _move_cylinders(self) -> None:
-        """Keep every cylinder on its straight constant-speed course; re-plan it when its target is reached, when it is
-        about to move into the robot, or when it waited."""
+        """Keep every cylinder on its straight constant-speed course; re-plan it when its target is reached, when it has
+        bumped into the robot (so it pushes the robot by at most one step's travel), or when it waited."""
         reach = self.layout.cylinder_speed * CONTROL_DT
         rx, ry, _ = self._pose
-        block = self.layout.cylinder_radius + ROBOT_RADIUS + 0.05
+        block = self.layout.cylinder_radius + ROBOT_RADIUS + BUMP_MARGIN
         for k, body in enumerate(self._cyl_bodies):
             cx, cy = self._cyl_xy[k]
             vx, vy = self._cyl_velocity[k]
