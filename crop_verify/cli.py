@@ -21,6 +21,8 @@ from tqdm import tqdm
 
 from crop_verify import __version__
 from crop_verify.estimate import counterexamples, estimate_properties, property_tensors
+from crop_verify.export import FORMATS as EXPORT_FORMATS
+from crop_verify.export import describe, export_properties, find_property, load_source, summarise
 from crop_verify.io import atomic_write_json
 from crop_verify.network import Network
 from crop_verify.onnx_io import OnnxError, check_against_onnxruntime, load_onnx
@@ -227,6 +229,73 @@ def evaluate(policy: Path, env: str, episodes: int, seed: int, props_path: Path 
     if gif_path is not None:
         record_policy_gif(policy, env, gif_path, seed)
 
+
+@cli.command()
+@click.argument("config_path", metavar="CONFIG", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--jobs", type=click.IntRange(min=1), default=None, help="Runs at once  [default: the CPU count]")
+@click.option("--out", "runs_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Runs directory  [default: runs/<name>]")
+def experiment(config_path: Path, jobs: int | None, runs_dir: Path | None) -> None:
+    """Train, verify and evaluate every (method, env, seed) of CONFIG (docs/experiments.md); reruns resume."""
+    from crop_verify.experiment import format_summary, load_config, run_experiment
+
+    config = load_config(config_path)
+    runs_dir = runs_dir or Path("runs") / config.name
+    command = f"crop-verify experiment {config_path} --out {runs_dir}" + (f" --jobs {jobs}" if jobs else "")
+    outcomes = run_experiment(config, runs_dir, jobs, command)
+    click.echo(format_summary(outcomes))
+    if any(o.status == "failed" for o in outcomes):
+        sys.exit(1)
+
+
+@cli.command()
+@click.argument("runs_dir", metavar="RUNS_DIR", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Report directory, e.g. reports/paper.")
+@click.option("--window", type=click.IntRange(min=1), default=5, show_default=True,
+              help="Updates in the trailing mean of the training curves.")
+@click.option("--fraction", type=click.FloatRange(0, 1, min_open=True), default=0.1, show_default=True,
+              help="Share of the last updates averaged for 'at convergence'.")
+def report(runs_dir: Path, out_dir: Path, window: int, fraction: float) -> None:
+    """The paper's tables and figures, checks and claims, from the runs in RUNS_DIR (docs/experiments.md)."""
+    from crop_verify.report import build_report
+
+    command = f"crop-verify report {runs_dir} --out {out_dir} --window {window} --fraction {fraction}"
+    click.echo(build_report(runs_dir, out_dir, command, window, fraction))
+
+
+@cli.group()
+def properties() -> None:
+    """Audit property sets: export them for other verifiers, summarise and draw them."""
+
+
+@properties.command("export")
+@click.argument("source", metavar="RUN_OR_FILE", type=click.Path(exists=True, path_type=Path))
+@click.option("--format", "fmt", type=click.Choice(EXPORT_FORMATS), required=True)
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path))
+def properties_export(source: Path, fmt: str, out_dir: Path) -> None:
+    """Write the set of RUN_OR_FILE (a property file, or a run dir's properties.json) as JSON, VNN-LIB or CSV."""
+    paths = export_properties(source, fmt, out_dir)
+    click.echo(f"{len(paths)} {fmt} file{'s' if len(paths) != 1 else ''} in {out_dir}")
+
+
+@properties.command("show")
+@click.argument("source", metavar="FILE", type=click.Path(exists=True, path_type=Path))
+@click.option("--plot", "plot_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Draw one property's lidar intervals around the robot (PNG, PDF or SVG by the suffix).")
+@click.option("--property", "name", help="The property to describe and draw  [default: the first]")
+def properties_show(source: Path, plot_path: Path | None, name: str | None) -> None:
+    """Summarise the set in FILE (or a run dir): counts, forbidden actions, interval widths."""
+    props = load_source(source)
+    prop = find_property(props, name) if name is not None or plot_path is not None else None
+    click.echo(summarise(props, str(source)))
+    if prop is not None:
+        click.echo(describe(prop, props))
+        if plot_path is not None:
+            from crop_verify.plots import polar_property, save_figure
+
+            save_figure(polar_property(prop, props), plot_path)
+            click.echo(f"{plot_path}: {prop.name}")
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of the ``crop-verify`` console script and of ``python -m crop_verify``."""

@@ -299,11 +299,13 @@ def _last_env_steps(metrics: Path) -> int:
 
 
 def _log_tail(log: Path, lines: int = 3) -> str:
+    """The last ``lines`` lines a step printed (not the runner's ``#`` lines), joined on one line."""
     try:
         text = log.read_text(encoding="utf-8", errors="replace").strip().splitlines()
     except OSError:
         return ""
-    return " | ".join(line.strip() for line in text[-lines:])
+    printed = [line.strip() for line in text if line.strip() and not line.startswith("# ")]
+    return " | ".join(printed[-lines:])
 
 
 def _keep_log(staged: Path, log: Path) -> Path:
@@ -424,8 +426,8 @@ def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | N
         with lock:
             counts[outcome.status] += 1
             bar.set_postfix(counts, refresh=True)
-            if outcome.status == "failed" and not runner.stop.is_set():
-                bar.write(f"failed: {run.label} ({outcome.stage}): {outcome.message}")
+            if progress and outcome.status == "failed" and not runner.stop.is_set():
+                bar.write(f"failed: {run.label} ({outcome.stage}): {outcome.message}", file=sys.stderr)
         return outcome
 
     main_thread = threading.current_thread() is threading.main_thread()

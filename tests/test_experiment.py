@@ -249,3 +249,29 @@ def test_sigterm_stops_the_children_and_the_run_resumes(tmp_path, fakes, monkeyp
     [outcome] = run(config_from_dict({"name": "t", "methods": ["ppo_crop"], "envs": ["crop_verify/FixedObstacles-v0"],
                                       "seeds": [0], "steps": 100}), tmp_path / "runs")
     assert outcome.status == "complete" and logged()[-1][-1] == "--resume"
+
+
+def test_cli_experiment_summarises_and_fails_with_status_1(tmp_path, fakes, monkeypatch):
+    from functools import partial
+
+    from click.testing import CliRunner
+
+    import crop_verify.experiment as experiment
+    from crop_verify.cli import cli
+
+    trainer, post = tmp_path / "fake_train.py", tmp_path / "fake_post.py"
+    monkeypatch.setattr(experiment, "run_experiment", partial(
+        run_experiment, progress=False, train_command=[sys.executable, str(trainer)],
+        post_command=[sys.executable, str(post)]))
+    config = tmp_path / "c.json"
+    config.write_text(json.dumps({"name": "cli", "methods": ["ppo_crop"], "envs": ["crop_verify/FixedObstacles-v0"],
+                                  "seeds": 2, "steps": 100, "verification": {"properties": str(config)},
+                                  "evaluation": {"properties": str(config)}}))
+    monkeypatch.setenv("FAKE_FAIL_SEED", "1")
+    result = CliRunner().invoke(cli, ["experiment", str(config), "--out", str(tmp_path / "runs"), "--jobs", "2"])
+    assert result.exit_code == 1
+    assert result.output.startswith("1/2 runs complete (1 this time, 0 already), 1 failed\n  failed ppo_crop/")
+    recorded = json.loads((tmp_path / "runs/experiment.json").read_text())["command"]
+    assert recorded == f"crop-verify experiment {config} --out {tmp_path / 'runs'} --jobs 2"
+    bad = CliRunner().invoke(cli, ["experiment", str(tmp_path / "missing.toml")])
+    assert bad.exit_code == 2 and "missing.toml: cannot read" in bad.output and len(bad.output.splitlines()) == 1

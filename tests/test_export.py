@@ -198,3 +198,21 @@ def test_find_and_describe():
     assert lines[0] == "p 1/x (crop): never argmax in {1 (left), 2 (right)}"
     assert "  provenance.merged.ids: [1, 2]" in lines
     assert lines[-1].startswith("  heading  [") and len([x for x in lines if x.startswith("  lidar_")]) == 21
+
+
+def test_cli_properties_export_and_show(tmp_path):
+    from click.testing import CliRunner
+
+    from crop_verify.cli import cli
+
+    source = _save(_set(), tmp_path)
+    result = CliRunner().invoke(cli, ["properties", "export", str(source), "--format", "vnnlib", "--out",
+                                      str(tmp_path / "v")])
+    assert result.exit_code == 0 and result.output == f"5 vnnlib files in {tmp_path / 'v'}\n"
+    plot = tmp_path / "p.png"
+    result = CliRunner().invoke(cli, ["properties", "show", str(source), "--property", "tiny", "--plot", str(plot)])
+    assert result.exit_code == 0, result.output
+    assert result.output.startswith(f"{source}: 5 properties") and "tiny (hardcoded): never argmax" in result.output
+    assert plot.read_bytes().startswith(b"\x89PNG")
+    bad = CliRunner().invoke(cli, ["properties", "show", str(source), "--property", "nope"])
+    assert bad.exit_code == 2 and bad.output.startswith("crop-verify: error: no property named 'nope'")

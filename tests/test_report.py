@@ -254,3 +254,19 @@ def test_report_without_experiment_record(tmp_path):
     rows = {r["claim"]: r for r in csv.DictReader((tmp_path / "out/tables/claims.csv").open())}
     assert rows["FixedObstacles: LPPO satisfies its cost limit"]["verdict"] == "not testable"
     assert json.loads((root / FIXED.split("/")[1] / "lppo/seed0/evaluation.json").read_text())["episodes"] == 10
+
+
+def test_cli_report(runs, tmp_path):
+    from click.testing import CliRunner
+
+    from crop_verify.cli import cli
+
+    out = tmp_path / "rep"
+    result = CliRunner().invoke(cli, ["report", str(runs), "--out", str(out), "--window", "3"])
+    assert result.exit_code == 0, result.output
+    assert result.output.strip() == str(out / "report.md")
+    assert f"crop-verify report {runs} --out {out} --window 3 --fraction 0.1" in (out / "report.md").read_text()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    bad = CliRunner().invoke(cli, ["report", str(empty), "--out", str(out)])
+    assert bad.exit_code == 2 and "no run dirs" in bad.output
