@@ -2,9 +2,9 @@
 
 Physics and contacts are pymunk: the robot is a dynamic disc whose velocity function sets the commanded velocity on
 every physics sub-step before the contact solver corrects it (so it slides along, and never passes through,
-obstacles), boxes and walls are static, cylinders are kinematic. The lidar is
-computed analytically with numpy (ray against the arena, every box and every cylinder at once); it agrees with
-pymunk's ``segment_query_first`` (see :func:`pymunk_lidar`) and is 2-3 times as fast.
+obstacles); walls and boxes are static, cylinders kinematic. The lidar is computed with numpy, all rays against all
+boxes (walls included) and cylinders at once; it agrees with pymunk's ``segment_query_first`` (see
+:func:`pymunk_lidar`) and is 2-3 times as fast.
 
 Observation (``Box(23,)``, float32), the layout the safety properties are written against:
 
