@@ -1,34 +1,44 @@
 """Training throughput of every method in env steps/s, ppo_crop / ppo, and stable-baselines3's PPO as the peer.
 
-Every trainer runs the same number of env steps from scratch with the same PPO hyper-parameters (the TrainConfig
-defaults: 4 envs x 128 steps, 4 epochs x 4 minibatches, actor and critic 64-64 ReLU), in rounds whose order
-alternates, so that a ratio compares runs measured side by side on this shared machine. stable-baselines3 is an
-optional dependency (``pip install -e ".[bench]"``); without it the peer is skipped.
+Every trainer runs the same number of env steps with the same PPO hyper-parameters (the TrainConfig defaults: 4 envs
+x 128 steps, 4 epochs x 4 minibatches, actor and critic 64-64 ReLU), in rounds whose order alternates, so that a
+ratio compares runs measured side by side on this shared machine. A method's rate is env steps / wall time of its
+rollouts (penalties included) and updates, after one warm-up update. ``--policy CHECKPOINT`` starts every trainer from
+a trained agent (e.g. a plain-ppo run's checkpoint.pt): the steady state of a run, where collisions are rarer than in
+the first updates from scratch. stable-baselines3 is optional (``pip install -e ".[bench]"``); without it the peer
+is skipped; it always starts from scratch.
 
     python benchmarks/bench_train.py [--env crop_verify/FixedObstacles-v0] [--steps 20480] [--rounds 2]
+                                     [--policy runs/learn/ppo_default_s0/checkpoint.pt]
 """
 
 from __future__ import annotations
 
 import argparse
 import statistics
-import tempfile
 import time
-from pathlib import Path
 
 import torch
 
-from crop_verify.rl import METHODS, TrainConfig, train
+from crop_verify.rl import METHODS, TrainConfig
+from crop_verify.rl.ppo import Trainer
 
 
-def time_method(env: str, method: str, steps: int, samples: int, seed: int) -> float:
-    """Env steps/s of one run of ``method`` from scratch (wall time of ``train``: rollouts, penalties, updates)."""
-    config = TrainConfig(env=env, method=method, steps=steps, seed=seed, samples=samples,
-                         checkpoint_every=10 ** 9)
-    with tempfile.TemporaryDirectory() as tmp:
+def time_method(env: str, method: str, steps: int, samples: int, seed: int, agent: dict | None) -> float:
+    """Env steps/s of ``method``: ``steps`` env steps of rollouts and updates after a warm-up update."""
+    config = TrainConfig(env=env, method=method, steps=10 ** 9, seed=seed, samples=samples)
+    trainer = Trainer(config)
+    if agent is not None:
+        trainer.agent.load_state_dict(agent, strict=False)  # a ppo agent has no cost critic
+    try:
+        trainer.run_update()
+        updates = max(1, steps // config.batch_size)
         start = time.perf_counter()
-        train(config, Path(tmp) / "run", progress=False)
-        return config.num_updates * config.batch_size / (time.perf_counter() - start)
+        for _ in range(updates):
+            trainer.run_update()
+        return updates * config.batch_size / (time.perf_counter() - start)
+    finally:
+        trainer.close()
 
 
 def time_sb3(env: str, steps: int, seed: int) -> float | None:
@@ -62,18 +72,22 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--samples", type=int, default=10_000, help="m, points per property (violation methods)")
     parser.add_argument("--methods", default=",".join(METHODS))
+    parser.add_argument("--policy", help="start the trainers from this checkpoint.pt's agent")
+    parser.add_argument("--no-sb3", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    names = args.methods.split(",") + ["sb3_ppo"]
+    agent = torch.load(args.policy, weights_only=False)["agent"] if args.policy else None
+    names = args.methods.split(",") + ([] if args.no_sb3 else ["sb3_ppo"])
     rates: dict[str, list[float]] = {n: [] for n in names}
     for r in range(args.rounds):
         for name in names if r % 2 == 0 else names[::-1]:
             rate = (time_sb3(args.env, args.steps, r) if name == "sb3_ppo"
-                    else time_method(args.env, name, args.steps, args.samples, r))
+                    else time_method(args.env, name, args.steps, args.samples, r, agent))
             if rate is not None:
                 rates[name].append(rate)
                 print(f"round {r}: {name:14s} {rate:8.0f} steps/s", flush=True)
-    print(f"\n{args.env}, {args.steps} env steps from scratch, m = {args.samples}, median of {args.rounds} rounds")
+    start = f"from {args.policy}" if args.policy else "from scratch"
+    print(f"\n{args.env}, {args.steps} env steps {start}, m = {args.samples}, median of {args.rounds} rounds")
     print(f"{'method':14s} {'steps/s':>8s} {'time vs ppo':>12s}")
     base = statistics.median(rates["ppo"]) if rates.get("ppo") else None
     for name, values in rates.items():

@@ -73,7 +73,8 @@ class CropRule:
 class CropBuffer:
     """One episode's properties: boxes, forbidden action, provenance, and a stamp per box version.
 
-    A property gets a new stamp from ``clock`` when it is added and on every merge, so a stamp names one box.
+    A property gets a new stamp from ``clock`` when it is added and when a merge changes its box, so a stamp names
+    one box.
     """
 
     rule: CropRule
@@ -97,9 +98,9 @@ class CropBuffer:
             similar = [j for j, d in zip(same, differs) if not d]
             if similar:
                 j = similar[0]
-                self.lower[j] = np.minimum(self.lower[j], lower)
-                self.upper[j] = np.maximum(self.upper[j], upper)
-                self.stamp[j] = next(self.clock)
+                merged_lower, merged_upper = np.minimum(self.lower[j], lower), np.maximum(self.upper[j], upper)
+                if not (np.array_equal(merged_lower, self.lower[j]) and np.array_equal(merged_upper, self.upper[j])):
+                    self.lower[j], self.upper[j], self.stamp[j] = merged_lower, merged_upper, next(self.clock)
                 self.provenance[j]["merges"] += 1
                 return j
         self.lower.append(lower)

@@ -92,6 +92,9 @@ def test_merge_uses_the_first_similar_property_and_stamps_every_version():
     stamps = list(buf.stamp)
     buf.add(state(x10=0.04), 0, {})
     assert len(buf) == 1 and buf.stamp[0] != stamps[0] and buf.provenance[0]["merges"] == 2
+    stamps = list(buf.stamp)
+    buf.add(state(x10=0.045, x0=0.7), 0, {})  # inside the box already: merged, box unchanged, same stamp
+    assert buf.stamp == stamps and buf.provenance[0]["merges"] == 3
 
 
 def test_collector_resets_buffers_per_episode_and_archives_with_provenance():

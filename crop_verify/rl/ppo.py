@@ -156,7 +156,7 @@ class Trainer:
         self.ep_cost = np.zeros(n)
 
     @torch.no_grad()
-    def rollout(self) -> dict[str, torch.Tensor]:
+    def rollout(self) -> dict[str, Any]:
         """Collect ``num_steps`` steps of every env with the current policy; penalties come at the end."""
         c, T, N = self.config, self.config.num_steps, self.config.num_envs
         if self.obs is None:
