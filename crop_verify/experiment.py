@@ -348,6 +348,7 @@ class _Runner:
                             proc.wait(timeout=10)
                         except subprocess.TimeoutExpired:
                             proc.kill()
+                        out.write("# stopped by the runner\n")
                         return proc.wait()
                     if run is not None:
                         self.on_steps(run, _last_env_steps(run.dir / "metrics.csv"))
@@ -422,11 +423,13 @@ def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | N
 
     def work(run: Run) -> Outcome:
         outcome = runner.execute(run)
+        if runner.stop.is_set():
+            return outcome
         on_steps(run, config.steps)
         with lock:
             counts[outcome.status] += 1
             bar.set_postfix(counts, refresh=True)
-            if progress and outcome.status == "failed" and not runner.stop.is_set():
+            if progress and outcome.status == "failed":
                 bar.write(f"failed: {run.label} ({outcome.stage}): {outcome.message}", file=sys.stderr)
         return outcome
 

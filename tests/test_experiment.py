@@ -246,6 +246,8 @@ def test_sigterm_stops_the_children_and_the_run_resumes(tmp_path, fakes, monkeyp
         for _ in range(100):
             os.kill(child, 0)
             time.sleep(0.05)
+    log = tmp_path / "runs/FixedObstacles-v0/ppo_crop/seed0/train.log"
+    assert log.read_text().splitlines()[-1] == "# stopped by the runner"
     [outcome] = run(config_from_dict({"name": "t", "methods": ["ppo_crop"], "envs": ["crop_verify/FixedObstacles-v0"],
                                       "seeds": [0], "steps": 100}), tmp_path / "runs")
     assert outcome.status == "complete" and logged()[-1][-1] == "--resume"
