@@ -277,3 +277,30 @@ def test_cli_experiment_summarises_and_fails_with_status_1(tmp_path, fakes, monk
     assert recorded == f"crop-verify experiment {config} --out {tmp_path / 'runs'} --jobs 2"
     bad = CliRunner().invoke(cli, ["experiment", str(tmp_path / "missing.toml")])
     assert bad.exit_code == 2 and "missing.toml: cannot read" in bad.output and len(bad.output.splitlines()) == 1
+
+
+def test_post_steps_verify_and_evaluate_a_real_policy(tmp_path):
+    import torch
+
+    from crop_verify.experiment import evaluate_run, verify_run
+    from crop_verify.onnx_io import export_onnx
+    from crop_verify.properties import load_properties, save_properties
+    from crop_verify.results import load_results
+
+    torch.manual_seed(0)
+    actor = torch.nn.Sequential(torch.nn.Linear(23, 16), torch.nn.ReLU(), torch.nn.Linear(16, 6))
+    run = tmp_path / "run"
+    export_onnx(actor, run / "policy.onnx", 23)
+    hardcoded = load_properties(REPO / "properties/hardcoded.json")
+    props = str(tmp_path / "two.json")
+    save_properties(hardcoded.with_properties(hardcoded.properties[:2]), props)
+    config = _config(verification={"properties": props, "time_limit": 0.3, "tolerance": 1.0, "samples": 2000},
+                     evaluation={"episodes": 1, "properties": props})
+    verify_run(run, config)
+    doc = load_results(run / "verification.json")
+    assert doc["properties_file"] == props and [r["name"] for r in doc["results"]] == ["P_forward", "P_right"]
+    assert all(r["violation_lower_pct"] <= r["violation_upper_pct"] and r["samples"] == 2000 for r in doc["results"])
+    evaluate_run(run, config)
+    evaluation = json.loads((run / "evaluation.json").read_text())
+    assert evaluation["env"] == "crop_verify/Evaluation-v0" and evaluation["episodes"] == 1
+    assert {"successes", "mean_cost", "mean_episode_violation", "mean_violation_pct"} <= set(evaluation)
