@@ -35,6 +35,7 @@ ENVS = ("crop_verify/FixedObstacles-v0", "crop_verify/DynamicObstacles-v0", "cro
 BOUNDS = ("ibp", "crown")
 EXPERIMENT_FILE = "experiment.json"
 SUMMARY_FILE = "summary.json"
+TIMING_FILE = "timing.json"
 TRAIN_COMMAND = (sys.executable, "-m", "crop_verify", "train", "--quiet")
 POST_COMMAND = (sys.executable, "-m", "crop_verify.experiment")
 POST_STEPS = {"verify": "verification.json", "evaluate": "evaluation.json"}
@@ -308,6 +309,16 @@ def _log_tail(log: Path, lines: int = 3) -> str:
     return " | ".join(printed[-lines:])
 
 
+def _add_seconds(run: Run, step: str, seconds: float) -> None:
+    """Add a step's wall time to ``run/timing.json`` (summed over attempts), once the run dir exists."""
+    path = run.dir / TIMING_FILE
+    if not run.dir.is_dir():
+        return
+    timing = json.loads(path.read_text(encoding="utf-8")) if path.exists() else {}
+    timing[step] = timing.get(step, 0.0) + seconds
+    atomic_write_json(path, timing)
+
+
 def _keep_log(staged: Path, log: Path) -> Path:
     """Append the staged log to ``log`` once the run dir exists (the trainer wants an empty dir to start in)."""
     if not log.parent.is_dir():
@@ -362,7 +373,9 @@ class _Runner:
         if not (run.dir / "done").exists():
             resume = (run.dir / "config.json").exists()
             staged = run.dir.with_name(f"{run.dir.name}.train.log")
+            began = time.monotonic()
             rc = self._call(self.train_command + train_args(self.config, run, resume), staged, run)
+            _add_seconds(run, "train", time.monotonic() - began)
             log = _keep_log(staged, run.dir / "train.log")
             if self.stop.is_set():
                 return Outcome(run, "failed", "train", "interrupted", time.monotonic() - start)
@@ -374,7 +387,9 @@ class _Runner:
             if (run.dir / file).exists():
                 continue
             log = run.dir / f"{step}.log"
+            began = time.monotonic()
             rc = self._call(self.post_command + [step, str(run.dir), str(self.experiment_file)], log)
+            _add_seconds(run, step, time.monotonic() - began)
             if self.stop.is_set():
                 return Outcome(run, "failed", step, "interrupted", time.monotonic() - start)
             if rc != 0 or not (run.dir / file).exists():
@@ -396,6 +411,7 @@ def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | N
     Ctrl-C or SIGTERM stops the running steps (their processes are terminated) and raises ``KeyboardInterrupt``.
     ``train_command`` and ``post_command`` replace the trainer and the post-training steps (tests use fakes).
     """
+    began = time.monotonic()
     runs_dir = Path(runs_dir)
     jobs = jobs or os.cpu_count() or 1
     if jobs < 1:
@@ -447,7 +463,8 @@ def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | N
         bar.close()
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
-    atomic_write_json(runs_dir / SUMMARY_FILE, {"outcomes": [o.to_dict() for o in outcomes]})
+    atomic_write_json(runs_dir / SUMMARY_FILE, {"jobs": jobs, "wall_seconds": time.monotonic() - began,
+                                                "outcomes": [o.to_dict() for o in outcomes]})
     return outcomes
 
 

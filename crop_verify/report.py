@@ -20,7 +20,17 @@ from typing import Any
 import numpy as np
 
 from crop_verify import plots
-from crop_verify.experiment import ENVS, EXPERIMENT_FILE, METHODS, ConfigError, ExperimentConfig, read_experiment
+from crop_verify.experiment import (
+    ENVS,
+    EXPERIMENT_FILE,
+    METHODS,
+    POST_STEPS,
+    SUMMARY_FILE,
+    TIMING_FILE,
+    ConfigError,
+    ExperimentConfig,
+    read_experiment,
+)
 from crop_verify.io import atomic_write_text
 from crop_verify.results import latex_escape, load_results
 from crop_verify.stats import bootstrap_diff_ci, mean_std, t_two_sided_p, welch_test
@@ -50,6 +60,7 @@ class RunRecord:
     metrics: Mapping[str, np.ndarray] = field(default_factory=dict)
     verification: Mapping[str, Any] | None = None
     evaluation: Mapping[str, Any] | None = None
+    timing: Mapping[str, float] = field(default_factory=dict)
 
 
 def _env_id(key: str) -> str:
@@ -87,7 +98,9 @@ def load_runs(runs_dir: str | Path) -> list[RunRecord]:
         verification = load_results(path / "verification.json") if (path / "verification.json").is_file() else None
         evaluation = (json.loads((path / "evaluation.json").read_text(encoding="utf-8"))
                       if (path / "evaluation.json").is_file() else None)
-        runs.append(RunRecord(method, env, seed, path, (path / "done").exists(), metrics, verification, evaluation))
+        timing = json.loads((path / TIMING_FILE).read_text(encoding="utf-8")) if (path / TIMING_FILE).is_file() else {}
+        runs.append(RunRecord(method, env, seed, path, (path / "done").exists(), metrics, verification, evaluation,
+                              timing))
     methods, envs = {m: i for i, m in enumerate(METHODS)}, {e: i for i, e in enumerate(ENVS)}
     return sorted(runs, key=lambda r: (methods.get(r.method, len(methods)), r.method, envs.get(r.env, len(envs)),
                                        r.env, r.seed))
@@ -642,6 +655,42 @@ def _runs_table(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequenc
                  ("env", "method", "trained", "verified", "evaluated", "seeds"), tuple(rows))
 
 
+def table_timing(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str]) -> Table:
+    """Wall time per run of each step (mean over the runs that recorded it), and the sums over all runs."""
+    steps = ["train", *POST_STEPS]
+    rows: list[tuple[Cell, ...]] = []
+    for env in envs:
+        for m in methods:
+            sel = [r for r in select(runs, env, m) if r.timing]
+            rows.append((short_env(env), m, str(len(sel)),
+                         *(Stat(tuple(r.timing[s] for r in sel if s in r.timing)) for s in steps),
+                         Stat(tuple(sum(r.timing.values()) for r in sel))))
+    timed = [r for r in runs if r.timing]
+    totals = [sum(r.timing.get(s, 0.0) for r in timed) / 3600 for s in steps]
+    rows.append(("all", "sum (hours)", str(len(timed)), *(f"{t:.2f}" for t in totals), f"{sum(totals):.2f}"))
+    return Table("timing", "Wall time", "Seconds per run of each step (mean ± std over runs; steps repeated after "
+                 "an interruption are summed), and in the last row the sums over all runs in hours: with J runs at "
+                 "once (--jobs) the protocol takes about sum / J.",
+                 ("env", "method", "runs", *(f"{s} (s)" for s in steps), "total (s)"), tuple(rows), (len(rows) - 1,))
+
+
+def _timing_lines(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str], runs_dir: Path,
+                  out: Path) -> list[str]:
+    if not any(r.timing for r in runs):
+        return []
+    table = table_timing(runs, envs, methods)
+    _write_table(table, out)
+    lines = ["## Wall time", ""]
+    try:
+        last = json.loads((runs_dir / SUMMARY_FILE).read_text(encoding="utf-8"))
+        done = sum(o["status"] == "complete" for o in last["outcomes"])
+        lines += [f"The last `crop-verify experiment` call processed {done} of {len(last['outcomes'])} runs in "
+                  f"{last['wall_seconds'] / 60:.1f} min with {last['jobs']} at once.", ""]
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return lines + _section(table)
+
+
 def build_report(runs_dir: str | Path, out_dir: str | Path, command: str = "", window: int = 5,
                  fraction: float = 0.1, seed: int = 0) -> Path:
     """Write the report of the runs under ``runs_dir`` into ``out_dir``; returns the path of ``report.md``.
@@ -706,6 +755,7 @@ def build_report(runs_dir: str | Path, out_dir: str | Path, command: str = "", w
     else:
         lines += [f"Needs {OURS} and at least one baseline.", ""]
 
+    lines += _timing_lines(found, envs, methods, runs_dir, out)
     verdicts = claims(runs, envs, methods, fraction, cost_limits)
     lines += _claims_lines(verdicts, out)
     path = out / "report.md"

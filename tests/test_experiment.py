@@ -162,6 +162,8 @@ def test_runs_complete_then_skip(tmp_path, fakes):
         for name in ("done", "metrics.csv", "verification.json", "evaluation.json", "train.log"):
             assert (o.run.dir / name).exists()
     assert len(logged()) == 4
+    timing = json.loads((outcomes[0].run.dir / "timing.json").read_text())
+    assert set(timing) == {"train", "verify", "evaluate"} and all(0 < t < 30 for t in timing.values())
     assert read_experiment(tmp_path / "runs/experiment.json")[0] == config
     summary = json.loads((tmp_path / "runs/summary.json").read_text())
     assert {o["status"] for o in summary["outcomes"]} == {"complete"}

@@ -105,7 +105,10 @@ def make_runs(root: Path, seeds: int = 4, updates: int = 40, envs=(FIXED, DYNAMI
                     "successes": int(np.clip(round(evaluated + rng.normal()), 0, 10)),
                     "mean_cost": cost + 0.3 * rng.normal(), "mean_episode_violation": cost * 0.8 + 0.3 * rng.normal(),
                     "mean_violation_pct": violation + 0.3 * rng.normal()})
+                atomic_write_json(d / "timing.json", {"train": 100.0 + seed, "verify": 20.0, "evaluate": 5.0})
                 (d / "done").write_text("")
+    atomic_write_json(root / "summary.json", {"jobs": 2, "wall_seconds": 600.0, "outcomes": [
+        {"status": "complete"}] * (len(envs) * len(methods) * seeds)})
     return root
 
 
@@ -162,7 +165,7 @@ def test_report_files(report):
     assert "crop-verify experiment synthetic.toml --out runs" in text
     assert "crop-verify report runs --out reports/synthetic" in text
     for name in ("table1_FixedObstacles", "table1_DynamicObstacles", "table2_evaluation", "sampled_vs_certified",
-                 "comparisons", "claims", "runs"):
+                 "comparisons", "claims", "runs", "timing"):
         assert (out / "tables" / f"{name}.csv").stat().st_size > 0 and (out / "tables" / f"{name}.tex").exists()
     for name in ("fig4_training", "fig5_properties_used"):
         assert (out / "figures" / f"{name}.png").stat().st_size > 10_000
@@ -270,3 +273,10 @@ def test_cli_report(runs, tmp_path):
     empty.mkdir()
     bad = CliRunner().invoke(cli, ["report", str(empty), "--out", str(out)])
     assert bad.exit_code == 2 and "no run dirs" in bad.output
+
+
+def test_wall_time_section(report):
+    text = report.read_text().split("\n## Wall time\n")[1].split("\n## Does")[0]
+    assert "processed 32 of 32 runs in 10.0 min with 2 at once" in text
+    assert "| FixedObstacles | ppo_cost | 4 | 101.50 ± 1.29 | 20.00 ± 0.00 | 5.00 ± 0.00 | 126.50 ± 1.29 |" in text
+    assert "| all | sum (hours) | 32 | 0.90 | 0.18 | 0.04 | 1.12 |" in text
