@@ -529,6 +529,7 @@ def claim_best(runs: Sequence[RunRecord], env: str, methods: Sequence[str], metr
 
 
 def claim_cost_limit(runs: Sequence[RunRecord], env: str, limit: float | None, fraction: float) -> tuple[str, str]:
+    """Verdict for "LPPO's cost per episode at convergence is within its limit" (mean over seeds)."""
     values = metric_values(select(runs, env, "lppo"), "mean_episode_cost", fraction)
     if not values or limit is None:
         return "not testable", f"no lppo cost or cost limit for {short_env(env)}"
@@ -538,11 +539,15 @@ def claim_cost_limit(runs: Sequence[RunRecord], env: str, limit: float | None, f
                     f"{within}/{len(values)} seeds within the limit"
 
 
-def claim_more_properties(runs: Sequence[RunRecord], env: str, fraction: float) -> tuple[str, str]:
-    ours = [float(np.nanmean(r.metrics["properties_used"])) for r in select(runs, env, OURS)
-            if "properties_used" in r.metrics]
-    theirs = [float(np.nanmean(r.metrics["properties_used"])) for r in select(runs, env, "ppo_violation")
-              if "properties_used" in r.metrics]
+def _mean_used(runs: Sequence[RunRecord]) -> list[float]:
+    """Per run: the mean of ``properties_used`` over the updates that have it."""
+    used = (r.metrics.get("properties_used", np.array([])) for r in runs)
+    return [float(np.mean(u[np.isfinite(u)])) for u in used if np.isfinite(u).any()]
+
+
+def claim_more_properties(runs: Sequence[RunRecord], env: str) -> tuple[str, str]:
+    """Verdict for "ppo_crop uses more properties for the violation than ppo_violation" (Fig. 5)."""
+    ours, theirs = _mean_used(select(runs, env, OURS)), _mean_used(select(runs, env, "ppo_violation"))
     if not ours or not theirs:
         return "not testable", f"no properties_used for ppo_crop and ppo_violation in {short_env(env)}"
     w = welch_test(ours, theirs)
@@ -577,6 +582,7 @@ def claim_increasing(runs: Sequence[RunRecord], env: str) -> tuple[str, str]:
 
 def claim_fewest_successes(runs: Sequence[RunRecord], env: str, methods: Sequence[str], fraction: float
                            ) -> tuple[str, str]:
+    """Verdict for "LPPO has the lowest success rate at convergence"."""
     values = {m: v for m, v in _means(runs, env, methods, "success_rate", fraction).items() if v}
     if "lppo" not in values or len(values) < 2:
         return "not testable", f"no success rates for lppo and another method in {short_env(env)}"
@@ -589,6 +595,7 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
            cost_limits: Mapping[str, float]) -> list[Claim]:
     """The paper's Sec. IV claims, each checked against the runs."""
     fixed, dynamic = ENVS[0], ENVS[1]
+    f_name, d_name = short_env(fixed), short_env(dynamic)
     checks: list[tuple[str, str, Callable[[], tuple[str, str]]]] = []
 
     def add(where: str, text: str, check: Callable[[], tuple[str, str]], env: str) -> None:
@@ -597,12 +604,12 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
 
     for metric, text in (("success_rate", "the highest success rate"), ("mean_episode_cost", "the lowest cost"),
                          ("mean_violation", "the lowest violation")):
-        add("Sec. IV-C, Fig. 4", f"Fixed: PPO_CROP reaches {text} at convergence",
+        add("Sec. IV-C, Fig. 4", f"{f_name}: PPO_CROP reaches {text} at convergence",
             lambda m=metric: claim_best(runs, fixed, methods, m, fraction), fixed)
     for metric, text in (("success_rate", "success rate is"), ("mean_episode_cost", "cost is")):
-        add("Sec. IV-C, Fig. 4", f"Dynamic: PPO_CROP's {text} better than or comparable to the baselines'",
+        add("Sec. IV-C, Fig. 4", f"{d_name}: PPO_CROP's {text} better than or comparable to the baselines'",
             lambda m=metric: claim_best(runs, dynamic, methods, m, fraction, comparable=True), dynamic)
-    add("Sec. IV-C, Fig. 4", "Dynamic: PPO_CROP has the lowest violation at convergence",
+    add("Sec. IV-C, Fig. 4", f"{d_name}: PPO_CROP has the lowest violation at convergence",
         lambda: claim_best(runs, dynamic, methods, "mean_violation", fraction), dynamic)
     for env in envs:
         name = short_env(env)
@@ -619,7 +626,7 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
                 lambda e=env, m=metric: claim_best(runs, e, methods, m, fraction), env)
         if "ppo_violation" in methods:
             add("Fig. 5, Sec. IV-B", f"{name}: PPO_CROP uses more properties for the violation than PPO_violation",
-                lambda e=env: claim_more_properties(runs, e, fraction), env)
+                lambda e=env: claim_more_properties(runs, e), env)
         add("Fig. 5, Sec. IV-B", f"{name}: PPO_CROP's number of properties used increases by the end of training",
             lambda e=env: claim_increasing(runs, e), env)
     return [Claim(where, text, *check()) for where, text, check in checks]

@@ -177,8 +177,8 @@ def test_report_files(report):
 def test_claims_are_computed(report, runs):
     text = report.read_text()
     section = text.split("## Does the paper reproduce?")[1]
-    assert "Fixed: PPO_CROP reaches the highest success rate at convergence (Sec. IV-C, Fig. 4): ahead of every" \
-        in section
+    assert "FixedObstacles: PPO_CROP reaches the highest success rate at convergence (Sec. IV-C, Fig. 4): ahead of " \
+        "every" in section
     assert "FixedObstacles: LPPO satisfies its cost limit" in section
     rows = list(csv.DictReader((report.parent / "tables/claims.csv").open()))
     verdicts = {r["claim"]: r["verdict"] for r in rows}
