@@ -121,19 +121,31 @@ def test_bound_decisions_agree_with_sampling():
 
 
 def test_lagrange_rises_above_the_limit_falls_below_and_stays_non_negative():
-    lag = Lagrange(value=0.001, lr=0.1, limit=5.0)
+    lag = Lagrange(init=0.001, lr=0.1, limit=5.0)
     lag.update(15.0)
-    assert lag.value == pytest.approx(1.001)
-    lag.update(0.0)
-    assert lag.value == pytest.approx(0.501)
-    lag.update(0.0)
-    lag.update(0.0)
-    assert lag.value == 0.0  # 0.001 - 0.5 clamped at 0
+    assert lag.value == pytest.approx(0.101)  # Adam's first step: lr in the direction of the violation
+    lag.update(100.0)
+    assert 0.101 < lag.value < 0.31
+    values = []
+    for _ in range(60):  # below the limit: once Adam's momentum turns, lambda falls to 0 and stays there
+        lag.update(0.0)
+        values.append(lag.value)
+    assert min(values) >= 0.0 and values[-1] == 0.0 and max(values) > values[0]
     lag.update(float("nan"))  # no finished episode: unchanged
     assert lag.value == 0.0
 
 
+def test_lagrange_state_round_trip():
+    lag = Lagrange(init=0.5, lr=0.1, limit=5.0)
+    lag.update(10.0)
+    other = Lagrange(init=0.0, lr=0.1, limit=5.0)
+    other.load_state_dict(lag.state_dict())
+    lag.update(10.0)
+    other.update(10.0)
+    assert other.value == pytest.approx(lag.value, rel=1e-12)
+
+
 def test_lagrange_actor_advantage():
-    lag = Lagrange(value=1.0, lr=0.0, limit=0.0)
+    lag = Lagrange(init=1.0, lr=0.1, limit=0.0)
     adv = lag.actor_advantage(torch.tensor([2.0, 0.0]), torch.tensor([1.0, -2.0]))
     assert adv.tolist() == [0.5, 1.0]

@@ -268,22 +268,40 @@ class CropViolation(ViolationPenalty):
             items.clear()
 
 
-@dataclass
 class Lagrange:
-    """LPPO's multiplier: ``lambda >= 0``, raised when the mean episode cost exceeds the limit.
+    """LPPO's multiplier: ``lambda >= 0``, raised while the mean episode cost exceeds the limit, lowered below it.
 
-    Projected gradient ascent on the Lagrangian dual, once per rollout: ``lambda <- max(0, lambda + lr (J_c - d))``,
-    a step proportional to the constraint violation (Adam on a scalar would move about ``lr`` whatever its size).
+    Once per rollout, one Adam step (OmniSafe's rule) on ``-lambda (J_c - d)``, then ``lambda`` is clamped at 0. Adam
+    moves a scalar by about ``lr`` per step whatever the size of ``J_c - d``; plain gradient ascent with the same
+    ``lr`` took early episode costs of about 100 into steps of about 3 and lambda to 80 within 30 updates.
     """
 
-    value: float
-    lr: float
-    limit: float
+    def __init__(self, init: float, lr: float, limit: float) -> None:
+        self.limit = limit
+        self.param = torch.nn.Parameter(torch.tensor(float(init), dtype=torch.float64))
+        self.optimizer = torch.optim.Adam([self.param], lr=lr)
+
+    @property
+    def value(self) -> float:
+        return float(self.param.detach())
 
     def update(self, mean_episode_cost: float) -> None:
-        if math.isfinite(mean_episode_cost):
-            self.value = max(0.0, self.value + self.lr * (mean_episode_cost - self.limit))
+        if not math.isfinite(mean_episode_cost):
+            return
+        self.optimizer.zero_grad()
+        (-self.param * (mean_episode_cost - self.limit)).backward()
+        self.optimizer.step()
+        with torch.no_grad():
+            self.param.clamp_(min=0.0)
 
     def actor_advantage(self, adv_r: torch.Tensor, adv_c: torch.Tensor) -> torch.Tensor:
         """``(A_r - lambda A_c) / (1 + lambda)``."""
         return (adv_r - self.value * adv_c) / (1.0 + self.value)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"value": self.value, "optimizer": self.optimizer.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        with torch.no_grad():
+            self.param.fill_(state["value"])
+        self.optimizer.load_state_dict(state["optimizer"])

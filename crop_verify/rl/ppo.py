@@ -285,7 +285,7 @@ class Trainer:
                 "window": list(self.window), "agent": self.agent.state_dict(),
                 "optimizer": self.optimizer.state_dict(), "penalty": self.penalty.state_dict(),
                 "collector": self.collector.state_dict(),
-                "lambda": self.lagrange.value if self.lagrange is not None else None,
+                "lagrange": self.lagrange.state_dict() if self.lagrange is not None else None,
                 "torch_rng": torch.get_rng_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -296,7 +296,7 @@ class Trainer:
         self.penalty.load_state_dict(state["penalty"])
         self.collector.load_state_dict(state["collector"])
         if self.lagrange is not None:
-            self.lagrange.value = state["lambda"]
+            self.lagrange.load_state_dict(state["lagrange"])
         torch.set_rng_state(state["torch_rng"])
         self.obs = None
 
