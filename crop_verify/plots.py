@@ -44,7 +44,8 @@ def ray_angles_deg(rays: int = LIDAR_RAYS) -> np.ndarray:
 def polar_property(prop: Property, props: PropertySet, rays: int = LIDAR_RAYS,
                    max_range: float = LIDAR_RANGE_M) -> Figure:
     """The first ``rays`` inputs of ``prop`` (normalised lidar) as range bands lower..upper x ``max_range`` around
-    the robot, heading up; the remaining inputs are listed beside it."""
+    the robot, heading up, with the unsafe state of its provenance (if any) as dots; the other inputs and the
+    provenance are listed beside it."""
     if props.input_size < rays:
         raise ValueError(f"a polar picture needs {rays} lidar inputs, the set has {props.input_size}")
     lower = np.asarray(prop.lower[:rays]) * max_range
@@ -63,6 +64,10 @@ def polar_property(prop: Property, props: PropertySet, rays: int = LIDAR_RAYS,
         ax.bar(theta[~free], np.maximum(upper - lower, max_range * 0.004)[~free], width=width, bottom=lower[~free],
                color="tab:red", alpha=0.75, edgecolor="darkred", linewidth=0.6, label="range interval of the ray",
                zorder=3)
+    state = prop.provenance.get("state")
+    if isinstance(state, (list, tuple)) and len(state) >= rays:
+        ax.plot(theta, np.asarray(state[:rays], dtype=float) * max_range, "k.", markersize=4, zorder=4,
+                label="the unsafe state it was collected from")
     ax.plot([0], [0], marker="^", color="black", markersize=8, zorder=1, label="robot, heading up")
     ax.set_rscale("function", functions=(np.sqrt, np.square))
     ax.set_ylim(0, max_range * 1.03)
@@ -72,14 +77,15 @@ def polar_property(prop: Property, props: PropertySet, rays: int = LIDAR_RAYS,
     ax.set_xticklabels([str(i) for i in range(rays)], fontsize=7)
     ax.set_rlabel_position(180)
     ax.tick_params(axis="y", labelsize=7)
-    ax.legend(loc="lower left", bbox_to_anchor=(-0.05, -0.12), fontsize=7, frameon=False)
+    ax.legend(loc="lower left", bbox_to_anchor=(-0.05, -0.17), fontsize=7, frameon=False)
     actions = ", ".join(props.action_names[a] if props.action_names else str(a) for a in prop.forbidden_actions)
     ax.set_title(f"{prop.name}: never {prop.decision} = {actions}\nlidar ray i at (i-{rays // 2})*360/{rays} deg, "
                  f"ray {rays // 2} ahead; range in m (square-root scale)", fontsize=9)
     names = props.input_names or tuple(f"X_{i}" for i in range(props.input_size))
     text = [f"source: {prop.source}"]
     text += [f"{names[i]}: [{prop.lower[i]:.4g}, {prop.upper[i]:.4g}]" for i in range(rays, props.input_size)]
-    text += [f"{k}: {v}" for k, v in list(prop.provenance.items())[:12]]
+    text += [f"{k}: {f'[{len(v)} values]' if isinstance(v, (list, tuple)) and len(v) > 4 else v}"
+             for k, v in list(prop.provenance.items())[:12]]
     fig.text(0.66, 0.88, "\n".join(text), va="top", fontsize=8, family="monospace", wrap=True)
     return fig
 

@@ -182,7 +182,10 @@ def test_polar_picture(tmp_path):
     angles = ray_angles_deg()
     assert angles[10] == 0 and angles[11] == pytest.approx(360 / 21) and angles[0] == pytest.approx(-10 * 360 / 21)
     props = _set()
-    paths = save_figure(polar_property(props.properties[0], props), tmp_path / "p", ("png", "pdf"))
+    first = props.properties[0]
+    collected = Property(first.name, first.lower, first.upper, (0,), source="crop",
+                         provenance={"state": list(first.lower), "step": 3})
+    paths = save_figure(polar_property(collected, props), tmp_path / "p", ("png", "pdf"))
     assert [p.suffix for p in paths] == [".png", ".pdf"] and all(p.stat().st_size > 1000 for p in paths)
     small = PropertySet(3, 2, (Property("a", (0, 0, 0), (1, 1, 1), (0,)),))
     with pytest.raises(ValueError, match="needs 21 lidar inputs"):
