@@ -227,14 +227,17 @@ def select(runs: Sequence[RunRecord], env: str, method: str) -> list[RunRecord]:
     return [r for r in runs if r.env == env and r.method == method]
 
 
-def verification_values(runs: Sequence[RunRecord], prop: str | None) -> tuple[list[float], list[float]]:
-    """Per run: the certified midpoint of property ``prop`` (or the SUM over properties, ``None``) and its width."""
+def verification_values(runs: Sequence[RunRecord], prop: str | Sequence[str] | None
+                        ) -> tuple[list[float], list[float]]:
+    """Per run: the certified midpoint of property ``prop`` and its width; for several names (or ``None``: all
+    properties) their sums, over runs that verified every one of them."""
+    names = [prop] if isinstance(prop, str) else prop
     mids, widths = [], []
     for r in runs:
         if r.verification is None:
             continue
-        rows = [row for row in r.verification["results"] if prop is None or row["name"] == prop]
-        if rows:
+        rows = [row for row in r.verification["results"] if names is None or row["name"] in names]
+        if rows and (names is None or len(rows) == len(names)):
             mids.append(sum(row["violation_pct"] for row in rows))
             widths.append(sum(row["violation_upper_pct"] - row["violation_lower_pct"] for row in rows))
     return mids, widths
@@ -423,6 +426,43 @@ def table_comparisons(comps: Sequence[Comparison]) -> Table:
                  f"Holm-adjusted p over all {len(comps)} comparisons; n.s.: p >= {ALPHA} uncorrected.",
                  ("env", "metric", "baseline", "seeds", "Δ mean", "95% bootstrap CI", "Welch t", "df", "p",
                   "p (Holm)", "ppo_crop is"), tuple(rows), tuple(rules))
+
+
+# The paper's numbers (Sec. IV), quoted to set these runs beside them. Table I covers the five properties of prior
+# work, named here as in properties/hardcoded.json (P_up, P_right, P_left, P_up-right, P_up-left); its SUM has no std.
+PAPER_PROPERTIES = ("P_forward", "P_right", "P_left", "P_forward_right", "P_forward_left")
+PAPER_TABLE_I_SUM = {ENVS[1]: {"ppo_cost": 2.17, "ppo_crop": 1.66, "ppo_violation": 1.83, "lppo": 2.03},
+                     ENVS[0]: {"ppo_cost": 2.58, "ppo_crop": 1.74, "ppo_violation": 1.89, "lppo": 2.22}}
+PAPER_TABLE_II = {"ppo_cost": {"successes": (8.4, 1.5), "mean_cost": (2.4, 0.5), "mean_episode_violation": (2.1, 0.5)},
+                  "ppo_crop": {"successes": (8.8, 0.8), "mean_cost": (1.8, 0.9), "mean_episode_violation": (1.3, 0.6)},
+                  "ppo_violation": {"successes": (8.2, 0.6), "mean_cost": (84.9, 28.6),
+                                    "mean_episode_violation": (79.7, 30.7)},
+                  "lppo": {"successes": (4.0, 0.9), "mean_cost": (2.1, 1.6), "mean_episode_violation": (1.8, 1.3)}}
+
+
+def table_paper(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str]) -> Table:
+    """The paper's Table I SUM (its five properties) and Table II beside the same quantities of these runs."""
+    rows: list[tuple[Cell, ...]] = []
+    for env in envs:
+        for m in methods:
+            paper = PAPER_TABLE_I_SUM.get(env, {}).get(m)
+            if paper is not None:
+                ours = verification_values(select(runs, env, m), PAPER_PROPERTIES)[0]
+                rows.append(("Table I SUM (5 properties)", short_env(env), m, fmt(paper), Stat(tuple(ours)),
+                             fmt(float(np.mean(ours)) - paper) if ours else "-"))
+    rules = [len(rows)] if rows else []
+    for env in envs:
+        for m in methods:
+            for metric, (mean, std) in PAPER_TABLE_II.get(m, {}).items():
+                ours = metric_values(select(runs, env, m), metric, 1.0)
+                rows.append((f"Table II {EVAL_METRICS[metric]}", f"trained on {short_env(env)}", m,
+                             f"{fmt(mean)} ± {fmt(std)}", Stat(tuple(ours)),
+                             fmt(float(np.mean(ours)) - mean) if ours else "-"))
+    return Table("paper_vs_runs", "The paper's numbers beside these runs",
+                 "Table I: the paper's SUM of certified violation (%) over the five properties of prior work (no std "
+                 "given) and these runs' SUM over the same five (midpoints). Table II: the paper's evaluation "
+                 "numbers (training env not stated) and these runs' per training env. Mean ± std over seeds.",
+                 ("quantity", "env", "method", "paper", "these runs", "difference"), tuple(rows), tuple(rules))
 
 
 # ---------------------------------------------------------------- curves
@@ -765,6 +805,9 @@ def build_report(runs_dir: str | Path, out_dir: str | Path, command: str = "", w
     lines += _timing_lines(found, envs, methods, runs_dir, out)
     verdicts = claims(runs, envs, methods, fraction, cost_limits)
     lines += _claims_lines(verdicts, out)
+    paper = table_paper(runs, envs, methods)
+    _write_table(paper, out)
+    lines += _section(paper)
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines).rstrip() + "\n")
     return path

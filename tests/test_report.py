@@ -165,7 +165,7 @@ def test_report_files(report):
     assert "crop-verify experiment synthetic.toml --out runs" in text
     assert "crop-verify report runs --out reports/synthetic" in text
     for name in ("table1_FixedObstacles", "table1_DynamicObstacles", "table2_evaluation", "sampled_vs_certified",
-                 "comparisons", "claims", "runs", "timing"):
+                 "comparisons", "claims", "runs", "timing", "paper_vs_runs"):
         assert (out / "tables" / f"{name}.csv").stat().st_size > 0 and (out / "tables" / f"{name}.tex").exists()
     for name in ("fig4_training", "fig5_properties_used"):
         assert (out / "figures" / f"{name}.png").stat().st_size > 10_000
@@ -280,3 +280,14 @@ def test_wall_time_section(report):
     assert "processed 32 of 32 runs in 10.0 min with 2 at once" in text
     assert "| FixedObstacles | ppo_cost | 4 | 101.50 ± 1.29 | 20.00 ± 0.00 | 5.00 ± 0.00 | 126.50 ± 1.29 |" in text
     assert "| all | sum (hours) | 32 | 0.90 | 0.18 | 0.04 | 1.12 |" in text
+
+
+def test_paper_numbers_beside_the_runs(report, runs):
+    text = report.read_text().split("### The paper's numbers beside these runs")[1]
+    assert "| Table I SUM (5 properties) | FixedObstacles | ppo_crop | 1.74 |" in text
+    assert "| Table II successes | trained on DynamicObstacles | lppo | 4.00 ± 0.90 |" in text
+    five = table_verification(load_runs(runs), FIXED, METHODS)
+    rows = {row[0]: row for row in five.rows}
+    expected = sum(rows[p][3].mean for p in ("P_forward", "P_right", "P_left", "P_forward_right", "P_forward_left"))
+    [line] = [x for x in text.splitlines() if x.startswith("| Table I SUM (5 properties) | FixedObstacles | ppo_crop")]
+    assert line.split(" | ")[4].split(" ± ")[0] == f"{expected:.2f}"
