@@ -300,22 +300,23 @@ def _subsets(k: int) -> tuple[Tensor, Tensor]:
 def _uniform_sum_tail(a: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
     """Rigorous bounds on P(sum_j a_j t_j >= tau), t uniform on [0,1]^k, for a (N, k) sorted descending, a_0 = 1.
 
-    Inclusion-exclusion over the 2^k vertices, evaluated at ``min(tau, sum a - tau)`` (the distribution is
-    symmetric) to limit cancellation, with an explicit bound on the rounding error of the alternating sum.
-    Zero coefficients are left out (their subsets get weight 0); rows without any give [0, 1].
+    ``tau`` is (N, C): C thresholds per row. Inclusion-exclusion over the 2^k vertices, evaluated at
+    ``min(tau, sum a - tau)`` (the distribution is symmetric) to limit cancellation, with an explicit bound on
+    the rounding error of the alternating sum. Zero coefficients are left out (their subsets get weight 0);
+    rows without any give [0, 1].
     """
     k = a.shape[1]
     members, signs = _subsets(k)
     active = a > 0
-    kr = active.sum(-1).to(DTYPE)
-    total = a.sum(-1)
+    kr = active.sum(-1).to(DTYPE).unsqueeze(-1)
+    total = a.sum(-1, keepdim=True)
     sym = tau > total / 2
     tp = torch.where(sym, total - tau, tau).clamp(min=-1.0)
-    corner = a @ members.T
-    valid = ((~active).to(DTYPE) @ members.T) == 0
+    corner = (a @ members.T).unsqueeze(1)
+    valid = (((~active).to(DTYPE) @ members.T) == 0).unsqueeze(1)
     x = (tp.unsqueeze(-1) - corner).clamp(min=0)
-    terms = torch.where(valid, x.pow(kr.unsqueeze(-1)) * signs, 0.0)
-    denom = _FACTORIALS[kr.long()] * torch.where(active, a, 1.0).prod(-1)
+    terms = torch.where(valid, _power(x, kr.unsqueeze(-1), k) * signs, 0.0)
+    denom = _FACTORIALS[kr.long()] * torch.where(active, a, 1.0).prod(-1, keepdim=True)
     cdf = terms.sum(-1) / denom
     e = (2 * k + 8) * UNIT * (tp.abs() + total)
     top = tp.clamp(min=0) + e
@@ -329,12 +330,34 @@ def _uniform_sum_tail(a: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
     return torch.where(none, 0.0, lo), torch.where(none, 1.0, hi)
 
 
+def _power(x: Tensor, exponent: Tensor, k: int) -> Tensor:
+    """``x ** exponent`` for integer exponents <= k; by repeated squaring when every exponent is k (the usual case),
+    with a relative error below k units of roundoff either way."""
+    if not bool((exponent == k).all()):
+        return x.pow(exponent)
+    result, base = None, x
+    while k:
+        if k & 1:
+            result = base if result is None else result * base
+        k >>= 1
+        if k:
+            base = base * base
+    return torch.ones_like(x) if result is None else result
+
+
+# Deviations of the rest (in standard deviations) tried by halfspace_share's sub-Gaussian bound.
+DEVIATIONS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0)
+
+
 def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 2, 4, 8)) -> tuple[Tensor, Tensor]:
     """Rigorous bounds [lo, hi] on the share of the unit cube [0,1]^d where ``coef . t + offset >= 0``.
 
-    For each k in ``ks``, the k largest coefficients are handled exactly by inclusion-exclusion and the rest
-    are moved into an interval for the offset (sound by monotonicity); the tightest of the bounds is kept.
-    ``coef`` (N, d), ``offset`` (N,). Exact (up to rounding) when at most ``max(ks)`` coefficients are nonzero.
+    For each k in ``ks``, the k largest coefficients are handled exactly by inclusion-exclusion; the sum rho of
+    the other terms is bounded two ways, keeping the tightest result: by its range [0, R] (sound by
+    monotonicity), and by its sub-Gaussian tails around R/2, P(|rho - R/2| >= s) <= exp(-6 s^2 / sum a_j^2) each
+    side (a uniform on [0, a] has E exp(l (U - a/2)) = sinh(x)/x <= exp(x^2/6), x = l a / 2), which wins when
+    many small coefficients remain. ``coef`` (N, d), ``offset`` (N,). Exact (up to rounding) when at most
+    ``max(ks)`` coefficients are nonzero.
     """
     n, d = coef.shape
     a = coef.abs()
@@ -345,13 +368,24 @@ def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 2, 4
     if d == 0 or n == 0:
         return lo, hi
     a_sorted = a.sort(dim=-1, descending=True).values
-    suffix = a_sorted.flip(-1).cumsum(-1).flip(-1) * (1 + (d + 4) * 2 * UNIT)
-    scale = torch.where(a_sorted[:, 0] > 0, a_sorted[:, 0], 1.0)
+    scale = torch.where(a_sorted[:, 0] > 0, a_sorted[:, 0], 1.0).unsqueeze(-1)
+    a_sorted = a_sorted / scale
+    tau = (tau / scale.squeeze(-1)).unsqueeze(-1)
+    inflate = 1 + (d + 4) * 2 * UNIT
+    suffix = a_sorted.flip(-1).cumsum(-1).flip(-1) * inflate
+    suffix_sq = a_sorted.square().flip(-1).cumsum(-1).flip(-1) * inflate
+    deviations = torch.tensor(DEVIATIONS, dtype=DTYPE)
+    fail = torch.cat([torch.zeros(1, dtype=DTYPE), torch.exp(-deviations.square() / 2) * (1 + 16 * UNIT)])
     for k in sorted({min(k, d) for k in ks}):
-        rest = suffix[:, k] if k < d else torch.zeros_like(tau)
-        top = a_sorted[:, :k] / scale.unsqueeze(-1)
-        t_lo, _ = _uniform_sum_tail(top, tau / scale)
-        _, t_hi = _uniform_sum_tail(top, (tau - rest) / scale)
+        top = a_sorted[:, :k]
+        if k < d:
+            rest = suffix[:, k:k + 1]
+            shift = torch.cat([rest / 2, deviations * (suffix_sq[:, k:k + 1] / 12).sqrt()], dim=-1)
+            t_lo, t_hi = _uniform_sum_tail(top, torch.cat([tau - rest / 2 + shift, tau - rest / 2 - shift], dim=-1))
+            c = shift.shape[1]
+            t_lo, t_hi = (t_lo[:, :c] - fail).amax(-1), (t_hi[:, c:] + fail).amin(-1)
+        else:
+            t_lo, t_hi = (t[:, 0] for t in _uniform_sum_tail(top, tau))
         lo, hi = torch.maximum(lo, t_lo), torch.minimum(hi, t_hi)
     return lo, hi
 

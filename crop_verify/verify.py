@@ -29,7 +29,7 @@ from crop_verify.properties import Property
 BOUNDS = ("ibp", "crown")
 BRANCHINGS = ("smart", "influence", "widest")
 STOPS = ("decided", "tolerance", "time", "interrupt")
-CHUNK = {"ibp": 16384, "crown": 512}  # boxes per bound call inside a step: sized for the CPU caches
+CHUNK = {"ibp": 4096, "crown": 256}  # boxes per bound call inside a step: sized for the CPU caches
 CLOSE_GAP = 1e-6  # an undecided box whose certified share is known to within this is not split further
 MIN_WIDTH = 2.0 ** -52  # narrower unit-coordinate sides are not split (keeps every midpoint exact)
 MAX_WITNESSES = 200_000
@@ -351,12 +351,11 @@ class _Search:
                 if not bool(rows_of.any()):
                     continue
                 i, r = bi[rows_of], ri[rows_of]
-                low_coef = b.lower_A[i, r] * width[i]
-                offset = b.lower_c[i, r] + (b.lower_A[i, r] * lo[i]).sum(-1) - net.delta
-                p_lo[i, r] = halfspace_share(low_coef, offset, ks)[0]
-                high_coef = b.upper_A[i, r] * width[i]
-                offset = b.upper_c[i, r] + (b.upper_A[i, r] * lo[i]).sum(-1) + net.delta
-                p_hi[i, r] = halfspace_share(high_coef, offset, ks)[1]
+                low_coef, high_coef = b.lower_A[i, r] * width[i], b.upper_A[i, r] * width[i]
+                offsets = torch.cat([b.lower_c[i, r] + (b.lower_A[i, r] * lo[i]).sum(-1) - net.delta,
+                                     b.upper_c[i, r] + (b.upper_A[i, r] * lo[i]).sum(-1) + net.delta])
+                row_lo, row_hi = halfspace_share(torch.cat([low_coef, high_coef]), offsets, ks)
+                p_lo[i, r], p_hi[i, r] = row_lo[: i.numel()], row_hi[i.numel():]
                 if ks is EXACT_KS:
                     ok = exact_share_possible(low_coef, ks) & exact_share_possible(high_coef, ks)
                     exact[i] = True

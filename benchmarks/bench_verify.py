@@ -1,0 +1,121 @@
+"""Verifier benchmark: bound throughput, and the certified gap reached in fixed time per branching rule.
+
+Prints figures and ratios (the machine is shared and noisy; compare within one run):
+
+1. IBP and CROWN boxes/s on a random 23-64-64-6 network (boxes of side 0.05 in [0, 1]^23), per batch size.
+2. The certified interval after each time budget on navigation-shaped properties (properties/hardcoded.json,
+   23 inputs) of random 23-64-64-6 networks whose violation is partial, for smart / influence / widest.
+3. The same on a 5-input network with six hidden layers of 50 ReLUs and a violating region of about 1 %.
+
+    python benchmarks/bench_verify.py                 # 10 s and 60 s budgets (about 15 minutes)
+    python benchmarks/bench_verify.py --seconds 10    # one budget
+    python benchmarks/bench_verify.py --threads 1     # torch intra-op threads (default: torch's choice)
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from crop_verify.bounds import BoundNet, crown, ibp
+from crop_verify.estimate import violates
+from crop_verify.network import Network, random_network
+from crop_verify.properties import Property, load_properties
+from crop_verify.verify import VerifyOptions, spec_matrix, verify_property
+
+ROOT = Path(__file__).resolve().parent.parent
+BRANCHINGS = ("smart", "influence", "widest")
+
+
+def throughput(rule, net: BoundNet, batch: int, seconds: float = 2.0) -> float:
+    gen = torch.Generator().manual_seed(0)
+    lower = torch.rand(batch, net.input_size, generator=gen, dtype=torch.float64) * 0.95
+    upper = lower + 0.05
+    with torch.inference_mode():
+        rule(net, lower, upper)
+        start, boxes = time.perf_counter(), 0
+        while time.perf_counter() - start < seconds:
+            rule(net, lower, upper)
+            boxes += batch
+    return boxes / (time.perf_counter() - start)
+
+
+def bench_throughput() -> None:
+    net = random_network([23, 64, 64, 6], seed=1)
+    bnet = BoundNet.from_network(net, np.zeros(23), np.ones(23), spec_matrix(6, (0,)))
+    print(f"1. bound throughput, 23-64-64-6, torch threads = {torch.get_num_threads()}")
+    best = {}
+    for name, rule, batches in (("ibp", ibp, (1024, 4096, 16384, 65536)), ("crown", crown, (128, 256, 512, 2048))):
+        for batch in batches:
+            rate = throughput(rule, bnet, batch)
+            best[name] = max(best.get(name, 0.0), rate)
+            print(f"   {name:5s} batch {batch:6d}: {rate:12,.0f} boxes/s")
+    print(f"   best: IBP {best['ibp']:,.0f} boxes/s (target 1,000,000: {best['ibp'] / 1e6:.2f}x), "
+          f"CROWN {best['crown']:,.0f} boxes/s (target 50,000: {best['crown'] / 5e4:.2f}x), "
+          f"IBP/CROWN {best['ibp'] / best['crown']:.1f}x")
+
+
+def sampled_pct(net: Network, prop: Property, count: int = 200_000) -> float:
+    lo, hi = np.array(prop.lower), np.array(prop.upper)
+    x = lo + (hi - lo) * np.random.default_rng(0).random((count, lo.size))
+    mask = torch.zeros(net.output_size, dtype=torch.bool)
+    mask[list(prop.forbidden_actions)] = True
+    return 100 * violates(torch.from_numpy(net.forward(x)), mask, prop.decision == "argmin").double().mean().item()
+
+
+def gap_table(title: str, cases: list[tuple[str, Network, Property]], budgets: list[float]) -> None:
+    print(title)
+    for label, net, prop in cases:
+        print(f"   {label}: sampled {sampled_pct(net, prop):.3f} %")
+        for seconds in budgets:
+            gaps = {}
+            for branching in BRANCHINGS:
+                res = verify_property(net, prop, VerifyOptions(branching=branching, time_limit=seconds))
+                gaps[branching] = res.upper_pct - res.lower_pct
+                print(f"     {seconds:4.0f} s {branching:9s} [{res.lower_pct:8.4f}, {res.upper_pct:8.4f}] % "
+                      f"gap {gaps[branching]:8.4f}  {res.status:7s} {res.stop:9s} {res.boxes:9,d} boxes "
+                      f"{res.boxes / res.seconds:8,.0f}/s")
+            smart = max(gaps["smart"], 1e-12)
+            print(f"     {seconds:4.0f} s gap ratio influence/smart {gaps['influence'] / smart:.2f}, "
+                  f"widest/smart {gaps['widest'] / smart:.2f}")
+
+
+def navigation_cases() -> list[tuple[str, Network, Property]]:
+    props = {p.name: p for p in load_properties(ROOT / "properties" / "hardcoded.json")}
+    # seeds whose violation on the property is partial (sampled 1-60 %), found by sampling seeds 0-11
+    return [(f"random 23-64-64-6 seed {seed}, {name}", random_network([23, 64, 64, 6], seed=seed), props[name])
+            for seed, name in ((4, "P_forward"), (7, "P_forward"), (5, "P_forward_left"))]
+
+
+def deep_case() -> tuple[str, Network, Property]:
+    """A 5-input network, six hidden layers of 50 ReLUs; action 0 wins where its score is in the top 1 %."""
+    body = random_network([5, 50, 50, 50, 50, 50, 50, 1], seed=0)
+    lower, upper = np.full(5, -1.0), np.full(5, 1.0)
+    x = lower + (upper - lower) * np.random.default_rng(1).random((200_000, 5))
+    threshold = float(np.quantile(body.forward(x)[:, 0], 0.99))
+    last_w = np.vstack([body.weights[-1], np.zeros_like(body.weights[-1])])
+    last_b = np.array([body.biases[-1][0], threshold])
+    net = Network((*body.weights[:-1], last_w), (*body.biases[:-1], last_b))
+    return "5-50x6-2 (score above its 99th percentile)", net, Property("deep", tuple(lower), tuple(upper), (0,))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, nargs="+", default=[10.0, 60.0], help="time budgets per run")
+    parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    parser.add_argument("--skip-throughput", action="store_true")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if not args.skip_throughput:
+        bench_throughput()
+    gap_table("2. certified gap on navigation-shaped properties (percentage points)", navigation_cases(), args.seconds)
+    gap_table("3. certified gap on the deep 5-input network", [deep_case()], args.seconds)
+
+
+if __name__ == "__main__":
+    main()
