@@ -140,6 +140,11 @@ def fmt(x: float) -> str:
     return f"{x:.2f}" if x == 0 or abs(x) >= 0.01 else f"{x:.2g}"
 
 
+def _tex(text: str) -> str:
+    """LaTeX-escaped text, with the few non-ASCII symbols the report uses in math mode."""
+    return latex_escape(text).replace("±", "$\\pm$").replace("Δ", "$\\Delta$")
+
+
 @dataclass(frozen=True)
 class Table:
     """A table with label columns (strings) and value columns (``Stat`` or strings); ``rules``: midrule rows."""
@@ -153,7 +158,7 @@ class Table:
 
     def _text(self, cell: Cell, tex: bool) -> str:
         if isinstance(cell, str):
-            return latex_escape(cell) if tex else cell.replace("|", "\\|")
+            return _tex(cell) if tex else cell.replace("|", "\\|")
         if not cell.values:
             return "-"
         pm = " $\\pm$ " if tex else " ± "
@@ -173,7 +178,7 @@ class Table:
         labels = sum(isinstance(c, str) for c in self.rows[0]) if self.rows else 1
         spec = "l" * labels + "c" * (len(self.header) - labels)
         lines = [f"% {self.title}: {self.caption}", f"\\begin{{tabular}}{{{spec}}}", "\\toprule",
-                 " & ".join(f"\\textbf{{{latex_escape(h)}}}" for h in self.header) + " \\\\", "\\midrule"]
+                 " & ".join(f"\\textbf{{{_tex(h)}}}" for h in self.header) + " \\\\", "\\midrule"]
         for i, row in enumerate(self.rows):
             if i in self.rules:
                 lines.append("\\midrule")

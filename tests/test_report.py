@@ -166,7 +166,9 @@ def test_report_files(report):
     assert "crop-verify report runs --out reports/synthetic" in text
     for name in ("table1_FixedObstacles", "table1_DynamicObstacles", "table2_evaluation", "sampled_vs_certified",
                  "comparisons", "claims", "runs", "timing", "paper_vs_runs"):
-        assert (out / "tables" / f"{name}.csv").stat().st_size > 0 and (out / "tables" / f"{name}.tex").exists()
+        assert (out / "tables" / f"{name}.csv").stat().st_size > 0
+        tex = (out / "tables" / f"{name}.tex").read_text().splitlines()
+        assert tex[1].startswith("\\begin{tabular}") and all(line.isascii() for line in tex[1:]), name
     for name in ("fig4_training", "fig5_properties_used"):
         assert (out / "figures" / f"{name}.png").stat().st_size > 10_000
         assert (out / "figures" / f"{name}.pdf").read_bytes().startswith(b"%PDF")
