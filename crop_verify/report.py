@@ -147,7 +147,8 @@ def _tex(text: str) -> str:
 
 @dataclass(frozen=True)
 class Table:
-    """A table with label columns (strings) and value columns (``Stat`` or strings); ``rules``: midrule rows."""
+    """A table with label columns (strings) and value columns (``Stat`` or strings); ``rules``: midrule rows;
+    ``latex_columns``: a tabular column spec replacing the default (labels left, values centred)."""
 
     name: str
     title: str
@@ -155,6 +156,7 @@ class Table:
     header: tuple[str, ...]
     rows: tuple[tuple[Cell, ...], ...]
     rules: tuple[int, ...] = ()
+    latex_columns: str = ""
 
     def _text(self, cell: Cell, tex: bool) -> str:
         if isinstance(cell, str):
@@ -176,7 +178,7 @@ class Table:
 
     def latex(self) -> str:
         labels = sum(isinstance(c, str) for c in self.rows[0]) if self.rows else 1
-        spec = "l" * labels + "c" * (len(self.header) - labels)
+        spec = self.latex_columns or "l" * labels + "c" * (len(self.header) - labels)
         lines = [f"% {self.title}: {self.caption}", f"\\begin{{tabular}}{{{spec}}}", "\\toprule",
                  " & ".join(f"\\textbf{{{_tex(h)}}}" for h in self.header) + " \\\\", "\\midrule"]
         for i, row in enumerate(self.rows):
@@ -894,7 +896,8 @@ def _claims_lines(verdicts: Sequence[Claim], out: Path) -> list[str]:
                   "compares methods); direction only: holds in the means but not significantly; does not "
                   "reproduce: fails in the means or significantly; not testable: the runs lack the data.",
                   ("where", "claim", "verdict", "evidence"),
-                  tuple((c.where, c.claim, c.verdict, c.evidence) for c in verdicts))
+                  tuple((c.where, c.claim, c.verdict, c.evidence) for c in verdicts),
+                  latex_columns="p{2.2cm}p{4.5cm}p{2cm}p{8cm}")
     _write_table(table, out)
     counts = {v: sum(c.verdict == v for c in verdicts)
               for v in ("reproduces", "direction only", "does not reproduce", "not testable")}
