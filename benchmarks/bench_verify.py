@@ -5,7 +5,7 @@ Prints figures and ratios (the machine is shared and noisy; compare within one r
 1. IBP and CROWN boxes/s on a random 23-64-64-6 network (boxes of side 0.05 in [0, 1]^23), per batch size.
 2. The certified interval after each time budget on navigation-shaped properties (properties/hardcoded.json,
    23 inputs) of random 23-64-64-6 networks whose violation is partial, for smart / influence / widest.
-3. The same on a 5-input network with six hidden layers of 50 ReLUs and a violating region of about 1 %.
+3. The same on a trained 5-input network with six hidden layers of 50 ReLUs whose violating region is about 1 %.
 
     python benchmarks/bench_verify.py                 # 10 s and 60 s budgets (about 15 minutes)
     python benchmarks/bench_verify.py --seconds 10    # one budget
@@ -92,15 +92,31 @@ def navigation_cases() -> list[tuple[str, Network, Property]]:
 
 
 def deep_case() -> tuple[str, Network, Property]:
-    """A 5-input network, six hidden layers of 50 ReLUs; action 0 wins where its score is in the top 1 %."""
-    body = random_network([5, 50, 50, 50, 50, 50, 50, 1], seed=0)
-    lower, upper = np.full(5, -1.0), np.full(5, 1.0)
-    x = lower + (upper - lower) * np.random.default_rng(1).random((200_000, 5))
-    threshold = float(np.quantile(body.forward(x)[:, 0], 0.99))
+    """A trained 5-input network, six hidden layers of 50 ReLUs; action 0 wins inside a ball of about 1 %.
+
+    Trained (float32, Adam, 3000 steps of 512 points, seeded) to regress r^2 - |x - c|^2 on [-1, 1]^5, so its
+    decision boundary is smooth like a policy's; a random network of this depth is far more irregular.
+    """
+    torch.manual_seed(0)
+    sizes = [5] + [50] * 6 + [1]
+    layers: list[torch.nn.Module] = []
+    for n_in, n_out in zip(sizes[:-1], sizes[1:]):
+        layers += [torch.nn.Linear(n_in, n_out), torch.nn.ReLU()]
+    model = torch.nn.Sequential(*layers[:-1])
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-3)
+    center, radius = torch.tensor([0.3, -0.2, 0.1, 0.4, -0.3]), 0.571
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(3000):
+        x = torch.rand(512, 5, generator=gen) * 2 - 1
+        loss = (model(x)[:, 0] - (radius ** 2 - ((x - center) ** 2).sum(-1))).square().mean()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    body = Network.from_torch(model)
     last_w = np.vstack([body.weights[-1], np.zeros_like(body.weights[-1])])
-    last_b = np.array([body.biases[-1][0], threshold])
+    last_b = np.array([body.biases[-1][0], 0.0])
     net = Network((*body.weights[:-1], last_w), (*body.biases[:-1], last_b))
-    return "5-50x6-2 (score above its 99th percentile)", net, Property("deep", tuple(lower), tuple(upper), (0,))
+    return "trained 5-50x6-2 (ball of about 1 %)", net, Property("deep", (-1.0,) * 5, (1.0,) * 5, (0,))
 
 
 def main() -> None:

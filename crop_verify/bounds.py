@@ -189,46 +189,59 @@ def _first_layer_rows(net: BoundNet, relax: tuple[Tensor, Tensor, Tensor], zc0: 
     return lower, upper, spread
 
 
-def _back_to_first(net: BoundNet, k: int, relax: list[tuple[Tensor, Tensor, Tensor]], keep_relu: bool
-                   ) -> tuple[Tensor, Tensor, list[Tensor]]:
-    """Linear lower bounds of the rows ``[W_k; -W_k]`` (upper bounds are minus the second half), k >= 1.
-
-    Back-substitutes through the relaxed ReLUs of layers ``k-1 .. 0``. Returns the coefficient on the
-    pre-activations of layer 0 (2R, B, n_0), the offset (2R, B) without layer 0's bias, and, if ``keep_relu``,
-    the coefficient at each ReLU (2R, B, n_j), layer 0 first.
-    """
-    w, b = net.weights[k], net.biases[k]
-    alpha, s, t = relax[k - 1]
-    relu_coefs: list[Tensor] = []
-    if keep_relu or k == 1:
-        rows = torch.cat([w, -w]).unsqueeze(1)
-        coef = rows * torch.where(rows >= 0, alpha, s)
-        offset = torch.cat([b, -b]).unsqueeze(1) + rows.squeeze(1).clamp(max=0) @ t.T
-        relu_coefs.append(rows.expand(-1, alpha.shape[0], -1))
-        if k > 1:
-            offset = offset + coef @ net.biases[k - 1]
-            coef = coef @ net.weights[k - 1]
-    else:
-        w_prev = net.weights[k - 1]
-        p, q = (alpha + s) / 2, (alpha - s) / 2
-        n, batch, n_prev = w_prev.shape[0], alpha.shape[0], w_prev.shape[1]
-        big_p = (w @ (p.T.unsqueeze(-1) * w_prev.unsqueeze(1)).reshape(n, -1)).view(-1, batch, n_prev)
-        big_q = (net.abs_weights[k] @ (q.T.unsqueeze(-1) * w_prev.unsqueeze(1)).reshape(n, -1)).view(-1, batch, n_prev)
-        coef = torch.cat([big_p + big_q, big_q - big_p])
-        op, oq = w @ (p * net.biases[k - 1]).T, net.abs_weights[k] @ (q * net.biases[k - 1]).T
-        offset = torch.cat([b.unsqueeze(1) + op + oq + w.clamp(max=0) @ t.T,
-                            -b.unsqueeze(1) - op + oq - w.clamp(min=0) @ t.T])
-    for j in range(k - 2, -1, -1):
+def _substitute(net: BoundNet, coef: Tensor, offset: Tensor, relax: list[tuple[Tensor, Tensor, Tensor]], top: int,
+                relu_coefs: list[Tensor] | None = None) -> tuple[Tensor, Tensor]:
+    """Back-substitute linear lower bounds ``coef . a_top + offset`` ((R, B, n), (R, B)) through the relaxed
+    ReLUs of layers ``top .. 0``; returns the coefficient on the pre-activations of layer 0 and the offset
+    (without layer 0's bias). Appends the coefficient met at each ReLU to ``relu_coefs`` (deepest first)."""
+    for j in range(top, -1, -1):
         alpha, s, t = relax[j]
-        if keep_relu:
+        if relu_coefs is not None:
             relu_coefs.append(coef)
         neg = coef.clamp(max=0)
-        offset = offset + torch.einsum("rbn,bn->rb", neg, t)
-        coef = coef * alpha + neg * (s - alpha)
+        offset = offset + torch.bmm(neg.transpose(0, 1), t.unsqueeze(-1)).squeeze(-1).T
+        coef = torch.addcmul(coef * alpha, neg, s - alpha)
         if j:
             offset = offset + coef @ net.biases[j]
             coef = (coef.reshape(-1, coef.shape[-1]) @ net.weights[j]).view(coef.shape[0], coef.shape[1], -1)
-    return coef, offset, relu_coefs[::-1]
+    return coef, offset
+
+
+def _unstable_rows(net: BoundNet, k: int, relax: list[tuple[Tensor, Tensor, Tensor]], lo: Tensor, hi: Tensor,
+                   zc0: Tensor, radius: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """CROWN bounds for the neurons of layer ``k`` that the interval bounds ``lo, hi`` (B, n) leave unstable.
+
+    A stable neuron's relaxation is exact whatever its bounds, so only the unstable ones need the costly
+    back-substitution: each box gathers its own (padded to the chunk's largest count). Returns the tightened
+    bounds and the per-dimension spread (B, n, d) of the neurons bounded (zero for the others).
+    """
+    batch, d = radius.shape
+    unstable = (lo < 0) & (hi > 0)
+    count = int(unstable.sum(-1).max())
+    spread = torch.zeros(batch, lo.shape[1], d, dtype=lo.dtype)
+    if count == 0:
+        return lo, hi, spread
+    idx = torch.sort((~unstable).to(torch.int8), dim=-1, stable=True).indices[:, :count]
+    rows = net.weights[k][idx].transpose(0, 1)
+    bias = net.biases[k][idx].T
+    coef, offset = _substitute(net, torch.cat([rows, -rows]), torch.cat([bias, -bias]), relax, k - 1)
+    x = (coef.reshape(-1, coef.shape[-1]) @ net.weights[0]).view(coef.shape[0], batch, d).mul_(radius)
+    bound = offset + torch.bmm(coef.transpose(0, 1), zc0.unsqueeze(-1)).squeeze(-1).T
+    low_spread = x[:count].abs_()
+    crown_lo = (bound[:count] - low_spread.sum(-1)).T
+    crown_hi = (x[count:].abs_().sum(-1) - bound[count:]).T
+    lo = lo.scatter(1, idx, torch.maximum(crown_lo, lo.gather(1, idx)))
+    hi = hi.scatter(1, idx, torch.minimum(crown_hi, hi.gather(1, idx)))
+    spread.scatter_(1, idx.unsqueeze(-1).expand(-1, -1, d), low_spread.transpose(0, 1))
+    return lo, hi, spread
+
+
+def _interval(net: BoundNet, k: int, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
+    """IBP bounds of layer ``k``'s pre-activations from those of layer ``k - 1``."""
+    a_lo, a_hi = lo.clamp(min=0), hi.clamp(min=0)
+    center = torch.addmm(net.biases[k], (a_lo + a_hi) / 2, net.weights[k].T)
+    rad = ((a_hi - a_lo) / 2) @ net.abs_weights[k].T
+    return center - rad, center + rad
 
 
 def crown(net: BoundNet, lower: Tensor, upper: Tensor) -> LinearBounds:
@@ -245,37 +258,38 @@ def crown(net: BoundNet, lower: Tensor, upper: Tensor) -> LinearBounds:
     spreads: list[Tensor | None] = [None]
     relax = [relaxation(pre_lower[0], pre_upper[0])]
     for k in range(1, last):
-        if k == 1:
-            lo, hi, spread = _first_layer_rows(net, relax[0], zc0, radius)
+        lo, hi = _interval(net, k, pre_lower[-1], pre_upper[-1])
+        unstable = int(((lo < 0) & (hi > 0)).sum(-1).max())
+        if k == 1 and 2 * unstable > lo.shape[1]:
+            crown_lo, crown_hi, spread = _first_layer_rows(net, relax[0], zc0, radius)
+            lo, hi, spread = torch.maximum(lo, crown_lo.T), torch.minimum(hi, crown_hi.T), spread.transpose(0, 1)
         else:
-            coef, offset, _ = _back_to_first(net, k, relax, keep_relu=False)
-            x = (coef.reshape(-1, coef.shape[-1]) @ w0).view(coef.shape[0], batch, d).mul_(radius)
-            bound = offset + torch.einsum("rbn,bn->rb", coef, zc0)
-            n = net.weights[k].shape[0]
-            spread = x[:n].abs_()
-            lo = bound[:n] - spread.sum(-1)
-            hi = -(bound[n:] - x[n:].abs().sum(-1))
-        a_lo, a_hi = pre_lower[-1].clamp(min=0), pre_upper[-1].clamp(min=0)
-        ic = torch.addmm(net.biases[k], (a_lo + a_hi) / 2, net.weights[k].T)
-        ir = ((a_hi - a_lo) / 2) @ net.abs_weights[k].T
-        pre_lower.append(torch.maximum(lo.T, ic - ir))
-        pre_upper.append(torch.minimum(hi.T, ic + ir))
-        spreads.append(spread.transpose(0, 1))
-        relax.append(relaxation(pre_lower[-1], pre_upper[-1]))
-    coef, offset, relu_coef = _back_to_first(net, last, relax, keep_relu=True)
+            lo, hi, spread = _unstable_rows(net, k, relax, lo, hi, zc0, radius)
+        pre_lower.append(lo)
+        pre_upper.append(hi)
+        spreads.append(spread)
+        relax.append(relaxation(lo, hi))
+    w, b = net.weights[last], net.biases[last]
+    alpha, s, t = relax[last - 1]
+    rows = torch.cat([w, -w]).unsqueeze(1)
+    relu_coef = [rows.expand(-1, batch, -1)]
+    coef = rows * torch.where(rows >= 0, alpha, s)
+    offset = torch.cat([b, -b]).unsqueeze(1) + rows.squeeze(1).clamp(max=0) @ t.T
+    if last > 1:
+        offset = offset + coef @ net.biases[last - 1]
+        coef = coef @ net.weights[last - 1]
+        coef, offset = _substitute(net, coef, offset, relax, last - 2, relu_coef)
     offset = offset + coef @ b0
     coef = (coef.reshape(-1, coef.shape[-1]) @ w0).view(coef.shape[0], batch, d)
     bound = offset + torch.einsum("rbd,bd->rb", coef, center) - torch.einsum("rbd,bd->rb", coef.abs(), radius)
-    m = net.weights[last].shape[0]
-    a_lo, a_hi = pre_lower[-1].clamp(min=0), pre_upper[-1].clamp(min=0)
-    ic = torch.addmm(net.biases[last], (a_lo + a_hi) / 2, net.weights[last].T)
-    ir = ((a_hi - a_lo) / 2) @ net.abs_weights[last].T
+    m = w.shape[0]
+    ilo, ihi = _interval(net, last, pre_lower[-1], pre_upper[-1])
     return LinearBounds(
-        lower=torch.maximum(bound[:m].T, ic - ir), upper=torch.minimum(-bound[m:].T, ic + ir),
+        lower=torch.maximum(bound[:m].T, ilo), upper=torch.minimum(-bound[m:].T, ihi),
         pre_lower=tuple(pre_lower), pre_upper=tuple(pre_upper),
         lower_A=coef[:m].transpose(0, 1), lower_c=offset[:m].T,
         upper_A=-coef[m:].transpose(0, 1), upper_c=-offset[m:].T,
-        pre_spread=tuple(spreads), relu_coef=tuple(c.transpose(0, 1) for c in relu_coef),
+        pre_spread=tuple(spreads), relu_coef=tuple(c.transpose(0, 1) for c in relu_coef[::-1]),
         gap=tuple(r[2] for r in relax))
 
 
