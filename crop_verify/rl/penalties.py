@@ -22,7 +22,7 @@ from crop_verify.estimate import violation_counts
 from crop_verify.properties import PropertySet
 
 DECIDE_TOL = 1e-4
-"""Margin on logit differences for an interval decision, far above float32 rounding of the sampled forward pass."""
+"""Margin on logit differences for a bound decision, far above float32 rounding of the sampled forward pass."""
 CHUNK_POINTS = 1 << 14
 """Points per forward pass: small batches keep the hidden activations in cache (about 3x faster than 1M points)."""
 
@@ -144,8 +144,6 @@ class ViolationPenalty(Penalty):
     seed: int
     steps: list[tuple[int, int]] = field(default_factory=list, init=False)
     generator: torch.Generator = field(init=False)
-    decided: int = field(default=0, init=False)
-    boxes: int = field(default=0, init=False)
 
     def __post_init__(self) -> None:
         self.generator = torch.Generator().manual_seed(self.seed)
@@ -181,7 +179,7 @@ class ViolationPenalty(Penalty):
 
     def _counts(self, policy: torch.nn.Sequential, lower: np.ndarray, upper: np.ndarray,
                 forbidden: np.ndarray) -> np.ndarray:
-        """Violating points of ``samples`` per box; boxes decided by interval bounds are not sampled."""
+        """Violating points of ``samples`` per box; boxes decided by the linear bounds are not sampled."""
         dtype = next(iter(policy.parameters())).dtype
         lo, hi = torch.as_tensor(lower, dtype=dtype), torch.as_tensor(upper, dtype=dtype)
         mask = torch.as_tensor(forbidden)
@@ -191,8 +189,6 @@ class ViolationPenalty(Penalty):
         if open_.any():
             counts[open_] = violation_counts(policy, lo[open_], hi[open_], mask[open_], self.samples, self.generator,
                                              chunk_points=CHUNK_POINTS)
-        self.decided += int((~open_).sum())
-        self.boxes += len(counts)
         return counts.numpy()
 
     def state_dict(self) -> dict[str, Any]:
