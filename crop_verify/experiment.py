@@ -247,13 +247,14 @@ def plan_runs(config: ExperimentConfig, runs_dir: str | Path) -> list[Run]:
 
 
 def _flags(options: Mapping[str, Scalar]) -> list[str]:
+    """Trainer options as command-line flags; booleans are the trainer's ``--x/--no-x`` switches."""
     out = []
     for key, value in options.items():
-        flag = "--" + key.replace("_", "-")
-        if value is True:
-            out.append(flag)
-        elif value is not False:
-            out += [flag, str(value)]
+        name = key.replace("_", "-")
+        if isinstance(value, bool):
+            out.append(f"--{name}" if value else f"--no-{name}")
+        else:
+            out += [f"--{name}", str(value)]
     return out
 
 

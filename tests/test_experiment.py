@@ -306,3 +306,10 @@ def test_post_steps_verify_and_evaluate_a_real_policy(tmp_path):
     evaluation = json.loads((run / "evaluation.json").read_text())
     assert evaluation["env"] == "crop_verify/Evaluation-v0" and evaluation["episodes"] == 1
     assert {"successes", "mean_cost", "mean_episode_violation", "mean_violation_pct"} <= set(evaluation)
+
+
+def test_boolean_options_become_on_and_off_switches():
+    from crop_verify.experiment import _flags
+
+    assert _flags({"monitor_violation": True, "anneal_lr": False, "ent_coef": 0.0}) == [
+        "--monitor-violation", "--no-anneal-lr", "--ent-coef", "0.0"]
