@@ -30,7 +30,10 @@ def test_train_writes_the_run_directory(tmp_path):
         assert len(list(csv.DictReader(f))) == 2
     net = load_onnx(out / "policy.onnx")
     assert net.layer_sizes == (23, 16, 16, 6)
-    assert load_properties(out / "properties.json").num_actions == 6
+    collected = load_properties(out / "properties.json")
+    assert collected.num_actions == 6
+    assert collected.input_names == load_properties("properties/hardcoded.json").input_names
+    assert collected.action_names[0] == "forward"
     again = run("train", "--env", FIXED, "--method", "ppo_crop", "--steps", 128, "--seed", 3, "--out", out,
                 "--quiet", *TINY)
     assert again.exit_code == 0 and "already finished" in again.output

@@ -40,6 +40,9 @@ ACTIONS: tuple[tuple[float, float], ...] = (
     (0.0, 0.0),  # 5 stop
 )
 """The action table: action index -> (linear velocity m/s, angular velocity rad/s, counter-clockwise positive)."""
+ACTION_NAMES = ("forward", "forward_left", "forward_right", "rotate_left", "rotate_right", "stop")
+OBSERVATION_NAMES = (*(f"lidar_{i:02d}" for i in range(21)), "goal_distance", "goal_heading")
+"""Names of the actions and of the observation's inputs, as property sets and exports label them."""
 
 N_RAYS = 21
 RAY_ANGLES = (np.arange(N_RAYS) - N_RAYS // 2) * (2.0 * np.pi / N_RAYS)

@@ -16,6 +16,7 @@ from typing import Any
 
 import torch
 
+from crop_verify.envs.navigation import ACTION_NAMES, OBSERVATION_NAMES
 from crop_verify.io import atomic_write_bytes, atomic_write_json, atomic_write_text
 from crop_verify.onnx_io import export_onnx
 from crop_verify.properties import save_properties
@@ -96,6 +97,9 @@ class RunDir:
         """Write ``policy.onnx`` (the actor), ``properties.json`` (every CROP property) and the ``done`` marker."""
         export_onnx(trainer.agent.actor, self.path / "policy.onnx", trainer.obs_size)
         trainer.collector.end_all()
-        archive = trainer.collector.archive.to_property_set(trainer.obs_size, trainer.num_actions)
+        names = ((OBSERVATION_NAMES, ACTION_NAMES)
+                 if (trainer.obs_size, trainer.num_actions) == (len(OBSERVATION_NAMES), len(ACTION_NAMES))
+                 else (None, None))
+        archive = trainer.collector.archive.to_property_set(trainer.obs_size, trainer.num_actions, *names)
         save_properties(archive, self.path / "properties.json")
         atomic_write_text(self.path / DONE, time.strftime("%Y-%m-%dT%H:%M:%SZ\n", time.gmtime()))
