@@ -273,9 +273,11 @@ def properties() -> None:
 @click.argument("source", metavar="RUN_OR_FILE", type=click.Path(exists=True, path_type=Path))
 @click.option("--format", "fmt", type=click.Choice(EXPORT_FORMATS), required=True)
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path))
-def properties_export(source: Path, fmt: str, out_dir: Path) -> None:
+@click.option("--last-episodes", "episodes", type=click.IntRange(min=1),
+              help="Only the properties CROP collected in the last N episodes of the run.")
+def properties_export(source: Path, fmt: str, out_dir: Path, episodes: int | None) -> None:
     """Write the set of RUN_OR_FILE (a property file, or a run dir's properties.json) as JSON, VNN-LIB or CSV."""
-    paths = export_properties(source, fmt, out_dir)
+    paths = export_properties(source, fmt, out_dir, episodes)
     click.echo(f"{len(paths)} {fmt} file{'s' if len(paths) != 1 else ''} in {out_dir}")
 
 

@@ -154,11 +154,31 @@ _EXPORTERS: dict[str, Callable[[PropertySet, Path], list[Path]]] = {
     "json": export_json, "vnnlib": export_vnnlib, "csv": export_csv}
 
 
-def export_properties(source: str | Path, fmt: str, out_dir: str | Path) -> list[Path]:
-    """Export the property set of ``source`` (a file or a run dir) as ``fmt`` into ``out_dir``; the paths written."""
+def last_episodes(props: PropertySet, episodes: int) -> PropertySet:
+    """The properties collected in the last ``episodes`` episodes (by ``provenance["episode"]``) of a CROP archive.
+
+    A run's archive holds every per-episode buffer; its tail is what the converged policy still ran into.
+    """
+    if episodes < 1:
+        raise ValueError(f"the number of episodes must be at least 1, got {episodes}")
+    numbered = [p for p in props if isinstance(p.provenance.get("episode"), int)]
+    if len(numbered) != len(props):
+        raise ValueError("selecting by episode needs a CROP archive: some properties have no provenance episode")
+    last = max((p.provenance["episode"] for p in numbered), default=0)
+    return props.with_properties(p for p in numbered if p.provenance["episode"] > last - episodes)
+
+
+def export_properties(source: str | Path, fmt: str, out_dir: str | Path, episodes: int | None = None) -> list[Path]:
+    """Export the property set of ``source`` (a file or a run dir) as ``fmt`` into ``out_dir``; the paths written.
+
+    ``episodes``: keep only the properties of the last that many episodes of a CROP archive.
+    """
     if fmt not in _EXPORTERS:
         raise ValueError(f"unknown format {fmt!r}, expected one of {list(FORMATS)}")
-    return _EXPORTERS[fmt](load_source(source), Path(out_dir))
+    props = load_source(source)
+    if episodes is not None:
+        props = last_episodes(props, episodes)
+    return _EXPORTERS[fmt](props, Path(out_dir))
 
 
 def summarise(props: PropertySet, title: str = "") -> str:

@@ -219,3 +219,18 @@ def test_cli_properties_export_and_show(tmp_path):
     assert plot.read_bytes().startswith(b"\x89PNG")
     bad = CliRunner().invoke(cli, ["properties", "show", str(source), "--property", "nope"])
     assert bad.exit_code == 2 and bad.output.startswith("crop-verify: error: no property named 'nope'")
+
+
+def test_last_episodes_keeps_the_tail_of_a_crop_archive(tmp_path):
+    from crop_verify.export import last_episodes
+    from crop_verify.properties import Property, PropertySet
+
+    props = PropertySet(2, 3, tuple(
+        Property(f"crop_{i}", (0.0, 0.0), (0.1, 0.1), (i % 3,), source="crop", provenance={"episode": e})
+        for i, e in enumerate([0, 0, 3, 5, 5, 7])))
+    assert [p.name for p in last_episodes(props, 3)] == ["crop_3", "crop_4", "crop_5"]
+    assert len(last_episodes(props, 100)) == 6
+    [path] = export_properties(_save(props, tmp_path), "json", tmp_path / "out", episodes=1)
+    assert [p.name for p in load_properties(path)] == ["crop_5"]
+    with pytest.raises(ValueError, match="needs a CROP archive"):
+        last_episodes(_set(), 2)
