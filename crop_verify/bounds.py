@@ -360,10 +360,10 @@ def _power(x: Tensor, exponent: Tensor, k: int) -> Tensor:
 
 
 # Deviations of the rest (in standard deviations) tried by halfspace_share's sub-Gaussian bound.
-DEVIATIONS = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0)
+DEVIATIONS = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0)
 
 
-def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 2, 4, 8)) -> tuple[Tensor, Tensor]:
+def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 4, 8)) -> tuple[Tensor, Tensor]:
     """Rigorous bounds [lo, hi] on the share of the unit cube [0,1]^d where ``coef . t + offset >= 0``.
 
     For each k in ``ks``, the k largest coefficients are handled exactly by inclusion-exclusion; the sum rho of
@@ -404,7 +404,7 @@ def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 2, 4
     return lo, hi
 
 
-def exact_share_possible(coef: Tensor, ks: tuple[int, ...] = (1, 2, 4, 8)) -> Tensor:
+def exact_share_possible(coef: Tensor, ks: tuple[int, ...] = (1, 4, 8)) -> Tensor:
     """Whether ``halfspace_share`` handles every nonzero coefficient of a row exactly (N,)."""
     return (coef != 0).sum(-1) <= max(ks)
 

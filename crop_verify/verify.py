@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from fractions import Fraction
 
 import numpy as np
@@ -33,8 +33,7 @@ CHUNK = {"ibp": 4096, "crown": 256}  # boxes per bound call inside a step: sized
 CLOSE_GAP = 1e-6  # an undecided box whose certified share is known to within this is not split further
 MIN_WIDTH = 2.0 ** -52  # narrower unit-coordinate sides are not split (keeps every midpoint exact)
 MAX_WITNESSES = 200_000
-EXACT_KS = (1, 2, 4, 8)  # half-space volume options where every ReLU is stable (the share can be exact)
-CHEAP_KS = (1, 2, 4)  # and elsewhere, where the linear bounds are loose anyway
+SHARE_KS = (1, 4, 8)  # half-space volumes: numbers of coefficients handled exactly (measured: k = 8 pays off)
 
 Progress = Callable[[float, float], None]
 
@@ -283,7 +282,7 @@ class _Search:
     def _process(self, lo: Tensor, hi: Tensor, depth: Tensor) -> None:
         chunk = CHUNK[self.options.bounds]
         parts = [self._assess(lo[i:i + chunk], hi[i:i + chunk]) for i in range(0, lo.shape[0], chunk)]
-        a = _Assessment(*(torch.cat([getattr(p, f) for p in parts]) for f in _Assessment.__dataclass_fields__))
+        a = _Assessment(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(_Assessment)))
         self.boxes += lo.shape[0]
         self.stats["max_depth"] = max(self.stats["max_depth"], int(depth.max()))
         depth_np = depth.numpy()
@@ -302,8 +301,8 @@ class _Search:
             self.ledger.add_credit("violating", vlo[close])
             self.ledger.add_credit("safe", vsafe[close])
             self.stats["closed_boxes"] += int(close.sum())
-            if bool((~a.splittable[close] & (a.share_hi - a.share_lo > CLOSE_GAP)[close]).any()):
-                self.complete = False
+            if bool((a.share_hi - a.share_lo > CLOSE_GAP)[close].any()):
+                self.complete = False  # "exact" promises every closed box's share to within CLOSE_GAP
         keep = undecided & ~close
         if keep.any():
             gap = (a.share_hi - a.share_lo)[keep]
@@ -345,21 +344,15 @@ class _Search:
             stable &= ((pl >= 0) | (pu <= 0)).all(-1)
         exact = torch.zeros(batch, dtype=torch.bool)
         if options.bounds == "crown" and bool(need.any()):
-            bi, ri = need.nonzero(as_tuple=True)
-            affine = stable[bi]
-            for rows_of, ks in ((affine, EXACT_KS), (~affine, CHEAP_KS)):
-                if not bool(rows_of.any()):
-                    continue
-                i, r = bi[rows_of], ri[rows_of]
-                low_coef, high_coef = b.lower_A[i, r] * width[i], b.upper_A[i, r] * width[i]
-                offsets = torch.cat([b.lower_c[i, r] + (b.lower_A[i, r] * lo[i]).sum(-1) - net.delta,
-                                     b.upper_c[i, r] + (b.upper_A[i, r] * lo[i]).sum(-1) + net.delta])
-                row_lo, row_hi = halfspace_share(torch.cat([low_coef, high_coef]), offsets, ks)
-                p_lo[i, r], p_hi[i, r] = row_lo[: i.numel()], row_hi[i.numel():]
-                if ks is EXACT_KS:
-                    ok = exact_share_possible(low_coef, ks) & exact_share_possible(high_coef, ks)
-                    exact[i] = True
-                    exact[i[~ok]] = False
+            i, r = need.nonzero(as_tuple=True)
+            low_coef, high_coef = b.lower_A[i, r] * width[i], b.upper_A[i, r] * width[i]
+            offsets = torch.cat([b.lower_c[i, r] + (b.lower_A[i, r] * lo[i]).sum(-1) - net.delta,
+                                 b.upper_c[i, r] + (b.upper_A[i, r] * lo[i]).sum(-1) + net.delta])
+            row_lo, row_hi = halfspace_share(torch.cat([low_coef, high_coef]), offsets, SHARE_KS)
+            p_lo[i, r], p_hi[i, r] = row_lo[: i.numel()], row_hi[i.numel():]
+            ok = exact_share_possible(low_coef, SHARE_KS) & exact_share_possible(high_coef, SHARE_KS)
+            exact[i] = True
+            exact[i[~ok]] = False
         share_lo, share_hi = _combine(p_lo.view(batch, groups, rows), p_hi.view(batch, groups, rows), need3)
         single = need.sum(-1) == 1
         closable = (share_hi - share_lo <= CLOSE_GAP) | (stable & single & exact)
@@ -405,7 +398,10 @@ class _Search:
         return credit
 
     def witness_boxes(self) -> np.ndarray:
-        """The certified violating boxes kept, in input space: (k, 2, n) rows of lower and upper bounds."""
+        """The certified violating boxes kept, in input space: (k, 2, n) rows of lower and upper bounds.
+
+        Mapped from unit coordinates in float64, so a face may move by a rounding error; inputs the network
+        ignores span their whole range."""
         n = self.net.x0.shape[0]
         if not self.witnesses:
             return np.zeros((0, 2, n))
