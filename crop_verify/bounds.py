@@ -370,8 +370,9 @@ def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 4, 8
     the other terms is bounded two ways, keeping the tightest result: by its range [0, R] (sound by
     monotonicity), and by its sub-Gaussian tails around R/2, P(|rho - R/2| >= s) <= exp(-6 s^2 / sum a_j^2) each
     side (a uniform on [0, a] has E exp(l (U - a/2)) = sinh(x)/x <= exp(x^2/6), x = l a / 2), which wins when
-    many small coefficients remain. ``coef`` (N, d), ``offset`` (N,). Exact (up to rounding) when at most
-    ``max(ks)`` coefficients are nonzero.
+    many small coefficients remain; the largest k tries only the range and the deviation that was best for the
+    previous k (any deviation is valid; this only saves work). ``coef`` (N, d), ``offset`` (N,). Exact (up to
+    rounding) when at most ``max(ks)`` coefficients are nonzero.
     """
     n, d = coef.shape
     a = coef.abs()
@@ -390,14 +391,28 @@ def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 4, 8
     suffix_sq = a_sorted.square().flip(-1).cumsum(-1).flip(-1) * inflate
     deviations = torch.tensor(DEVIATIONS, dtype=DTYPE)
     fail = torch.cat([torch.zeros(1, dtype=DTYPE), torch.exp(-deviations.square() / 2) * (1 + 16 * UNIT)])
+    pick_lo = pick_hi = None
     for k in sorted({min(k, d) for k in ks}):
         top = a_sorted[:, :k]
         if k < d:
             rest = suffix[:, k:k + 1]
             shift = torch.cat([rest / 2, deviations * (suffix_sq[:, k:k + 1] / 12).sqrt()], dim=-1)
-            t_lo, t_hi = _uniform_sum_tail(top, torch.cat([tau - rest / 2 + shift, tau - rest / 2 - shift], dim=-1))
-            c = shift.shape[1]
-            t_lo, t_hi = (t_lo[:, :c] - fail).amax(-1), (t_hi[:, c:] + fail).amin(-1)
+            fails = fail.expand_as(shift)
+            if pick_lo is not None and k == max(ks):
+                # the costliest k: only the range bound and the deviation that was best for the previous k
+                shift_lo, fail_lo = shift.gather(1, pick_lo), fails.gather(1, pick_lo)
+                shift_hi, fail_hi = shift.gather(1, pick_hi), fails.gather(1, pick_hi)
+            else:
+                shift_lo = shift_hi = shift
+                fail_lo = fail_hi = fails
+            c = shift_lo.shape[1]
+            t_lo, t_hi = _uniform_sum_tail(top, torch.cat([tau - rest / 2 + shift_lo, tau - rest / 2 - shift_hi], -1))
+            t_lo, t_hi = t_lo[:, :c] - fail_lo, t_hi[:, c:] + fail_hi
+            if c == shift.shape[1]:
+                zero = torch.zeros_like(tau, dtype=torch.int64)
+                pick_lo = torch.cat([zero, t_lo.argmax(-1, keepdim=True)], -1)
+                pick_hi = torch.cat([zero, t_hi.argmin(-1, keepdim=True)], -1)
+            t_lo, t_hi = t_lo.amax(-1), t_hi.amin(-1)
         else:
             t_lo, t_hi = (t[:, 0] for t in _uniform_sum_tail(top, tau))
         lo, hi = torch.maximum(lo, t_lo), torch.minimum(hi, t_hi)
