@@ -469,10 +469,11 @@ def _verify(net: Network, prop: Property, options: VerifyOptions, progress: Prog
     bnet = BoundNet.from_network(net, lower, upper, spec)
     search = _Search(bnet, groups, rows, options)
     stop = "interrupt" if first_pass_only else None
-    last_report, rate = start, None
+    last_report = start
     try:
         with torch.inference_mode():
             search.start()
+            rate = search.boxes / max(time.perf_counter() - start, 1e-6)  # pessimistic: includes the set-up
             while stop is None:
                 lower_pct, upper_pct = _pct(search.lower, False), _pct(search.upper, True)
                 now = time.perf_counter()
@@ -486,7 +487,7 @@ def _verify(net: Network, prop: Property, options: VerifyOptions, progress: Prog
                 elif now - start >= options.time_limit:
                     stop = "time"
                 else:
-                    most = options.batch_size if rate is None else int(rate * (options.time_limit - (now - start)) / 2)
+                    most = int(rate * (options.time_limit - (now - start)) / 2)
                     before = search.boxes
                     search.step(most)
                     rate = (search.boxes - before) / max(time.perf_counter() - now, 1e-6)
