@@ -28,7 +28,6 @@ from crop_verify.properties import Property
 
 BOUNDS = ("ibp", "crown")
 BRANCHINGS = ("smart", "influence", "widest")
-STOPS = ("decided", "tolerance", "time", "interrupt")
 CHUNK = {"ibp": 4096, "crown": 256}  # boxes per bound call inside a step: sized for the CPU caches
 CLOSE_GAP = 1e-6  # an undecided box whose certified share is known to within this is not split further
 MIN_WIDTH = 2.0 ** -52  # narrower unit-coordinate sides are not split (keeps every midpoint exact)
