@@ -9,7 +9,7 @@ Prints figures and ratios (the machine is shared and noisy; compare within one r
 
     python benchmarks/bench_verify.py                 # 10 s and 60 s budgets (about 15 minutes)
     python benchmarks/bench_verify.py --seconds 10    # one budget
-    python benchmarks/bench_verify.py --threads 1     # torch intra-op threads (default: torch's choice)
+    python benchmarks/bench_verify.py --threads 1     # torch intra-op threads for everything (default: torch's)
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def gap_table(title: str, cases: list[tuple[str, Network, Property]], budgets: l
         for seconds in budgets:
             gaps = {}
             for branching in BRANCHINGS:
-                res = verify_property(net, prop, VerifyOptions(branching=branching, time_limit=seconds))
+                res = verify_property(net, prop, VerifyOptions(branching=branching, time_limit=seconds, threads=None))
                 gaps[branching] = res.upper_pct - res.lower_pct
                 print(f"     {seconds:4.0f} s {branching:9s} [{res.lower_pct:8.4f}, {res.upper_pct:8.4f}] % "
                       f"gap {gaps[branching]:8.4f}  {res.status:7s} {res.stop:9s} {res.boxes:9,d} boxes "

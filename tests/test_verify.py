@@ -18,16 +18,6 @@ from crop_verify.verify import (
     verify_property,
 )
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Intra-op threads collapse on a busy shared CPU; the tests time-limit runs, so keep them steady."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 N = 23  # the navigation observation; the closed-form networks read only a few of these inputs
 
 
@@ -246,10 +236,19 @@ def test_interrupt_returns_sound_bounds_and_the_rest_get_one_pass():
 @pytest.mark.parametrize(("key", "value"), [
     ("bounds", "zonotope"), ("branching", "random"), ("tolerance_pct", -1.0), ("tolerance_pct", math.nan),
     ("time_limit", 0.0), ("time_limit", math.nan), ("batch_size", 1), ("batch_size", 10.5), ("max_boxes", 0),
-    ("witnesses", "yes"), ("batch_size", True)])
+    ("witnesses", "yes"), ("batch_size", True), ("threads", 0), ("threads", 1.5)])
 def test_options_are_validated(key, value):
     with pytest.raises(ValueError, match=key):
         VerifyOptions(**{key: value})
+
+
+def test_threads_are_set_for_the_run_and_restored():
+    seen = []
+    before = torch.get_num_threads()
+    net, prop = _hard()
+    verify_property(net, prop, VerifyOptions(time_limit=0.3, threads=1), lambda lo, hi: seen.append(
+        torch.get_num_threads()))
+    assert set(seen) == {1} and torch.get_num_threads() == before
 
 
 def test_mismatched_inputs_are_rejected():
