@@ -37,6 +37,14 @@ from crop_verify.stats import bootstrap_diff_ci, mean_std, t_two_sided_p, welch_
 
 OURS = "ppo_crop"
 ALPHA = 0.05
+# ppo_violation's training violation is measured on the hard-coded properties, everyone else's on CROP's collected
+# ones: the two numbers are not the same quantity, so that metric is not compared across them.
+INCOMPARABLE = {"mean_violation": ("ppo_violation",)}
+
+
+def comparable_methods(methods: Sequence[str], metric: str) -> list[str]:
+    """The methods whose ``metric`` measures the same quantity (see ``INCOMPARABLE``)."""
+    return [m for m in methods if m not in INCOMPARABLE.get(metric, ())]
 TRAIN_METRICS = {"success_rate": "success rate", "mean_episode_cost": "cost per episode",
                  "mean_violation": "violation (%)"}
 EVAL_METRICS = {"successes": "successes", "mean_cost": "mean cost", "mean_episode_violation": "mean violation",
@@ -391,7 +399,7 @@ def comparisons(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequenc
     for env in envs:
         for metric in metrics:
             ours = metric_values(select(runs, env, OURS), metric, fraction)
-            for baseline in (m for m in methods if m != OURS):
+            for baseline in (m for m in comparable_methods(methods, metric) if m != OURS):
                 theirs = metric_values(select(runs, env, baseline), metric, fraction)
                 w = welch_test(ours, theirs)
                 diff = float(np.mean(ours) - np.mean(theirs)) if ours and theirs else math.nan
@@ -545,6 +553,7 @@ def _summ(values: Sequence[float]) -> str:
 def claim_best(runs: Sequence[RunRecord], env: str, methods: Sequence[str], metric: str, fraction: float,
                who: str = OURS, comparable: bool = False) -> tuple[str, str]:
     """Verdict for "``who`` is the best on ``metric``" (or, with ``comparable``, "not significantly worse")."""
+    methods = comparable_methods(methods, metric)
     values = _means(runs, env, methods, metric, fraction)
     others = [m for m in methods if m != who and values[m]]
     if not values.get(who) or not others:

@@ -207,7 +207,8 @@ def test_claims_that_fail_say_so(tmp_path):
 
 def test_comparisons_welch_bootstrap_and_holm(runs):
     comps = comparisons(load_runs(runs), [FIXED], METHODS, 0.1)
-    assert len(comps) == 8 * 3
+    assert len(comps) == 8 * 3 - 1  # ppo_violation's training violation is on other properties: not compared
+    assert not any(c.metric == "mean_violation" and c.baseline == "ppo_violation" for c in comps)
     summed = next(c for c in comps if c.metric == "certified_sum" and c.baseline == "ppo_cost")
     assert summed.diff == pytest.approx(8 * (0.1 - 0.5), abs=0.4) and summed.better and summed.p < 1e-4
     assert summed.ci[0] <= summed.diff <= summed.ci[1]
