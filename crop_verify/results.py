@@ -16,13 +16,14 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
 from crop_verify.estimate import Estimate
 from crop_verify.io import atomic_write_json
 from crop_verify.properties import PropertySet
+from crop_verify.verify import VerificationResult
 
 FORMAT = "crop-verify/results"
 VERSION = 1
@@ -40,19 +41,6 @@ class ResultsError(ValueError):
     """A results document is malformed; the message names the row and the field."""
 
 
-class Verified(Protocol):
-    """What a row needs from a verification result (``crop_verify.verify.VerificationResult``)."""
-
-    name: str
-    lower_pct: float
-    upper_pct: float
-    status: str
-    stop: str
-    boxes: int
-    seconds: float
-    bounds: str
-
-
 def sha256_file(path: str | Path) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as f:
@@ -62,7 +50,7 @@ def sha256_file(path: str | Path) -> str:
 
 
 def results_document(model_path: str | Path, properties_path: str | Path, props: PropertySet,
-                     verified: Sequence[Verified], estimates: Sequence[Estimate]) -> dict[str, Any]:
+                     verified: Sequence[VerificationResult], estimates: Sequence[Estimate]) -> dict[str, Any]:
     """The results document for ``props``, one verification result and one estimate per property, in order."""
     if not len(props) == len(verified) == len(estimates):
         raise ValueError(f"{len(props)} properties, {len(verified)} verification results, {len(estimates)} estimates")
