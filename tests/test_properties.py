@@ -142,3 +142,13 @@ def test_hardcoded_set():
         side = set(np.flatnonzero((lower[:21] == 0.03) & (upper[:21] == 0.08)))
         assert side == {(i + d) % 21 for i in close[p.name] for d in (-1, 1)} - near, p.name
         assert np.all(lower[:21][(upper[:21] == 1.0)] == 0.95)
+
+
+def test_contact_set_frees_exactly_the_far_rays_of_the_hardcoded_set():
+    hard, contact = load_properties("properties/hardcoded.json"), load_properties("properties/contact.json")
+    assert [p.name for p in hard] == [p.name for p in contact]
+    for h, c in zip(hard, contact):
+        assert h.forbidden_actions == c.forbidden_actions
+        for i, (hl, hu, cl, cu) in enumerate(zip(h.lower, h.upper, c.lower, c.upper)):
+            far = i < 21 and (hl, hu) == (0.95, 1.0)
+            assert (cl, cu) == ((0.0, 1.0) if far else (hl, hu))
