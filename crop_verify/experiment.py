@@ -28,7 +28,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from crop_verify.io import atomic_write_json
+from crop_verify.io import atomic_write_json, parse_json
 
 METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")
 ENVS = ("crop_verify/FixedObstacles-v0", "crop_verify/DynamicObstacles-v0", "crop_verify/Evaluation-v0")
@@ -201,12 +201,13 @@ def load_config(path: str | Path, check_files: bool = True) -> ExperimentConfig:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
-    try:
-        data = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: malformed TOML ({exc})") from None
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{path}: malformed JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+    if path.suffix == ".toml":
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{path}: malformed TOML ({exc})") from None
+    else:
+        data = parse_json(text, path, ConfigError)
     try:
         config = config_from_dict(data)
         if check_files:

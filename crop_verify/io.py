@@ -1,4 +1,5 @@
-"""Atomic file writes: a reader sees the old file or the new one, never half of one."""
+"""File IO: atomic writes (a reader sees the old file or the new one, never half of one) and JSON documents read
+with one-line errors."""
 
 from __future__ import annotations
 
@@ -38,3 +39,32 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 def atomic_write_json(path: str | Path, data: Any) -> None:
     atomic_write_text(path, json.dumps(data, indent=1) + "\n")
+
+
+def read_text(path: str | Path, error: type[Exception]) -> str:
+    """The text of ``path``; an unreadable file raises ``error`` with one line naming it."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error(f"{path}: no such file") from None
+    except OSError as exc:
+        raise error(f"{path}: cannot read ({exc.strerror})") from None
+
+
+def parse_json(text: str, path: str | Path, error: type[Exception]) -> Any:
+    """``text`` as JSON; malformed JSON raises ``error`` with one line naming ``path`` and the position."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise error(f"{path}: malformed JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+
+
+def check_header(doc: Any, fmt: str, version: int, label: str, error: type[Exception]) -> None:
+    """Require a JSON object whose ``format`` and ``version`` are ``fmt`` and ``version``."""
+    if not isinstance(doc, dict):
+        raise error(f"{label}: the document must be a JSON object")
+    if doc.get("format") != fmt:
+        raise error(f"{label}: 'format' must be {fmt!r}, got {doc.get('format')!r}")
+    if doc.get("version") != version:
+        raise error(f"{label}: unsupported 'version' {doc.get('version')!r} (expected {version})")

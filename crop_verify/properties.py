@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from crop_verify.io import atomic_write_text
+from crop_verify.io import atomic_write_text, check_header, parse_json, read_text
 
 FORMAT = "crop-verify/properties"
 VERSION = 1
@@ -220,12 +220,7 @@ def property_from_dict(data: Any, index: int = 0) -> Property:
 
 def property_set_from_dict(data: Any) -> PropertySet:
     """Validate a version-1 property-set document."""
-    if not isinstance(data, Mapping):
-        raise PropertyError("property set: the document must be a JSON object")
-    if data.get("format") != FORMAT:
-        raise PropertyError(f"property set: 'format' must be {FORMAT!r}, got {data.get('format')!r}")
-    if data.get("version") != VERSION:
-        raise PropertyError(f"property set: unsupported 'version' {data.get('version')!r} (expected {VERSION})")
+    check_header(data, FORMAT, VERSION, "property set", PropertyError)
     unknown = sorted(set(data) - _SET_KEYS)
     if unknown:
         raise PropertyError(f"property set: unknown keys {unknown}")
@@ -246,17 +241,7 @@ def property_set_from_dict(data: Any) -> PropertySet:
 
 def load_properties(path: str | Path) -> PropertySet:
     """Read and validate a property-set JSON file; every problem raises ``PropertyError`` with one clear line."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise PropertyError(f"{path}: no such file") from None
-    except OSError as exc:
-        raise PropertyError(f"{path}: cannot read ({exc.strerror})") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise PropertyError(f"{path}: malformed JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+    data = parse_json(read_text(path, PropertyError), path, PropertyError)
     try:
         return property_set_from_dict(data)
     except PropertyError as exc:

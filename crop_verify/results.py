@@ -12,7 +12,6 @@ from __future__ import annotations
 import csv
 import hashlib
 import io
-import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -21,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from crop_verify.estimate import Estimate
-from crop_verify.io import atomic_write_json
+from crop_verify.io import atomic_write_json, check_header, parse_json, read_text
 from crop_verify.properties import PropertySet
 from crop_verify.verify import VerificationResult
 
@@ -124,12 +123,7 @@ def _validate_row(row: Any, index: int) -> None:
 
 def validate_results(doc: Any) -> dict[str, Any]:
     """Check a results document completely; returns it, or raises ``ResultsError`` with one clear line."""
-    if not isinstance(doc, Mapping):
-        raise ResultsError("results: the document must be a JSON object")
-    if doc.get("format") != FORMAT:
-        raise ResultsError(f"results: 'format' must be {FORMAT!r}, got {doc.get('format')!r}")
-    if doc.get("version") != VERSION:
-        raise ResultsError(f"results: unsupported 'version' {doc.get('version')!r} (expected {VERSION})")
+    check_header(doc, FORMAT, VERSION, "results", ResultsError)
     if set(doc) != set(DOC_KEYS):
         raise ResultsError(f"results: missing keys {sorted(set(DOC_KEYS) - set(doc))}, "
                            f"unknown keys {sorted(set(doc) - set(DOC_KEYS))}")
@@ -156,13 +150,7 @@ def save_results(doc: Mapping[str, Any], path: str | Path) -> None:
 
 def load_results(path: str | Path) -> dict[str, Any]:
     """Read and validate a results document; problems raise ``ResultsError`` naming the file."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ResultsError(f"{path}: no such file") from None
-    except json.JSONDecodeError as exc:
-        raise ResultsError(f"{path}: malformed JSON ({exc.msg} at line {exc.lineno})") from None
+    data = parse_json(read_text(path, ResultsError), path, ResultsError)
     try:
         return validate_results(data)
     except ResultsError as exc:
