@@ -29,6 +29,7 @@ from typing import Any
 from tqdm import tqdm
 
 from crop_verify.io import atomic_write_json, parse_json
+from crop_verify.shipped import resolve_properties
 
 METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")
 ENVS = ("crop_verify/FixedObstacles-v0", "crop_verify/DynamicObstacles-v0", "crop_verify/Evaluation-v0")
@@ -71,7 +72,7 @@ def _check_options(options: Any, where: str) -> dict[str, Scalar]:
 class VerificationOptions:
     """How each final policy is verified: certified bounds per property, plus the sampled estimate beside them."""
 
-    properties: str = "properties/hardcoded.json"
+    properties: str = "hardcoded"
     time_limit: float = 60.0
     tolerance: float = 0.01
     bounds: str = "crown"
@@ -80,7 +81,7 @@ class VerificationOptions:
 
     def __post_init__(self) -> None:
         _require(isinstance(self.properties, str) and bool(self.properties),
-                 "'verification.properties' must be a file path")
+                 "'verification.properties' must be a file path or a shipped set's name")
         _require(_is_number(self.time_limit) and self.time_limit > 0,
                  f"'verification.time_limit' must be a positive number of seconds, got {self.time_limit!r}")
         _require(_is_number(self.tolerance) and self.tolerance >= 0,
@@ -98,7 +99,7 @@ class EvaluationOptions:
     env: str = "crop_verify/Evaluation-v0"
     episodes: int = 10
     seed: int = 1000
-    properties: str = "properties/hardcoded.json"
+    properties: str = "hardcoded"
 
     def __post_init__(self) -> None:
         _require(self.env in ENVS, f"'evaluation.env' must be one of {list(ENVS)}, got {self.env!r}")
@@ -106,7 +107,7 @@ class EvaluationOptions:
                  f"'evaluation.episodes' must be a positive integer, got {self.episodes!r}")
         _require(_is_int(self.seed), f"'evaluation.seed' must be an integer, got {self.seed!r}")
         _require(isinstance(self.properties, str) and bool(self.properties),
-                 "'evaluation.properties' must be a file path")
+                 "'evaluation.properties' must be a file path or a shipped set's name")
 
 
 @dataclass(frozen=True)
@@ -194,7 +195,8 @@ def config_from_dict(data: Any) -> ExperimentConfig:
 def load_config(path: str | Path, check_files: bool = True) -> ExperimentConfig:
     """Read a TOML (``.toml``) or JSON config; every problem raises ``ConfigError`` with one line.
 
-    Property-file paths are relative to the working directory; with ``check_files`` they must exist.
+    Property sets are files relative to the working directory or shipped sets by bare name (``hardcoded``); with
+    ``check_files`` they must exist.
     """
     path = Path(path)
     try:
@@ -213,7 +215,7 @@ def load_config(path: str | Path, check_files: bool = True) -> ExperimentConfig:
         if check_files:
             for where, file in (("verification.properties", config.verification.properties),
                                 ("evaluation.properties", config.evaluation.properties)):
-                _require(Path(file).is_file(), f"'{where}': no such file {file!r}")
+                _require(resolve_properties(file, ConfigError).is_file(), f"'{where}': no such file {file!r}")
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
     return config

@@ -11,6 +11,7 @@ import torch
 
 from crop_verify.properties import Property, PropertySet, load_properties, save_properties
 from crop_verify.rl import ConfigError, RunError, TrainConfig, train
+from crop_verify.rl.checkpoint import read_checkpoint
 from crop_verify.rl.ppo import METRIC_COLUMNS, Trainer, gae, step_info
 
 TINY = "crop_verify_test/Tiny-v0"
@@ -159,7 +160,7 @@ def test_monitor_violation_logs_crop_violation_without_a_penalty():
 def test_export_round_trips_through_onnxruntime(tmp_path):
     assert train(tiny_config(), tmp_path / "run", progress=False)
     trainer = Trainer(tiny_config())
-    trainer.load_state_dict(torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False))
+    trainer.load_state_dict(read_checkpoint(tmp_path / "run" / "checkpoint.pt"))
     session = ort.InferenceSession(str(tmp_path / "run" / "policy.onnx"))
     x = np.random.default_rng(0).uniform(0, 1, (17, 23)).astype(np.float32)
     (logits,) = session.run(None, {session.get_inputs()[0].name: x})

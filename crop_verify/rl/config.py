@@ -52,7 +52,7 @@ class TrainConfig:
     cost_coef: float = 1.0
     violation_coef: float = 1.0
     samples: int = 10_000
-    hardcoded: str = "properties/hardcoded.json"
+    hardcoded: str = "hardcoded"
     # CROP
     crop_eps: float = 0.01
     crop_beta: float = 0.1

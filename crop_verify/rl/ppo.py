@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -112,11 +111,9 @@ def make_penalty(config: TrainConfig, num_actions: int, input_size: int) -> Pena
 
 
 def _hardcoded(path: str, num_actions: int, input_size: int) -> PropertySet:
-    candidates = [Path(path), Path(__file__).resolve().parents[2] / path]
-    found = next((p for p in candidates if p.is_file()), candidates[0])
-    props = load_properties(found)
+    props = load_properties(path)
     if (props.input_size, props.num_actions) != (input_size, num_actions):
-        raise ConfigError(f"{found}: properties over {props.input_size} inputs and {props.num_actions} actions, "
+        raise ConfigError(f"{path}: properties over {props.input_size} inputs and {props.num_actions} actions, "
                           f"the environment has {input_size} and {num_actions}")
     return props
 
