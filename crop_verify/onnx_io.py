@@ -26,6 +26,8 @@ from crop_verify.io import atomic_write_bytes
 from crop_verify.network import Network
 
 MIN_OPSET = 8
+MAX_INPUTS = 4096  # values per input point: input splitting is for low-dimensional observations
+MAX_ELEMENTS = 100_000_000  # elements of one tensor (800 MB as float64): larger ones are refused before loading
 
 
 class OnnxError(ValueError):
@@ -85,15 +87,34 @@ def _load_external(tensor: TensorProto, folder: Path, path: Path) -> None:
     target = (folder / location).resolve()
     if not target.is_relative_to(folder) or not target.is_file():
         raise OnnxError(f"{where}: not a regular file inside the model's folder")
-    offset, length = int(info.get("offset", 0) or 0), info.get("length")
+    try:
+        offset = int(info.get("offset", 0) or 0)
+        length = int(info["length"]) if info.get("length") else None
+    except ValueError:
+        raise OnnxError(f"{where}: offset and length must be integers") from None
+    size, declared = target.stat().st_size, _tensor_bytes(tensor)
+    if offset < 0 or (length is not None and length < 0):
+        raise OnnxError(f"{where}: negative offset or length")
+    length = size - offset if length is None else length
+    if offset + length > size:  # checked before reading: a huge declared length must not be allocated
+        raise OnnxError(f"{where}: the file is shorter than the data it should hold ({offset + length} > {size} bytes)")
+    if declared is not None and length != declared:
+        raise OnnxError(f"{where}: {length} bytes for a tensor of {declared} bytes")
     with open(target, "rb") as f:
         f.seek(offset)
-        data = f.read() if length is None else f.read(int(length))
-    if length is not None and len(data) != int(length):
-        raise OnnxError(f"{where}: the file is shorter than the data it should hold")
+        data = f.read(length)
     tensor.raw_data = data
     del tensor.external_data[:]
     tensor.data_location = TensorProto.DEFAULT
+
+
+def _tensor_bytes(tensor: TensorProto) -> int | None:
+    """The bytes a tensor's raw data must hold (None for a type without a fixed size); too many raise."""
+    count = math.prod(tensor.dims)
+    if count > MAX_ELEMENTS:
+        raise OnnxError(f"tensor {tensor.name!r} declares {count} elements; at most {MAX_ELEMENTS} are supported")
+    dtype = _NUMPY_DTYPES.get(tensor.data_type) or {TensorProto.INT64: np.int64}.get(tensor.data_type)
+    return None if dtype is None else count * np.dtype(dtype).itemsize
 
 
 def _opset(model: onnx.ModelProto) -> int:
@@ -118,6 +139,9 @@ def _graph_input(model: onnx.ModelProto) -> tuple[onnx.ValueInfoProto, tuple[int
         raise OnnxError(f"input {name!r} needs a known size in every dimension but the batch, got {list(dims)}")
     if len(dims) > 1 and dims[0] not in (None, 1):
         raise OnnxError(f"input {name!r} has a fixed batch of {dims[0]}; only 1 or a symbolic batch is supported")
+    size = math.prod(dims[1:] if len(dims) > 1 else dims)
+    if size > MAX_INPUTS:  # checked before the identity map of the input (size x size floats) is allocated
+        raise OnnxError(f"input {name!r} has {size} values per point; at most {MAX_INPUTS} are supported")
     return inputs[0], dims
 
 
@@ -175,16 +199,27 @@ def load_onnx(path: str | Path) -> Network:
         raise OnnxError(f"{path}: {exc}") from None
 
 
+def _initializer(tensor: TensorProto) -> np.ndarray:
+    """An initializer as an array (float64 unless int64), its size checked before it is allocated."""
+    _tensor_bytes(tensor)
+    try:
+        array = numpy_helper.to_array(tensor)
+    except (ValueError, TypeError) as exc:
+        raise OnnxError(f"initializer {tensor.name!r} is malformed ({_first_line(exc)})") from None
+    return array if tensor.data_type == TensorProto.INT64 else array.astype(np.float64)
+
+
+def _first_line(exc: Exception) -> str:
+    return (str(exc).splitlines() or [type(exc).__name__])[0][:200]
+
+
 def _extract(model: onnx.ModelProto) -> Network:
     opset = _opset(model)
     if opset < MIN_OPSET:
         raise OnnxError(f"opset {opset} is older than {MIN_OPSET}, not supported")
     graph = model.graph
-    values: dict[str, np.ndarray | _Affine | _Monotone] = {
-        t.name: numpy_helper.to_array(t).astype(np.float64) if t.data_type != TensorProto.INT64
-        else numpy_helper.to_array(t) for t in graph.initializer
-    }
     inp, dims = _graph_input(model)
+    values: dict[str, np.ndarray | _Affine | _Monotone] = {t.name: _initializer(t) for t in graph.initializer}
     shape = (1, *dims[1:]) if len(dims) > 1 else dims
     n = math.prod(shape)
     values[inp.name] = _Affine(np.eye(n), np.zeros(n), shape, 0)
