@@ -12,8 +12,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import crop_verify.envs
-from crop_verify.envs import ACTIONS, ENV_IDS, Layout, NavigationEnv, record_gif
-from crop_verify.envs.layouts import ARENA_SIZE
+from crop_verify.envs import ACTIONS, ACTIONS_V1, ENV_IDS, Layout, NavigationEnv, record_gif
+from crop_verify.envs.layouts import ARENA_SIZE, geodesic_distances
 from crop_verify.envs.navigation import (
     GOAL_BONUS,
     LIDAR_RANGE,
@@ -258,3 +258,64 @@ def test_record_gif(tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["episode.gif"]
     with pytest.raises(ValueError):
         record_gif(gym.make(FIXED_ID), lambda obs: 0, path)
+
+
+V1_IDS = ("crop_verify/FixedObstacles-v1", "crop_verify/DynamicObstacles-v1", "crop_verify/Evaluation-v1")
+
+
+def test_v0_is_unchanged_and_v1_has_its_own_arena_actions_and_friction():
+    for env_id in ("crop_verify/FixedObstacles-v0", "crop_verify/DynamicObstacles-v0", "crop_verify/Evaluation-v0"):
+        env = gym.make(env_id).unwrapped
+        assert env.layout.size == ARENA_SIZE and env.actions == ACTIONS and env.friction == 0.0
+        assert env.goal_range == (1.0, 3.0)
+    assert [ENV_IDS[i][1] for i in V1_IDS] == [300, 300, 400]
+    for env_id in V1_IDS:
+        env = gym.make(env_id).unwrapped
+        assert env.layout.size == 6.0 and env.actions == ACTIONS_V1 and env.friction == 1.0
+        obs, _ = env.reset(seed=3)
+        assert env.observation_space.contains(obs)
+    (v, _), (v_arc, w_arc), (v_right, w_right) = ACTIONS_V1[:3]
+    assert v == 0.22 and 0 < v_arc == v_right < v and w_arc == -w_right > 0
+    assert all(abs(v) + abs(w) * 0.08 <= 0.23 for v, w in ACTIONS_V1)  # the Burger's wheels: 0.22 m/s at most
+
+
+def test_v1_goal_distance_is_normalised_by_its_own_diagonal():
+    env = NavigationEnv(Layout("big", size=6.0))
+    obs, _ = env.reset(seed=0, options={"start": (1.0, 1.0, 0.0), "goal": (4.0, 5.0)})
+    assert obs[21] == pytest.approx(5.0 / (6.0 * math.sqrt(2)), abs=1e-6)
+
+
+def test_friction_slows_a_robot_pushing_along_a_wall():
+    def slide(friction: float) -> float:
+        env = NavigationEnv(Layout("big", size=6.0), friction=friction)
+        env.reset(seed=0, options={"start": (1.0, 6.0 - ROBOT_RADIUS - 0.001, math.radians(30)), "goal": (5.0, 1.0)})
+        for _ in range(10):
+            env.step(0)
+        return env.robot.position.x - 1.0
+
+    free, rubbed = slide(0.0), slide(1.0)
+    assert free == pytest.approx(0.22 * math.cos(math.radians(30)), abs=0.01) and rubbed < 0.7 * free
+
+
+def detour_ratios(env_id: str, episodes: int, seed: int) -> np.ndarray:
+    """Grid-planner path / straight line from start to goal for the episodes of seeds ``seed``, ..."""
+    env = gym.make(env_id).unwrapped
+    out = []
+    for k in range(episodes):
+        env.reset(seed=seed + k)
+        dist = geodesic_distances(env.layout, env.goal, cell=0.1)
+        x, y = env.robot.position
+        out.append(dist[int(y / 0.1), int(x / 0.1)] / math.dist((x, y), env.goal))
+    return np.array(out)
+
+
+def test_evaluation_v1_has_no_dead_ends_and_v0_keeps_its_trap():
+    assert detour_ratios("crop_verify/Evaluation-v1", 25, 1000).max() < 1.45
+    assert detour_ratios("crop_verify/Evaluation-v0", 25, 1000).max() > 1.6  # the corridor above the wall stub
+
+
+def test_geodesic_distances_go_around_a_wall():
+    wall = Layout("wall", boxes=((1.9, 0.0, 2.1, 3.0),))
+    dist = geodesic_distances(wall, (3.0, 1.0), cell=0.1)
+    assert dist[10, 30] == 0.0 and dist[10, 10] > 2 * 2.0  # (1, 1) must go over the wall's end at y = 3
+    assert np.isinf(geodesic_distances(wall, (2.0, 1.0), cell=0.1)).all()  # a goal inside the wall

@@ -1,29 +1,64 @@
-"""Mapless-navigation environments; importing this package registers them with gymnasium.
+"""Mapless-navigation environments; importing this package (or ``crop_verify``) registers them with gymnasium.
 
 - ``crop_verify/FixedObstacles-v0``: five static boxes (300 steps).
 - ``crop_verify/DynamicObstacles-v0``: four moving cylinders (300 steps).
 - ``crop_verify/Evaluation-v0``: two rooms, a corridor, boxes and cylinders; never used in training (400 steps).
+- ``-v1`` of each (``FixedObstacles-v1``, ``DynamicObstacles-v1``, ``Evaluation-v1``): 6 m arenas, arcs at half
+  speed, goals 1.5-4.5 m away, contact friction (docs/environments.md says why); -v0 stays unchanged so earlier
+  results reproduce.
+
+Registration is lazy: each id names ``crop_verify.envs:make_env`` by string, and the names below
+(``NavigationEnv``, ``ACTIONS``, ``record_gif``, ...) are imported on first use, so registering imports neither
+pymunk nor torch.
 """
 
-from gymnasium.envs.registration import register
+from __future__ import annotations
 
-from crop_verify.envs.layouts import DYNAMIC, EVALUATION, FIXED, LAYOUTS, Layout
-from crop_verify.envs.navigation import ACTIONS, NavigationEnv
-from crop_verify.envs.render import record_gif
+import importlib
+from typing import Any
 
-__all__ = ["ACTIONS", "DYNAMIC", "ENV_IDS", "EVALUATION", "FIXED", "LAYOUTS", "Layout", "NavigationEnv", "record_gif"]
+from gymnasium.envs.registration import register, registry
+
+__all__ = ["ACTIONS", "ACTIONS_V1", "DYNAMIC", "ENV_IDS", "EVALUATION", "FIXED", "LAYOUTS", "Layout", "NavigationEnv",
+           "make_env", "record_gif", "register_envs"]
 
 ENV_IDS = {
     "crop_verify/FixedObstacles-v0": ("fixed", 300),
     "crop_verify/DynamicObstacles-v0": ("dynamic", 300),
     "crop_verify/Evaluation-v0": ("evaluation", 400),
+    "crop_verify/FixedObstacles-v1": ("fixed_v1", 300),
+    "crop_verify/DynamicObstacles-v1": ("dynamic_v1", 300),
+    "crop_verify/Evaluation-v1": ("evaluation_v1", 400),
 }
 """Registered id -> (layout name, max_episode_steps)."""
 
-for _env_id, (_layout, _steps) in ENV_IDS.items():
-    register(
-        id=_env_id,
-        entry_point="crop_verify.envs.navigation:NavigationEnv",
-        kwargs={"layout": _layout},
-        max_episode_steps=_steps,
-    )
+_LAZY = {"ACTIONS": "navigation", "ACTIONS_V1": "navigation", "NavigationEnv": "navigation", "DYNAMIC": "layouts",
+         "EVALUATION": "layouts", "FIXED": "layouts", "LAYOUTS": "layouts", "Layout": "layouts",
+         "record_gif": "render"}
+
+
+def __getattr__(name: str) -> Any:
+    """The environment classes and tables, imported on first use (they need pymunk)."""
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"crop_verify.envs.{_LAZY[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def make_env(layout: str, **kwargs: Any) -> Any:
+    """The entry point of every registered id: a ``NavigationEnv``; a ``_v1`` layout gets the -v1 dynamics."""
+    from crop_verify.envs import navigation
+
+    v1 = {"actions": navigation.ACTIONS_V1, "goal_range": navigation.GOAL_DISTANCE_RANGE_V1,
+          "friction": navigation.FRICTION_V1} if layout.endswith("_v1") else {}
+    return navigation.NavigationEnv(layout=layout, **{**v1, **kwargs})
+
+
+def register_envs() -> None:
+    """Register every id of ``ENV_IDS`` with gymnasium (once; later calls change nothing)."""
+    for env_id, (layout, steps) in ENV_IDS.items():
+        if env_id not in registry:
+            register(id=env_id, entry_point="crop_verify.envs:make_env", kwargs={"layout": layout},
+                     max_episode_steps=steps)
+
+
+register_envs()

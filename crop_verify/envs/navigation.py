@@ -10,7 +10,7 @@ Observation (``Box(23,)``, float32), the layout the safety properties are writte
 
 - ``0..20``: lidar, ray ``i`` at ``(i - 10) * 360 / 21`` degrees from the heading (counter-clockwise positive:
   10 straight ahead, > 10 on the left, 0 and 20 behind), range from the robot centre / ``LIDAR_RANGE``, in [0, 1];
-- ``21``: distance to the goal / ``MAX_GOAL_DISTANCE`` (the arena diagonal), in [0, 1];
+- ``21``: distance to the goal / the arena diagonal (``MAX_GOAL_DISTANCE`` in the 4 m arenas), in [0, 1];
 - ``22``: bearing of the goal from the heading / pi, in [-1, 1] (counter-clockwise positive, 0 = straight ahead).
 
 Reward: ``PROGRESS_SCALE`` x (previous distance - distance) to the goal, plus ``GOAL_BONUS`` when the robot centre
@@ -39,7 +39,19 @@ ACTIONS: tuple[tuple[float, float], ...] = (
     (0.0, -2.84),  # 4 rotate right in place
     (0.0, 0.0),  # 5 stop
 )
-"""The action table: action index -> (linear velocity m/s, angular velocity rad/s, counter-clockwise positive)."""
+"""The -v0 action table: action index -> (linear velocity m/s, angular velocity rad/s, counter-clockwise positive)."""
+WHEEL_BASE = 0.16
+"""TurtleBot3 Burger wheel separation, metres: a wheel moves at ``v +/- w * WHEEL_BASE / 2``, at most 0.22 m/s."""
+ACTIONS_V1: tuple[tuple[float, float], ...] = (
+    (0.22, 0.0),  # 0 forward
+    (0.11, 1.42),  # 1 forward-left arc: outer wheel at 0.11 + 1.42 * 0.08 = 0.224 m/s (radius 0.077 m)
+    (0.11, -1.42),  # 2 forward-right arc
+    (0.0, 2.84),  # 3 rotate left in place
+    (0.0, -2.84),  # 4 rotate right in place
+    (0.0, 0.0),  # 5 stop
+)
+"""The -v1 action table: the arcs at the linear speed the Burger's wheels allow while turning at 1.42 rad/s (half
+of straight ahead), so going straight is twice as fast as zigzagging between the arcs."""
 ACTION_NAMES = ("forward", "forward_left", "forward_right", "rotate_left", "rotate_right", "stop")
 OBSERVATION_NAMES = (*(f"lidar_{i:02d}" for i in range(21)), "goal_distance", "goal_heading")
 """Names of the actions and of the observation's inputs, as property sets and exports label them."""
@@ -62,13 +74,18 @@ PROGRESS_SCALE = 10.0
 """Reward per metre of progress towards the goal."""
 GOAL_BONUS = 10.0
 GOAL_DISTANCE_RANGE = (1.0, 3.0)
-"""Sampled start-goal distance, metres."""
+"""Sampled start-goal distance of the -v0 envs, metres."""
+GOAL_DISTANCE_RANGE_V1 = (1.5, 4.5)
+"""Sampled start-goal distance of the -v1 envs, metres."""
+FRICTION_V1 = 1.0
+"""Friction coefficient of robot contacts in the -v1 envs: pushing into an obstacle at 30 degrees slides at about
+0.11 m/s instead of 0.19, at 60 degrees 0.03 instead of 0.11, so a contact costs time as well as cost."""
 START_CLEARANCE = 0.3
 """Minimum distance of a sampled start from walls and boxes, metres."""
 GOAL_CLEARANCE = 0.25
 """Minimum distance of a sampled goal from walls and boxes, metres."""
 MAX_GOAL_DISTANCE = ARENA_SIZE * math.sqrt(2.0)
-"""Goal distance normalisation: the arena diagonal, metres."""
+"""Goal distance normalisation of the 4 m (-v0) arenas: the diagonal, metres (in general ``layout.size * sqrt 2``)."""
 WALL_THICKNESS = 0.5
 BUMP_MARGIN = 0.005
 """A cylinder within this gap of the robot and moving towards it has bumped into it and turns to a new target."""
@@ -141,8 +158,13 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
     """Mapless navigation in a walled arena with static boxes and/or moving cylinders (see the module docstring).
 
     Args:
-        layout: a :class:`Layout` or the name of one in ``LAYOUTS`` (``"fixed"``, ``"dynamic"``, ``"evaluation"``).
+        layout: a :class:`Layout` or the name of one in ``LAYOUTS`` (``"fixed"``, ``"dynamic"``, ``"evaluation"``,
+            and their ``_v1`` versions).
         render_mode: ``None`` or ``"rgb_array"``.
+        actions: the action table, ``(v, w)`` per action (``ACTIONS`` for -v0, ``ACTIONS_V1`` for -v1).
+        goal_range: the sampled start-goal distance ``(min, max)``, metres.
+        friction: the Coulomb friction coefficient of robot contacts (0 in -v0: the robot slides freely along an
+            obstacle it pushes against; 1 in -v1: pushing into it slows or stops the slide).
 
     ``reset(options=...)`` accepts, for tests and demonstrations: ``layout`` (a Layout or name, for this episode and
     the next ones), ``start`` ``(x, y, theta)``, ``goal`` ``(x, y)`` and ``cylinders`` (``(N, 2)`` initial centres);
@@ -154,22 +176,31 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, layout: Layout | str = "fixed", render_mode: str | None = None) -> None:
+    def __init__(self, layout: Layout | str = "fixed", render_mode: str | None = None,
+                 actions: tuple[tuple[float, float], ...] = ACTIONS,
+                 goal_range: tuple[float, float] = GOAL_DISTANCE_RANGE, friction: float = 0.0) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, not {render_mode!r}")
+        if not 0.0 < goal_range[0] <= goal_range[1]:
+            raise ValueError(f"goal_range must be (min, max) with 0 < min <= max, got {goal_range}")
         self.layout = LAYOUTS[layout] if isinstance(layout, str) else layout
         self.render_mode = render_mode
+        self.actions = tuple((float(v), float(w)) for v, w in actions)
+        self.goal_range = (float(goal_range[0]), float(goal_range[1]))
+        if not 0.0 <= friction < math.inf:
+            raise ValueError(f"friction must be a non-negative number, got {friction}")
+        self.friction = float(friction)
         low = np.zeros(N_RAYS + 2, dtype=np.float32)
         low[-1] = -1.0
         self.observation_space = spaces.Box(low, np.ones(N_RAYS + 2, dtype=np.float32), dtype=np.float32)
-        self.action_space = spaces.Discrete(len(ACTIONS))
+        self.action_space = spaces.Discrete(len(self.actions))
         self.space: pymunk.Space | None = None
 
     # --- episode construction -------------------------------------------------------------------------------
 
     def _build_space(self) -> None:
         """A fresh pymunk space for ``self.layout``: walls, boxes, cylinders and the robot."""
-        layout, s, w = self.layout, ARENA_SIZE, WALL_THICKNESS
+        layout, s, w = self.layout, self.layout.size, WALL_THICKNESS
         space = pymunk.Space()
         space.collision_slop = 1e-4
         space.collision_bias = OVERLAP_LEFT ** (SUBSTEPS / CONTROL_DT)
@@ -177,20 +208,20 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         self._scan_boxes = np.array(walls + list(layout.boxes), dtype=np.float64)
         for box in self._scan_boxes.tolist():
             shape = _box_poly(space.static_body, box)
-            shape.collision_type, shape.friction = _OBSTACLE_TYPE, 0.0
+            shape.collision_type, shape.friction = _OBSTACLE_TYPE, 1.0
             space.add(shape)
         self._cyl_bodies = []
         for _ in range(layout.n_cylinders):
             body = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
             shape = pymunk.Circle(body, layout.cylinder_radius)
-            shape.collision_type, shape.friction = _OBSTACLE_TYPE, 0.0
+            shape.collision_type, shape.friction = _OBSTACLE_TYPE, 1.0
             space.add(body, shape)
             self._cyl_bodies.append(body)
         self.robot = pymunk.Body(1.0, math.inf)
         self.robot.velocity_func = self._drive
         self._speed = 0.0
         shape = pymunk.Circle(self.robot, ROBOT_RADIUS)
-        shape.collision_type, shape.friction = _ROBOT_TYPE, 0.0
+        shape.collision_type, shape.friction = _ROBOT_TYPE, self.friction  # pymunk multiplies the two
         shape.filter = pymunk.ShapeFilter(categories=_ROBOT_CATEGORY)
         space.add(self.robot, shape)
         self._contacts = _Contacts()
@@ -200,7 +231,7 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
 
     def _clearance(self, pts: np.ndarray) -> np.ndarray:
         """Distance of each point ``(M, 2)`` to the nearest wall or box."""
-        s = ARENA_SIZE
+        s = self.layout.size
         d = np.minimum(np.minimum(pts[:, 0], s - pts[:, 0]), np.minimum(pts[:, 1], s - pts[:, 1]))
         if len(self._boxes):
             b = self._boxes
@@ -211,8 +242,8 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
 
     def _sample_point(self, clearance: float, near: np.ndarray | None = None) -> np.ndarray:
         """A uniform free point with ``clearance`` from walls and boxes and ``START_CLEARANCE`` plus the radii from
-        the cylinders; with ``near``, at a distance in ``GOAL_DISTANCE_RANGE`` from it."""
-        s = ARENA_SIZE
+        the cylinders; with ``near``, at a distance in ``goal_range`` from it."""
+        s = self.layout.size
         min_cyl = self.layout.cylinder_radius + ROBOT_RADIUS + START_CLEARANCE
         while True:
             pts = self.np_random.uniform(0.0, s, size=(64, 2))
@@ -221,7 +252,7 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
                 ok &= np.linalg.norm(pts[:, None, :] - self._cyl_xy[None], axis=2).min(axis=1) >= min_cyl
             if near is not None:
                 dist = np.linalg.norm(pts - near, axis=1)
-                ok &= (dist >= GOAL_DISTANCE_RANGE[0]) & (dist <= GOAL_DISTANCE_RANGE[1])
+                ok &= (dist >= self.goal_range[0]) & (dist <= self.goal_range[1])
             idx = np.flatnonzero(ok)
             if len(idx):
                 return pts[idx[0]]
@@ -315,7 +346,7 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         self._pose = (x, y, self.robot.angle)
 
     def step(self, action: np.int64 | int) -> tuple[np.ndarray, float, bool, bool, dict]:
-        v, w = ACTIONS[int(action)]
+        v, w = self.actions[int(action)]
         self._contacts.touched = self._contacts.touching > 0
         self._move_cylinders()
         self._simulate(v, w)
@@ -345,7 +376,7 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         bearing = (bearing + math.pi) % (2.0 * math.pi) - math.pi
         obs = np.empty(N_RAYS + 2, dtype=np.float32)
         obs[:N_RAYS] = self._ranges * (1.0 / LIDAR_RANGE)
-        obs[N_RAYS] = min(self._distance / MAX_GOAL_DISTANCE, 1.0)
+        obs[N_RAYS] = min(self._distance / (self.layout.size * math.sqrt(2.0)), 1.0)
         obs[N_RAYS + 1] = bearing / math.pi
         return obs
 

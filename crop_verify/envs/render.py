@@ -9,14 +9,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from crop_verify.envs.layouts import ARENA_SIZE, Layout
+from crop_verify.envs.layouts import Layout
 from crop_verify.io import atomic_write_bytes
 
 if TYPE_CHECKING:
     import gymnasium as gym
 
 PIXELS_PER_METRE = 100
-"""Image scale: a 4 m arena gives a 400 x 400 image."""
+"""Image scale: a 4 m arena gives a 400 x 400 image, a 6 m one 600 x 600."""
 
 _BACKGROUND = (245, 245, 240)
 _BOX = (110, 110, 120)
@@ -65,7 +65,7 @@ def draw_frame(
 ) -> np.ndarray:
     """An ``(H, W, 3)`` uint8 image: arena, boxes, cylinders, lidar rays (``ranges`` metres at ``ray_angles`` from
     the heading), goal (disc of the success radius), robot with a heading mark."""
-    side = int(round(ARENA_SIZE * PIXELS_PER_METRE))
+    side = int(round(layout.size * PIXELS_PER_METRE))
     img = np.empty((side, side, 3), dtype=np.uint8)
     img[:] = _BACKGROUND
     k = PIXELS_PER_METRE
