@@ -2,9 +2,9 @@
 
 Everything here works on a ``BoundNet``: a ``Network`` with a spec matrix folded into its last layer and the
 input box mapped onto the unit cube of its free dimensions, in float64 torch tensors. A batch of boxes is a pair
-``lower, upper`` of shape (B, d) inside [0, 1]^d. The bounds are sound up to ``BoundNet.delta``, a margin that
-exceeds the floating-point error of every computation here (docs/verifier.md gives the argument); callers decide
-a sign only when a bound clears it. The branch-and-bound driver that uses these rules lives in ``verify.py``.
+``lower, upper`` of shape (B, d) inside [0, 1]^d. Every bound returned is sound in floating point as it stands:
+each layer's bounds carry a rounding margin derived from the magnitudes actually computed (docs/verifier.md gives
+the argument), so callers compare them with 0 directly. The branch-and-bound driver lives in ``verify.py``.
 """
 
 from __future__ import annotations
@@ -23,13 +23,25 @@ UNIT = 2.0 ** -53  # unit roundoff of float64
 DTYPE = torch.float64
 
 
+def gamma(n: int) -> float:
+    """Higham's ``gamma_n = n u / (1 - n u)``: bounds the relative error of an n-term float64 inner product."""
+    return n * UNIT / (1 - n * UNIT)
+
+
 @dataclass(frozen=True)
 class BoundNet:
     """A network over unit coordinates ``u`` in [0, 1]^d: ``x = x0 + P u`` folded into the first layer.
 
     ``free`` are the input dimensions that ``u`` spans (width > 0 and used by the first layer); the others are
-    fixed at ``x0``. The last layer computes the spec rows. ``delta`` bounds the floating-point error of any
-    bound computed on a sub-box of the unit cube.
+    fixed at ``x0``. The last layer computes the spec rows ``spec @ y + offset``.
+
+    Soundness in float64: ``root_lower``/``root_upper`` are sound bounds of every layer's pre-activations on the
+    whole unit cube, and every bound on a sub-box is clipped to them, so the magnitudes entering any computation
+    are known in advance. From them, ``interval_error[k]`` (n_k,) bounds the rounding of one interval pass of layer
+    ``k`` (input and spec folds included), and ``crown_scale[k]`` (n_k,) weighs the magnitude of a CROWN
+    back-substitution coefficient on hidden layer ``k`` into that bound's margin (``gamma`` times the sum);
+    ``last_fold`` (m,) is the rounding of the spec fold. ``interval_clip`` holds the root bounds twice over, to
+    clip the (lower | upper) halves of an interval pass in one operation.
     """
 
     weights: tuple[Tensor, ...]
@@ -40,12 +52,18 @@ class BoundNet:
     free: np.ndarray
     x0: np.ndarray
     width: np.ndarray
-    delta: float
+    root_lower: tuple[Tensor, ...]
+    root_upper: tuple[Tensor, ...]
+    interval_error: tuple[Tensor, ...]
+    crown_scale: tuple[Tensor, ...]
+    interval_clip: tuple[tuple[Tensor, Tensor], ...]
+    last_fold: Tensor
+    gamma: float
 
     @classmethod
     def from_network(cls, net: Network, lower: np.ndarray, upper: np.ndarray,
-                     spec: np.ndarray | None = None) -> BoundNet:
-        """Fold the box ``[lower, upper]`` (input space) and the spec rows (``spec @ outputs``) into ``net``."""
+                     spec: np.ndarray | None = None, offset: np.ndarray | None = None) -> BoundNet:
+        """Fold the box ``[lower, upper]`` (input space) and the spec rows ``spec @ y + offset`` into ``net``."""
         lower = np.asarray(lower, dtype=np.float64).reshape(-1)
         upper = np.asarray(upper, dtype=np.float64).reshape(-1)
         if lower.shape != upper.shape or lower.shape[0] != net.input_size or np.any(lower > upper):
@@ -56,21 +74,46 @@ class BoundNet:
         biases = [np.array(b) for b in net.biases]
         biases[0] = biases[0] + weights[0] @ lower
         weights[0] = weights[0][:, free] * width[free]
+        layers = len(weights)
+        g = gamma(2 * (max(max(w.shape) for w in weights) + len(free) + layers + (0 if spec is None else
+                                                                                  net.output_size)) + 16)
+        # the rounding of the box fold: |W0 (x0 + width u) + b0 - (W0' u + b0')| on the unit cube
+        folds = [np.zeros(w.shape[0]) for w in weights]
+        folds[0] = 2 * (2 * UNIT * np.abs(weights[0]).sum(1)
+                        + g * (np.abs(net.biases[0]) + np.abs(net.weights[0]) @ np.abs(lower)))
+        spec_abs = None
         if spec is not None:
             spec = np.asarray(spec, dtype=np.float64).reshape(-1, net.output_size)
-            biases[-1] = spec @ biases[-1]
+            offset = np.zeros(spec.shape[0]) if offset is None else np.asarray(offset, dtype=np.float64).reshape(-1)
+            if offset.shape[0] != spec.shape[0]:
+                raise ValueError(f"{offset.shape[0]} offsets for {spec.shape[0]} spec rows")
+            spec_abs = (np.abs(spec), np.abs(weights[-1]), np.abs(biases[-1]), np.abs(offset), folds[-1])
+            biases[-1] = spec @ biases[-1] + offset
             weights[-1] = spec @ weights[-1]
-        magnitude = max(_magnitude(net.weights, net.biases, np.maximum(np.abs(lower), np.abs(upper)), spec),
-                        _magnitude(weights, biases, np.ones(len(free))))
-        layers = len(weights)
-        widest = max(w.shape[0] for w in weights) + max(w.shape[1] for w in weights)
-        delta = 1024.0 * layers * 2.0 ** layers * (widest + 3) * 2 * UNIT * magnitude
         ws = tuple(torch.from_numpy(np.ascontiguousarray(w)) for w in weights)
         bs = tuple(torch.from_numpy(b) for b in biases)
         interval = tuple(torch.cat([torch.cat([w.clamp(min=0).T, w.clamp(max=0).T], 1),
                                     torch.cat([w.clamp(max=0).T, w.clamp(min=0).T], 1)]) for w in ws)
-        return cls(ws, bs, tuple(w.abs() for w in ws), interval, tuple(torch.cat([b, b]) for b in bs),
-                   free, lower, width, float(delta))
+        base = dict(weights=ws, biases=bs, abs_weights=tuple(w.abs() for w in ws), interval_weights=interval,
+                    free=free, x0=lower, width=width, gamma=g)
+
+        def build(lo: list[Tensor], hi: list[Tensor]) -> BoundNet:
+            errors, scales, last_fold = _margins(ws, bs, lo, hi, folds, spec_abs, g)
+            return cls(**base, interval_biases=tuple(torch.cat([b - e, b + e]) for b, e in zip(bs, errors)),
+                       root_lower=tuple(lo), root_upper=tuple(hi), interval_error=errors, crown_scale=scales,
+                       interval_clip=tuple((torch.cat([a, a]), torch.cat([b, b])) for a, b in zip(lo, hi)),
+                       last_fold=last_fold)
+
+        # Margins from a sound interval pass on the root box; CROWN on the root tightens the root bounds, and the
+        # margins are recomputed from the tighter magnitudes (every later bound is clipped to these root bounds).
+        bnet = build(*_root_interval(ws, bs, folds, spec_abs, g))
+        if len(free):
+            with torch.inference_mode():
+                ones = torch.ones(1, len(free), dtype=DTYPE)
+                root = crown(bnet, torch.zeros_like(ones), ones)
+            bnet = build([*(p[0] for p in root.pre_lower), root.lower[0]],
+                         [*(p[0] for p in root.pre_upper), root.upper[0]])
+        return bnet
 
     @property
     def input_size(self) -> int:
@@ -97,14 +140,50 @@ class BoundNet:
         return h
 
 
-def _magnitude(weights, biases, x_abs: np.ndarray, spec: np.ndarray | None = None) -> float:
-    """Largest entry of the absolute-value network at ``x_abs``: bounds every term of every bound computation."""
-    m = np.asarray(x_abs, dtype=np.float64)
-    for w, b in zip(weights, biases):
-        m = np.abs(w) @ m + np.abs(b)
-    if spec is not None:
-        m = np.abs(spec) @ m
-    return float(m.max(initial=0.0))
+def _last_fold(spec_abs: tuple[np.ndarray, ...] | None, folds: list[np.ndarray], a_prev: np.ndarray,
+               g: float) -> np.ndarray:
+    """Fold error of the last layer: that of the spec ``S (W a + b) + o`` folded in, for activations of magnitude
+    ``a_prev``, plus the box fold's error carried through ``S`` when the network has one layer."""
+    if spec_abs is None:
+        return folds[-1]
+    s, w, b, o, fold = spec_abs
+    return 2 * g * (s @ (w @ a_prev + b) + o) + s @ fold
+
+
+def _root_interval(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], folds: list[np.ndarray],
+                   spec_abs: tuple[np.ndarray, ...] | None, g: float) -> tuple[list[Tensor], list[Tensor]]:
+    """Sound interval bounds of every layer on the whole unit cube, each layer widened by its rounding bound."""
+    lo_in, hi_in = np.zeros(ws[0].shape[1]), np.ones(ws[0].shape[1])
+    lows, highs = [], []
+    for k, (w, b) in enumerate(zip(ws, bs)):
+        w, b = w.numpy(), b.numpy()
+        a = np.maximum(np.abs(lo_in), np.abs(hi_in))
+        fold = _last_fold(spec_abs, folds, a, g) if k == len(ws) - 1 else folds[k]
+        err = 4 * g * (np.abs(w) @ a + np.abs(b)) + fold
+        centre, radius = w @ ((lo_in + hi_in) / 2) + b, np.abs(w) @ ((hi_in - lo_in) / 2)
+        lo, hi = centre - radius - err, centre + radius + err
+        lows.append(torch.from_numpy(lo))
+        highs.append(torch.from_numpy(hi))
+        lo_in, hi_in = np.maximum(lo, 0), np.maximum(hi, 0)
+    return lows, highs
+
+
+def _margins(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], lo: list[Tensor], hi: list[Tensor],
+             folds: list[np.ndarray], spec_abs: tuple[np.ndarray, ...] | None, g: float
+             ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...], Tensor]:
+    """Per-layer rounding bounds from the root magnitudes (see ``BoundNet``): interval errors, CROWN scales and
+    the spec-fold error of the last layer."""
+    errors, scales = [], []
+    a_prev = torch.ones(ws[0].shape[1], dtype=DTYPE)
+    last = len(ws) - 1
+    for k, (w, b) in enumerate(zip(ws, bs)):
+        terms = w.abs() @ a_prev + b.abs()
+        fold = torch.from_numpy(_last_fold(spec_abs, folds, a_prev.numpy(), g) if k == last else folds[k])
+        errors.append(4 * g * terms + fold)
+        if k < last:
+            scales.append(terms + 6 * torch.maximum(lo[k].abs(), hi[k].abs()) + fold)
+        a_prev = hi[k].clamp(min=0) * (1 + 2 ** -40)
+    return tuple(errors), tuple(scales), fold
 
 
 @dataclass(frozen=True)
@@ -121,7 +200,8 @@ class IntervalBounds:
 class LinearBounds(IntervalBounds):
     """CROWN bounds: also linear functions ``lower_A u + lower_c <= f(u) <= upper_A u + upper_c`` on each box.
 
-    ``lower_A``/``upper_A`` are (B, m, d), ``lower_c``/``upper_c`` (B, m). For the branching heuristics:
+    ``lower_A``/``upper_A`` are (B, m, d), ``lower_c``/``upper_c`` (B, m), sound as they stand (their rounding
+    margin is already in ``lower_c``/``upper_c``). For the branching heuristics:
     ``pre_spread[k]`` (B, n_k, d) is |input coefficient| x box radius of the lower bound of each pre-activation
     of hidden layer ``k`` (how much each input dimension widens it), except ``pre_spread[0]``, which is None: it
     is ``|W_0| x radius``, cheaper to apply than to store; ``relu_coef[k]`` (B, 2m, n_k) the
@@ -140,12 +220,14 @@ class LinearBounds(IntervalBounds):
 
 
 def ibp(net: BoundNet, lower: Tensor, upper: Tensor) -> IntervalBounds:
-    """Interval bound propagation: ``[lo, hi] @ [[W+, W-], [W-, W+]]^T + b`` gives both ends in one product."""
+    """Interval bound propagation: ``[lo, hi] @ [[W+, W-], [W-, W+]]^T + b -+ err`` gives both ends of a layer in
+    one product (the rounding margin is in the bias), clipped to the root bounds."""
     bounds = torch.cat([lower, upper], dim=1)
     pre_lower, pre_upper = [], []
     last = len(net.weights) - 1
-    for i, (mat, bias) in enumerate(zip(net.interval_weights, net.interval_biases)):
-        z = torch.addmm(bias, bounds, mat)
+    for i, (mat, bias, (clip_lo, clip_hi)) in enumerate(zip(net.interval_weights, net.interval_biases,
+                                                           net.interval_clip)):
+        z = torch.addmm(bias, bounds, mat).clamp_(min=clip_lo, max=clip_hi)
         n = z.shape[1] // 2
         if i == last:
             return IntervalBounds(z[:, :n], z[:, n:], tuple(pre_lower), tuple(pre_upper))
@@ -162,6 +244,17 @@ def relaxation(lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     s = torch.where(unstable, hi / torch.where(unstable, hi - lo, 1.0), (lo >= 0).to(lo.dtype))
     t = torch.where(unstable, -s * lo, 0.0)
     return alpha, s, t
+
+
+def _margin(net: BoundNet, magnitude: Tensor, bias: Tensor, fold: Tensor | float = 0.0) -> Tensor:
+    """The rounding margin of CROWN bounds whose back-substitution coefficients weigh ``magnitude`` (sum over
+    layers of ``|coefficient| . crown_scale``), on a layer with bias ``bias`` and fold error ``fold``."""
+    return 2 * net.gamma * (4 * magnitude + bias.abs()) + fold
+
+
+def _clip(net: BoundNet, k: int, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
+    """Sound bounds of layer ``k`` intersected with the root bounds (also sound), which bounds every magnitude."""
+    return torch.maximum(lo, net.root_lower[k]), torch.minimum(hi, net.root_upper[k])
 
 
 def _first_layer_rows(net: BoundNet, relax: tuple[Tensor, Tensor, Tensor], zc0: Tensor, radius: Tensor
@@ -184,27 +277,31 @@ def _first_layer_rows(net: BoundNet, relax: tuple[Tensor, Tensor, Tensor], zc0: 
     lower_coef = big_p.add_(big_q)
     upper_coef = big_q.mul_(-2).add_(lower_coef)
     spread = lower_coef.abs_()
-    lower = base + qz + w.clamp(max=0) @ t.T - spread.sum(-1)
-    upper = base - qz + w.clamp(min=0) @ t.T + upper_coef.abs_().sum(-1)
+    margin = _margin(net, aw @ net.crown_scale[0], b).unsqueeze(1)
+    lower = base + qz + w.clamp(max=0) @ t.T - spread.sum(-1) - margin
+    upper = base - qz + w.clamp(min=0) @ t.T + upper_coef.abs_().sum(-1) + margin
     return lower, upper, spread
 
 
-def _substitute(net: BoundNet, coef: Tensor, offset: Tensor, relax: list[tuple[Tensor, Tensor, Tensor]], top: int,
-                relu_coefs: list[Tensor] | None = None) -> tuple[Tensor, Tensor]:
+def _substitute(net: BoundNet, coef: Tensor, offset: Tensor, magnitude: Tensor,
+                relax: list[tuple[Tensor, Tensor, Tensor]], top: int, relu_coefs: list[Tensor] | None = None
+                ) -> tuple[Tensor, Tensor, Tensor]:
     """Back-substitute linear lower bounds ``coef . a_top + offset`` ((R, B, n), (R, B)) through the relaxed
-    ReLUs of layers ``top .. 0``; returns the coefficient on the pre-activations of layer 0 and the offset
-    (without layer 0's bias). Appends the coefficient met at each ReLU to ``relu_coefs`` (deepest first)."""
+    ReLUs of layers ``top .. 0``; returns the coefficient on the pre-activations of layer 0, the offset (without
+    layer 0's bias) and ``magnitude`` (R, B) plus each layer's ``|coef| . crown_scale`` (for the margin). Appends
+    the coefficient met at each ReLU to ``relu_coefs`` (deepest first)."""
     for j in range(top, -1, -1):
         alpha, s, t = relax[j]
         if relu_coefs is not None:
             relu_coefs.append(coef)
+        magnitude = magnitude + coef.abs() @ net.crown_scale[j]
         neg = coef.clamp(max=0)
         offset = offset + torch.bmm(neg.transpose(0, 1), t.unsqueeze(-1)).squeeze(-1).T
         coef = torch.addcmul(coef * alpha, neg, s - alpha)
         if j:
             offset = offset + coef @ net.biases[j]
             coef = (coef.reshape(-1, coef.shape[-1]) @ net.weights[j]).view(coef.shape[0], coef.shape[1], -1)
-    return coef, offset
+    return coef, offset, magnitude
 
 
 def _unstable_rows(net: BoundNet, k: int, relax: list[tuple[Tensor, Tensor, Tensor]], lo: Tensor, hi: Tensor,
@@ -224,9 +321,12 @@ def _unstable_rows(net: BoundNet, k: int, relax: list[tuple[Tensor, Tensor, Tens
     idx = torch.sort((~unstable).to(torch.int8), dim=-1, stable=True).indices[:, :count]
     rows = net.weights[k][idx].transpose(0, 1)
     bias = net.biases[k][idx].T
-    coef, offset = _substitute(net, torch.cat([rows, -rows]), torch.cat([bias, -bias]), relax, k - 1)
+    zero = torch.zeros(2 * count, batch, dtype=lo.dtype)
+    coef, offset, magnitude = _substitute(net, torch.cat([rows, -rows]), torch.cat([bias, -bias]), zero, relax,
+                                          k - 1)
     x = (coef.reshape(-1, coef.shape[-1]) @ net.weights[0]).view(coef.shape[0], batch, d).mul_(radius)
     bound = offset + torch.bmm(coef.transpose(0, 1), zc0.unsqueeze(-1)).squeeze(-1).T
+    bound = bound - _margin(net, magnitude, torch.cat([bias, bias]))
     low_spread = x[:count].abs_()
     crown_lo = (bound[:count] - low_spread.sum(-1)).T
     crown_hi = (x[count:].abs_().sum(-1) - bound[count:]).T
@@ -237,11 +337,11 @@ def _unstable_rows(net: BoundNet, k: int, relax: list[tuple[Tensor, Tensor, Tens
 
 
 def _interval(net: BoundNet, k: int, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
-    """IBP bounds of layer ``k``'s pre-activations from those of layer ``k - 1``."""
+    """Sound IBP bounds of layer ``k``'s pre-activations from those of layer ``k - 1``, clipped to the root."""
     a_lo, a_hi = lo.clamp(min=0), hi.clamp(min=0)
     center = torch.addmm(net.biases[k], (a_lo + a_hi) / 2, net.weights[k].T)
-    rad = ((a_hi - a_lo) / 2) @ net.abs_weights[k].T
-    return center - rad, center + rad
+    rad = ((a_hi - a_lo) / 2) @ net.abs_weights[k].T + net.interval_error[k]
+    return _clip(net, k, center - rad, center + rad)
 
 
 def crown(net: BoundNet, lower: Tensor, upper: Tensor) -> LinearBounds:
@@ -250,13 +350,16 @@ def crown(net: BoundNet, lower: Tensor, upper: Tensor) -> LinearBounds:
     batch, d = lower.shape
     last = len(net.weights) - 1
     w0, b0 = net.weights[0], net.biases[0]
-    zc0, zr0 = torch.addmm(b0, center, w0.T), radius @ net.abs_weights[0].T
+    zc0, zr0 = torch.addmm(b0, center, w0.T), radius @ net.abs_weights[0].T + net.interval_error[0]
     if last == 0:
-        return LinearBounds(zc0 - zr0, zc0 + zr0, (), (), w0.expand(batch, -1, -1), b0.expand(batch, -1),
-                            w0.expand(batch, -1, -1), b0.expand(batch, -1), (), (), ())
-    pre_lower, pre_upper = [zc0 - zr0], [zc0 + zr0]
+        lo0, hi0 = _clip(net, 0, zc0 - zr0, zc0 + zr0)
+        c_lo, c_hi = b0 - net.interval_error[0], b0 + net.interval_error[0]
+        return LinearBounds(lo0, hi0, (), (), w0.expand(batch, -1, -1), c_lo.expand(batch, -1),
+                            w0.expand(batch, -1, -1), c_hi.expand(batch, -1), (), (), ())
+    lo0, hi0 = _clip(net, 0, zc0 - zr0, zc0 + zr0)
+    pre_lower, pre_upper = [lo0], [hi0]
     spreads: list[Tensor | None] = [None]
-    relax = [relaxation(pre_lower[0], pre_upper[0])]
+    relax = [relaxation(lo0, hi0)]
     for k in range(1, last):
         lo, hi = _interval(net, k, pre_lower[-1], pre_upper[-1])
         unstable = int(((lo < 0) & (hi > 0)).sum(-1).max())
@@ -273,13 +376,16 @@ def crown(net: BoundNet, lower: Tensor, upper: Tensor) -> LinearBounds:
     alpha, s, t = relax[last - 1]
     rows = torch.cat([w, -w]).unsqueeze(1)
     relu_coef = [rows.expand(-1, batch, -1)]
+    magnitude = (rows.squeeze(1).abs() @ net.crown_scale[last - 1]).unsqueeze(1).expand(-1, batch)
     coef = rows * torch.where(rows >= 0, alpha, s)
     offset = torch.cat([b, -b]).unsqueeze(1) + rows.squeeze(1).clamp(max=0) @ t.T
     if last > 1:
         offset = offset + coef @ net.biases[last - 1]
         coef = coef @ net.weights[last - 1]
-        coef, offset = _substitute(net, coef, offset, relax, last - 2, relu_coef)
+        coef, offset, magnitude = _substitute(net, coef, offset, magnitude, relax, last - 2, relu_coef)
     offset = offset + coef @ b0
+    offset = offset - _margin(net, magnitude, torch.cat([b, b]).unsqueeze(1), torch.cat([net.last_fold] * 2)
+                              .unsqueeze(1))
     coef = (coef.reshape(-1, coef.shape[-1]) @ w0).view(coef.shape[0], batch, d)
     bound = offset + torch.einsum("rbd,bd->rb", coef, center) - torch.einsum("rbd,bd->rb", coef.abs(), radius)
     m = w.shape[0]

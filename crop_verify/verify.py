@@ -22,7 +22,17 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from crop_verify.bounds import DTYPE, UNIT, BoundNet, crown, exact_share_possible, halfspace_share, ibp, sensitivity
+from crop_verify.bounds import (
+    DTYPE,
+    UNIT,
+    BoundNet,
+    crown,
+    exact_share_possible,
+    gamma,
+    halfspace_share,
+    ibp,
+    sensitivity,
+)
 from crop_verify.network import Network
 from crop_verify.properties import Property
 
@@ -181,8 +191,8 @@ class _Frontier:
 
     def _allocate(self, capacity: int) -> None:
         old = getattr(self, "lo", None)
-        fields = {"lo": (self.d,), "hi": (self.d,), "vlo": (), "vsafe": (), "prio": ()}
-        for name, shape in fields.items():
+        shapes = {"lo": (self.d,), "hi": (self.d,), "vlo": (), "vsafe": (), "prio": ()}
+        for name, shape in shapes.items():
             new = torch.zeros((capacity, *shape), dtype=DTYPE)
             if old is not None:
                 new[: self.n] = getattr(self, name)[: self.n]
@@ -337,7 +347,7 @@ class _Search:
         net, options = self.net, self.options
         b = crown(net, lo, hi) if options.bounds == "crown" else ibp(net, lo, hi)
         batch, groups, rows = lo.shape[0], self.groups, self.rows
-        row_true, row_false = b.lower >= net.delta, b.upper < -net.delta
+        row_true, row_false = b.lower >= 0, b.upper < 0  # sound bounds; ties (a row exactly 0) are unsafe
         t3, f3 = row_true.view(batch, groups, rows), row_false.view(batch, groups, rows)
         group_false = f3.any(-1)
         violating, safe = t3.all(-1).any(-1), group_false.all(-1)
@@ -353,8 +363,8 @@ class _Search:
         if options.bounds == "crown" and bool(need.any()):
             i, r = need.nonzero(as_tuple=True)
             low_coef, high_coef = b.lower_A[i, r] * width[i], b.upper_A[i, r] * width[i]
-            offsets = torch.cat([b.lower_c[i, r] + (b.lower_A[i, r] * lo[i]).sum(-1) - net.delta,
-                                 b.upper_c[i, r] + (b.upper_A[i, r] * lo[i]).sum(-1) + net.delta])
+            offsets = torch.cat([_rebase(b.lower_A[i, r], b.lower_c[i, r], lo[i], hi[i], -1.0),
+                                 _rebase(b.upper_A[i, r], b.upper_c[i, r], lo[i], hi[i], 1.0)])
             row_lo, row_hi = halfspace_share(torch.cat([low_coef, high_coef]), offsets, SHARE_KS)
             p_lo[i, r], p_hi[i, r] = row_lo[: i.numel()], row_hi[i.numel():]
             ok = exact_share_possible(low_coef, SHARE_KS) & exact_share_possible(high_coef, SHARE_KS)
@@ -362,7 +372,10 @@ class _Search:
             exact[i[~ok]] = False
         share_lo, share_hi = _combine(p_lo.view(batch, groups, rows), p_hi.view(batch, groups, rows), need3)
         single = need.sum(-1) == 1
-        closable = (share_hi - share_lo <= CLOSE_GAP) | (stable & single & exact)
+        # A share known to within CLOSE_GAP closes the box; but while nothing violating is certified, the
+        # property may still be proved to hold (upper exactly 0), so a box that may be safe is split instead.
+        known = (share_hi - share_lo <= CLOSE_GAP) | (stable & single & exact)
+        closable = known & ((share_lo > 0) | (self.lower > 0))
         splittable = width >= MIN_WIDTH
         dim = self._split_dim(b, need, width, splittable)
         return _Assessment(torch.where(violating, 1, torch.where(safe, 2, 0)), share_lo, share_hi, closable, dim,
@@ -420,6 +433,14 @@ class _Search:
         return out
 
 
+def _rebase(coef: Tensor, offset: Tensor, lo: Tensor, hi: Tensor, side: float) -> Tensor:
+    """The offset of ``coef . u + offset`` written over ``t`` in [0, 1]^d (``u = lo + (hi - lo) t``), moved by
+    its rounding bound towards ``side`` (-1 for a lower bound, +1 for an upper one), so the half-space stays sound."""
+    value = offset + (coef * lo).sum(-1)
+    error = 2 * gamma(2 * coef.shape[-1] + 4) * (offset.abs() + (coef.abs() * hi).sum(-1))
+    return value + side * error
+
+
 def _combine(p_lo: Tensor, p_hi: Tensor, need: Tensor) -> tuple[Tensor, Tensor]:
     """Box shares from row shares (B, G, J): a group is a conjunction of rows, the violation a union of groups.
 
@@ -462,31 +483,33 @@ def verify_properties(net: Network, props: Iterable[Property], options: VerifyOp
 def _verify(net: Network, prop: Property, options: VerifyOptions, progress: Progress | None,
             first_pass_only: bool) -> VerificationResult:
     start = time.perf_counter()
+    if not net.is_relu:
+        other = ", ".join(sorted(set(net.activations) - {"relu"}))
+        raise ValueError(f"certified bounds need ReLU activations, this network has {other}: the verifier has no "
+                         "Tanh/Sigmoid relaxations yet (the sampled estimate still works)")
     if prop.input_size != net.input_size:
         raise ValueError(f"property {prop.name!r} has {prop.input_size} inputs, the network {net.input_size}")
-    bad = [a for a in prop.forbidden_actions if not 0 <= a < net.output_size]
-    if bad:
-        raise ValueError(f"property {prop.name!r}: forbidden actions {bad} out of range for {net.output_size} outputs")
-    lower, upper = np.array(prop.lower), np.array(prop.upper)
-    spec, groups, rows = _spec(net, prop)
-    if spec is None:
-        boxes = np.stack([lower, upper])[None] if options.witnesses else None
-        return VerificationResult(prop.name, 100.0, 100.0, "exact", "decided", 0, time.perf_counter() - start,
+    spec = _spec(net, prop)
+    if not isinstance(spec, Spec):
+        pct, boxes = (100.0 if spec else 0.0), None
+        if options.witnesses:
+            boxes = np.stack([prop.lower, prop.upper])[None] if spec else np.zeros((0, 2, net.input_size))
+        return VerificationResult(prop.name, pct, pct, "exact", "decided", 0, time.perf_counter() - start,
                                   options.bounds, boxes, np.zeros(net.input_size, dtype=np.int64), {})
     threads = torch.get_num_threads()
     if options.threads is not None:
         torch.set_num_threads(options.threads)
     try:
-        return _search(net, prop, options, progress, first_pass_only, spec, groups, rows, start)
+        return _search(net, prop, options, progress, first_pass_only, spec, start)
     finally:
         torch.set_num_threads(threads)
 
 
 def _search(net: Network, prop: Property, options: VerifyOptions, progress: Progress | None, first_pass_only: bool,
-            spec: np.ndarray, groups: int, rows: int, start: float) -> VerificationResult:
+            spec: Spec, start: float) -> VerificationResult:
     """The branch and bound of one property whose spec rows are known, with the threads already set."""
-    bnet = BoundNet.from_network(net, np.array(prop.lower), np.array(prop.upper), spec)
-    search = _Search(bnet, groups, rows, options)
+    bnet = BoundNet.from_network(net, np.array(prop.lower), np.array(prop.upper), spec.matrix, spec.offset)
+    search = _Search(bnet, spec.groups, spec.rows, options)
     stop = "interrupt" if first_pass_only else None
     last_report = start
     try:
@@ -500,7 +523,7 @@ def _search(net: Network, prop: Property, options: VerifyOptions, progress: Prog
                     progress(lower_pct, upper_pct)
                     last_report = now
                 if search.frontier.alive == 0:
-                    stop = "decided" if search.complete else "tolerance"
+                    stop = "decided" if search.complete else "exhausted"
                 elif lower_pct > 0 and upper_pct - lower_pct <= options.tolerance_pct:
                     stop = "tolerance"
                 elif now - start >= options.time_limit:
@@ -524,23 +547,49 @@ def _search(net: Network, prop: Property, options: VerifyOptions, progress: Prog
                               search.witness_boxes() if options.witnesses else None, split_counts, stats)
 
 
-def _spec(net: Network, prop: Property) -> tuple[np.ndarray | None, int, int]:
-    """The property's spec rows and their grouping; None when every point violates.
+@dataclass(frozen=True)
+class Spec:
+    """A property's unsafe region as ``groups`` conjunctions of ``rows`` rows each (``matrix @ y + offset >= 0``),
+    row ``g * rows + j`` being row ``j`` of group ``g``; shorter groups repeat a row of their own."""
 
-    A row that is identically zero (a forbidden and an allowed output with equal last-layer weights) always
-    holds (ties violate), so it is replaced by another row of its group; a group of only such rows means
-    every point violates.
+    matrix: np.ndarray
+    offset: np.ndarray
+    groups: int
+    rows: int
+
+
+def _spec(net: Network, prop: Property) -> Spec | bool:
+    """The property's spec rows, grouped; ``True`` when every point is unsafe, ``False`` when none is.
+
+    A row whose coefficients on the last hidden layer are exactly zero is a constant, decided in exact rational
+    arithmetic: one that holds drops out of its group, one that fails removes its group.
     """
-    spec = spec_matrix(net.output_size, prop.forbidden_actions, prop.decision)
-    groups = len(set(prop.forbidden_actions))
-    rows = spec.shape[0] // groups if groups else 0
-    if rows == 0:
-        return None, groups, rows
-    zero = np.all(spec @ net.weights[-1] == 0, axis=1) & (spec @ net.biases[-1] == 0)
-    spec = spec.reshape(groups, rows, -1)
-    zero = zero.reshape(groups, rows)
-    for g in range(groups):
-        if zero[g].all():
-            return None, groups, rows
-        spec[g, zero[g]] = spec[g, np.flatnonzero(~zero[g])[0]]
-    return spec.reshape(groups * rows, -1), groups, rows
+    matrix, offset, clause = prop.region(net.output_size).matrices()
+    matrix = matrix.reshape(-1, net.output_size)
+    groups: list[list[int]] = [[] for _ in range(int(clause.max(initial=-1)) + 1)]
+    for r, c in enumerate(clause):
+        groups[c].append(r)
+    candidates = np.flatnonzero(np.all(matrix @ net.weights[-1] == 0, axis=1))
+    constant = {int(r): _constant_row(net, matrix[r], offset[r]) for r in candidates}
+    kept = []
+    for rows in groups:
+        if any(constant.get(r) is False for r in rows):
+            continue
+        rows = [r for r in rows if r not in constant]
+        if not rows:
+            return True
+        kept.append(rows)
+    if not kept:
+        return False
+    width = max(len(rows) for rows in kept)
+    order = [rows[min(j, len(rows) - 1)] for rows in kept for j in range(width)]
+    return Spec(matrix[order], offset[order], len(kept), width)
+
+
+def _constant_row(net: Network, row: np.ndarray, offset: float) -> bool | None:
+    """Whether ``row @ y + offset >= 0`` for every input, if the row is exactly constant; else None."""
+    w, b = net.weights[-1], net.biases[-1]
+    coef = [Fraction(float(c)) for c in row]
+    if any(sum(c * Fraction(float(w[i, j])) for i, c in enumerate(coef) if c) != 0 for j in range(w.shape[1])):
+        return None
+    return sum((c * Fraction(float(b[i])) for i, c in enumerate(coef) if c), Fraction(offset)) >= 0

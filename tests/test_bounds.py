@@ -1,6 +1,7 @@
 """Bound rules: IBP and CROWN enclose the network, the ReLU relaxation is valid, half-space volumes are rigorous."""
 
 import math
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -38,7 +39,7 @@ def test_ibp_and_crown_enclose_sampled_outputs(hidden, inputs, outputs, seed, sc
     lo, hi = _boxes(bnet.input_size, 16, gen)
     u = _samples(lo, hi, 300, gen)
     f = bnet.forward(u.reshape(-1, bnet.input_size)).reshape(16, 300, -1)
-    tol = bnet.delta
+    tol = 1e-12 * (1 + float(f.abs().max()))  # the float forward pass itself is off by rounding; bounds are not
     ib, cr = ibp(bnet, lo, hi), crown(bnet, lo, hi)
     for bound in (ib, cr):
         assert torch.all(f >= bound.lower[:, None] - tol) and torch.all(f <= bound.upper[:, None] + tol)
@@ -85,7 +86,7 @@ def test_bound_net_folds_the_box_fixed_and_ignored_inputs():
     x = bnet.to_input(u)
     assert np.all(x[:, 1] == 0.3) and np.allclose(x[:, [0, 3]], lower[[0, 3]] + u * (upper - lower)[[0, 3]])
     assert np.allclose(bnet.forward(torch.from_numpy(u)).numpy(), net.forward(x), atol=1e-12)
-    assert 0 < bnet.delta < 1e-9
+    assert 0 < float(bnet.interval_error[-1].max()) < 1e-13
 
 
 def _mc_share(coef: torch.Tensor, offset: torch.Tensor, count: int, seed: int) -> torch.Tensor:
@@ -140,3 +141,48 @@ def test_halfspace_share_is_scale_invariant(scale):
     ref_lo, ref_hi = halfspace_share(coef, torch.tensor([-0.7], dtype=torch.float64))
     assert torch.allclose(lo, ref_lo, atol=1e-12) and torch.allclose(hi, ref_hi, atol=1e-12)
     assert hi - lo < 1e-12
+
+
+def _dyadic_network(sizes: list[int], scale: float, bits: int, seed: int) -> Network:
+    """A random network whose weights are multiples of 2^-bits, so exact integer arithmetic can evaluate it."""
+    rng = np.random.default_rng(seed)
+    layers = [(np.round(rng.normal(0, scale, (m, n)) * 2 ** bits) / 2 ** bits,
+               np.round(rng.normal(0, scale, m) * 2 ** bits) / 2 ** bits) for n, m in zip(sizes, sizes[1:])]
+    return Network.from_layers(layers)
+
+
+def _exact_rows(net: Network, x: np.ndarray, spec: np.ndarray, offset: np.ndarray) -> list[Fraction]:
+    """``spec @ net(x) + offset`` in exact rational arithmetic (Python integers scaled by powers of two)."""
+    h = [Fraction(float(v)) for v in x]
+    for k, (w, b) in enumerate(zip(net.weights, net.biases)):
+        den = max(v.denominator for v in h)
+        ints = np.array([int(v * den) for v in h], dtype=object)
+        wi = np.array([[Fraction(float(v)) for v in row] for row in w], dtype=object)
+        h = [Fraction(z) / den + Fraction(float(c)) for z, c in zip(wi @ ints, b)]
+        if k < len(net.weights) - 1:
+            h = [max(v, Fraction(0)) for v in h]
+    return [sum((Fraction(float(s)) * v for s, v in zip(row, h)), Fraction(float(o))) for row, o in zip(spec, offset)]
+
+
+@pytest.mark.slow
+def test_bounds_contain_exact_rational_values_on_a_deep_wide_network_with_large_weights():
+    """Soundness in floating point: 10 hidden layers of 256, weights around 1e3 (outputs around 1e40), boxes that
+    are points or one float wide. Every bound, IBP and CROWN, scalar and linear, contains the exact value."""
+    net = _dyadic_network([6, *[256] * 10, 5], scale=1e3, bits=8, seed=7)
+    rng = np.random.default_rng(1)
+    spec = np.array([[1.0, -1.0, 0, 0, 0], [0, 0, 1.0, 0, -1.0], [0.5, 0.25, 0, -1.0, 0]])
+    offset = np.array([0.0, 1e30, -3.0])
+    for trial in range(4):
+        x = np.round(rng.uniform(-1, 1, 6) * 2 ** 20) / 2 ** 20
+        upper = x.copy()
+        if trial:  # a box one float wide in a few dimensions; the first trial is a single point
+            upper[:trial] = np.nextafter(x[:trial], np.inf)
+        bnet = BoundNet.from_network(net, x, upper, spec, offset)
+        exact = _exact_rows(net, x, spec, offset)
+        zero = torch.zeros(1, bnet.input_size, dtype=torch.float64)
+        for b in (ibp(bnet, zero, zero + 1), crown(bnet, zero, zero + 1)):
+            for r, value in enumerate(exact):
+                assert Fraction(float(b.lower[0, r])) <= value <= Fraction(float(b.upper[0, r]))
+        cr = crown(bnet, zero, zero + 1)
+        for r, value in enumerate(exact):  # the linear bounds at u = 0, i.e. at x itself
+            assert Fraction(float(cr.lower_c[0, r])) <= value <= Fraction(float(cr.upper_c[0, r]))
