@@ -2,21 +2,23 @@
 
 This is the estimator training uses (the paper's Sec. II-B) and the decision rule shared by the whole package:
 with outputs ``y`` and forbidden set ``F``, a point violates iff ``max_{k in F} y_k >= max_{j not in F} y_j``
-(ties violate); for ``argmin`` the rule applies to ``-y``. All properties of a set are evaluated in one batched
-forward pass over shared unit points scaled into every box.
+(ties violate); for ``argmin`` the rule applies to ``-y``. A set with general unsafe regions (``OutputRegion``)
+is evaluated through ``Regions``, the regions' matrices stacked: a point violates iff every constraint of some
+clause holds. All properties of a set are evaluated in one batched forward pass over shared unit points scaled into
+every box.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from crop_verify.network import Network
-from crop_verify.properties import PropertySet
+from crop_verify.properties import OutputRegion, PropertySet
 
 Policy = Callable[[torch.Tensor], torch.Tensor]
 
@@ -37,21 +39,83 @@ def violates(outputs: torch.Tensor, forbidden: torch.Tensor, argmin: torch.Tenso
     return worst_forbidden >= best_allowed
 
 
-def _batches(policy: Policy, lower: torch.Tensor, upper: torch.Tensor, forbidden: torch.Tensor, samples: int,
+@dataclass(frozen=True)
+class Regions:
+    """The unsafe output regions of P properties as tensors: every ``OutputRegion.matrices``, padded and stacked.
+
+    ``spec`` (P, R, A) and ``offset`` (P, R): row r holds when ``spec[p, r] @ y + offset[p, r] >= 0`` (padding rows
+    are ``0 >= 0``); ``member`` (P, R, C): 1 where row r belongs to clause c; ``valid`` (P, C): clause c exists.
+    A point violates property p iff some valid clause has no failing row (an empty clause always holds).
+    """
+
+    spec: torch.Tensor
+    offset: torch.Tensor
+    member: torch.Tensor
+    valid: torch.Tensor
+
+    @classmethod
+    def stack(cls, regions: Sequence[OutputRegion], dtype: torch.dtype, device: torch.device | str = "cpu"
+              ) -> Regions:
+        """The regions of P properties over the same outputs, in ``dtype`` on ``device``."""
+        if not regions or len({r.num_outputs for r in regions}) != 1:
+            raise ValueError("need at least one region, all over the same number of outputs")
+        parts = [r.matrices() for r in regions]
+        rows = max(len(offset) for _, offset, _ in parts)
+        clauses = max(len(r.clauses) for r in regions)
+        spec = np.zeros((len(regions), rows, regions[0].num_outputs))
+        offset = np.zeros((len(regions), rows))
+        member = np.zeros((len(regions), rows, clauses))
+        valid = np.zeros((len(regions), clauses), dtype=bool)
+        for p, (region, (s, o, c)) in enumerate(zip(regions, parts)):
+            spec[p, : len(o)], offset[p, : len(o)] = s, o
+            member[p, np.arange(len(o)), c] = 1.0
+            valid[p, : len(region.clauses)] = True
+        return cls(*(torch.as_tensor(a, dtype=dtype, device=device) for a in (spec, offset, member)),
+                   torch.as_tensor(valid, device=device))
+
+    def __len__(self) -> int:
+        return self.spec.shape[0]
+
+    @property
+    def num_outputs(self) -> int:
+        return self.spec.shape[2]
+
+    def rows(self, rows: slice) -> Regions:
+        """The regions of the properties ``rows``."""
+        return Regions(self.spec[rows], self.offset[rows], self.member[rows], self.valid[rows])
+
+    def holds(self, outputs: torch.Tensor) -> torch.Tensor:
+        """True where ``outputs`` (P, s, A) of property p lie in its unsafe region; shape (P, s)."""
+        dtype = outputs.dtype
+        values = torch.einsum("psa,pra->psr", outputs, self.spec.to(dtype)) + self.offset.to(dtype)[:, None, :]
+        failed = torch.einsum("psr,prc->psc", (values < 0).to(dtype), self.member.to(dtype))
+        return ((failed == 0) & self.valid[:, None, :]).any(dim=-1)
+
+
+Unsafe = torch.Tensor | Regions
+
+
+def _batches(policy: Policy, lower: torch.Tensor, upper: torch.Tensor, forbidden: Unsafe, samples: int,
              generator: torch.Generator | None, argmin: torch.Tensor | None,
              chunk_points: int) -> Iterator[tuple[slice, torch.Tensor, torch.Tensor]]:
     """Yield ``(rows, x, mask)``: points ``x`` (p, s, n) of the properties ``rows`` and where they violate (p, s).
 
+    ``forbidden`` is a bool mask (P, A) of forbidden actions (with ``argmin``), or ``Regions`` (``argmin`` unused).
     The unit points are shared by all properties; they are drawn in chunks of at most ``chunk_points`` samples.
     """
     if lower.ndim != 2 or lower.shape != upper.shape:
         raise ValueError(f"lower and upper must both have shape (P, n), got {tuple(lower.shape)}, {tuple(upper.shape)}")
-    if forbidden.ndim != 2 or forbidden.shape[0] != lower.shape[0]:
+    general = isinstance(forbidden, Regions)
+    if general and len(forbidden) != lower.shape[0]:
+        raise ValueError(f"regions must hold P = {lower.shape[0]} properties, got {len(forbidden)}")
+    if not general and (forbidden.ndim != 2 or forbidden.shape[0] != lower.shape[0]):
         raise ValueError(f"forbidden must have shape (P, A) with P = {lower.shape[0]}, got {tuple(forbidden.shape)}")
     if samples < 1 or chunk_points < 1:
         raise ValueError(f"samples and chunk_points must be positive, got {samples} and {chunk_points}")
     props, n = lower.shape
-    forbidden = forbidden.to(device=lower.device, dtype=torch.bool)
+    outputs = forbidden.num_outputs if general else forbidden.shape[1]
+    if not general:
+        forbidden = forbidden.to(device=lower.device, dtype=torch.bool)
     if argmin is not None:
         argmin = argmin.to(device=lower.device, dtype=torch.bool)
     width = upper - lower
@@ -64,21 +128,24 @@ def _batches(policy: Policy, lower: torch.Tensor, upper: torch.Tensor, forbidden
             rows = slice(r, min(props, r + rows_per_chunk))
             x = torch.addcmul(lower[rows, None, :], width[rows, None, :], u)
             y = policy(x.reshape(-1, n))
-            if y.ndim != 2 or y.shape[1] != forbidden.shape[1]:
-                raise ValueError(f"the policy gives outputs of shape {tuple(y.shape)}, "
-                                 f"expected (points, {forbidden.shape[1]})")
+            if y.ndim != 2 or y.shape[1] != outputs:
+                raise ValueError(f"the policy gives outputs of shape {tuple(y.shape)}, expected (points, {outputs})")
             y = y.reshape(x.shape[0], x.shape[1], -1)
+            if general:
+                yield rows, x, forbidden.rows(rows).holds(y)
+                continue
             flip = None if argmin is None else argmin[rows, None]
             yield rows, x, violates(y, forbidden[rows, None, :], False if flip is None else flip)
 
 
 @torch.no_grad()
-def violation_counts(policy: Policy, lower: torch.Tensor, upper: torch.Tensor, forbidden: torch.Tensor,
+def violation_counts(policy: Policy, lower: torch.Tensor, upper: torch.Tensor, forbidden: Unsafe,
                      samples: int, generator: torch.Generator | None = None, argmin: torch.Tensor | None = None,
                      chunk_points: int = 1 << 20) -> torch.Tensor:
     """Number of violating points (int64, shape (P,)) among ``samples`` uniform points of each box.
 
-    ``lower``/``upper`` (P, n) are in the policy's dtype and device, ``forbidden`` (P, A) bool, ``argmin`` (P,) bool.
+    ``lower``/``upper`` (P, n) are in the policy's dtype and device, ``forbidden`` (P, A) bool with ``argmin`` (P,)
+    bool, or ``Regions`` for general unsafe regions.
     The same unit points are scaled into every box (dimensions of zero width are fixed values); the forward pass is
     one batch of P * samples points, split only when that exceeds ``chunk_points``.
     """
@@ -89,7 +156,7 @@ def violation_counts(policy: Policy, lower: torch.Tensor, upper: torch.Tensor, f
 
 
 @torch.no_grad()
-def counterexamples(policy: Policy, lower: torch.Tensor, upper: torch.Tensor, forbidden: torch.Tensor,
+def counterexamples(policy: Policy, lower: torch.Tensor, upper: torch.Tensor, forbidden: Unsafe,
                     samples: int, generator: torch.Generator | None = None, argmin: torch.Tensor | None = None,
                     limit: int = 10, chunk_points: int = 1 << 20) -> list[np.ndarray]:
     """Up to ``limit`` violating sampled points per property (float64 arrays (k, n)), same draws as the counts."""
@@ -137,11 +204,17 @@ def as_policy(model: Network | torch.nn.Module) -> tuple[Policy, torch.dtype, to
 
 
 def property_tensors(props: PropertySet, dtype: torch.dtype, device: torch.device | str = "cpu"
-                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``lower``, ``upper`` (P, n), ``forbidden`` (P, A) and ``argmin`` (P,) of a property set as tensors."""
+                     ) -> tuple[torch.Tensor, torch.Tensor, Unsafe, torch.Tensor]:
+    """``lower``, ``upper`` (P, n), the unsafe outputs and ``argmin`` (P,) of a property set as tensors.
+
+    The unsafe outputs are the forbidden mask (P, A) when every property has forbidden actions, else ``Regions``
+    of every property (forbidden actions through ``Property.region``, the same rule).
+    """
     lower, upper = props.boxes()
+    unsafe = Regions.stack(props.regions(), dtype, device) if props.general else \
+        torch.as_tensor(props.forbidden_mask(), device=device)
     return (torch.as_tensor(lower, dtype=dtype, device=device), torch.as_tensor(upper, dtype=dtype, device=device),
-            torch.as_tensor(props.forbidden_mask(), device=device), torch.as_tensor(props.decisions(), device=device))
+            unsafe, torch.as_tensor(props.decisions(), device=device))
 
 
 def to_estimates(counts: torch.Tensor | np.ndarray, samples: int) -> list[Estimate]:

@@ -1,9 +1,7 @@
 """Audit export of property sets (version-1 JSON, VNN-LIB, CSV) and a plain-text summary of a set.
 
-VNN-LIB follows VNN-COMP's SMT-LIB style: ``X_i`` are the inputs, ``Y_j`` the outputs, the box is asserted
-bound by bound and the output assertion is the *unsafe* region, i.e. a satisfying point is a violation. With
-argmax and forbidden set F a point violates iff some k in F has ``Y_k >= Y_j`` for every allowed j (ties unsafe);
-argmin reverses the comparisons. Provenance goes into ``;`` comments.
+VNN-LIB is written by ``crop_verify.vnnlib.vnnlib_text`` (VNN-COMP's style: the box bound by bound, the output
+assertion the *unsafe* region, ties unsafe; provenance in ``;`` comments), one file per property.
 """
 
 from __future__ import annotations
@@ -13,14 +11,23 @@ import io
 import json
 import re
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from crop_verify.io import atomic_write_text
-from crop_verify.properties import Property, PropertyError, PropertySet, load_properties, save_properties
+from crop_verify.properties import (
+    LinearConstraint,
+    OutputRegion,
+    Property,
+    PropertyError,
+    PropertySet,
+    load_properties,
+    region_to_dict,
+    save_properties,
+)
+from crop_verify.vnnlib import action_label, flatten, number, one_line, vnnlib_text
 
 FORMATS = ("json", "vnnlib", "csv")
 RUN_PROPERTIES = "properties.json"
@@ -34,63 +41,6 @@ def load_source(path: str | Path) -> PropertySet:
             raise PropertyError(f"{path}: a run dir without {RUN_PROPERTIES}")
         path = path / RUN_PROPERTIES
     return load_properties(path)
-
-
-def number(x: float) -> str:
-    """A float as an exact SMT-LIB decimal: shortest round-trip digits, never an exponent."""
-    return np.format_float_positional(float(x), unique=True, trim="0")
-
-
-def _comment(text: Any) -> str:
-    return " ".join(str(text).split())
-
-
-def _flatten(data: Mapping[str, Any], prefix: str) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for key, value in data.items():
-        name = f"{prefix}.{key}"
-        if isinstance(value, Mapping):
-            out.update(_flatten(value, name))
-        else:
-            out[name] = value if isinstance(value, str) else json.dumps(value)
-    return out
-
-
-def _action(props: PropertySet, a: int) -> str:
-    return f"{a} ({props.action_names[a]})" if props.action_names else str(a)
-
-
-def vnnlib_text(prop: Property, props: PropertySet) -> str:
-    """One property as a VNN-LIB query whose satisfying points are exactly the violations."""
-    n, m = props.input_size, props.num_actions
-    forbidden = list(prop.forbidden_actions)
-    allowed = [j for j in range(m) if j not in forbidden]
-    op = ">=" if prop.decision == "argmax" else "<="
-    lines = [f"; crop-verify property {_comment(prop.name)}",
-             f"; source: {prop.source}; decision: {prop.decision}; "
-             f"forbidden actions: {', '.join(_action(props, a) for a in forbidden)}"]
-    if prop.description:
-        lines.append(f"; description: {_comment(prop.description)}")
-    lines += [f"; {key}: {_comment(value)}" for key, value in _flatten(prop.provenance, "provenance").items()]
-    if props.input_names:
-        lines.append("; inputs: " + ", ".join(f"X_{i} = {_comment(v)}" for i, v in enumerate(props.input_names)))
-    if props.action_names:
-        lines.append("; outputs: " + ", ".join(f"Y_{j} = {_comment(v)}" for j, v in enumerate(props.action_names)))
-    lines.append("")
-    lines += [f"(declare-const X_{i} Real)" for i in range(n)] + [""]
-    lines += [f"(declare-const Y_{j} Real)" for j in range(m)] + ["", "; input box"]
-    for i, (lo, hi) in enumerate(zip(prop.lower, prop.upper)):
-        lines += [f"(assert (<= X_{i} {number(hi)}))", f"(assert (>= X_{i} {number(lo)}))"]
-    lines.append(f"; unsafe outputs: the {prop.decision} is a forbidden action (ties unsafe)")
-    if not allowed:
-        lines.append("; every action is forbidden: every output is unsafe")
-        lines.append("(assert (<= Y_0 Y_0))")
-    elif len(forbidden) == 1:
-        lines += [f"(assert ({op} Y_{forbidden[0]} Y_{j}))" for j in allowed]
-    else:
-        terms = [" ".join(f"({op} Y_{k} Y_{j})" for j in allowed) for k in forbidden]
-        lines.append("(assert (or " + " ".join(f"(and {t})" for t in terms) + "))")
-    return "\n".join(lines) + "\n"
 
 
 def _file_names(props: PropertySet) -> list[str]:
@@ -120,21 +70,25 @@ def export_vnnlib(props: PropertySet, out_dir: Path) -> list[Path]:
 
 
 def csv_rows(props: PropertySet) -> tuple[list[str], list[dict[str, str]]]:
-    """Header and rows of the CSV export: one row per property, provenance flattened to ``provenance.*``."""
+    """Header and rows of the CSV export: one row per property, provenance flattened to ``provenance.*``.
+
+    A general property has empty ``decision`` and ``forbidden_actions`` and its region as JSON in ``unsafe``.
+    """
     n = props.input_size
     rows = []
     for p in props:
-        row = {"name": p.name, "decision": p.decision,
+        row = {"name": p.name, "decision": p.decision if p.unsafe is None else "",
                "forbidden_actions": ";".join(map(str, p.forbidden_actions)),
                "forbidden_action_names": ";".join(props.action_names[a] for a in p.forbidden_actions)
                if props.action_names else "",
-               "description": p.description, "source": p.source}
+               "description": p.description, "source": p.source,
+               "unsafe": "" if p.unsafe is None else json.dumps(region_to_dict(p.unsafe))}
         row.update({f"lower_{i}": repr(v) for i, v in enumerate(p.lower)})
         row.update({f"upper_{i}": repr(v) for i, v in enumerate(p.upper)})
-        row.update(_flatten(p.provenance, "provenance"))
+        row.update(flatten(p.provenance, "provenance"))
         rows.append(row)
     extra = sorted({k for r in rows for k in r if k.startswith("provenance.")})
-    header = ["name", "decision", "forbidden_actions", "forbidden_action_names", "description", "source",
+    header = ["name", "decision", "forbidden_actions", "forbidden_action_names", "description", "source", "unsafe",
               *(f"lower_{i}" for i in range(n)), *(f"upper_{i}" for i in range(n)), *extra]
     return header, rows
 
@@ -188,11 +142,13 @@ def summarise(props: PropertySet, title: str = "") -> str:
     if not len(props):
         return lines[0]
     for label, counter in (("sources", Counter(p.source for p in props)),
-                           ("decisions", Counter(p.decision for p in props))):
+                           ("decisions", Counter(p.decision if p.unsafe is None else "general region"
+                                                 for p in props))):
         lines.append(f"{label}: " + ", ".join(f"{k} {v}" for k, v in sorted(counter.items())))
     actions = Counter(a for p in props for a in p.forbidden_actions)
-    lines.append("forbidden actions: " + ", ".join(f"{_action(props, a)} {actions[a]}"
-                                                   for a in range(props.num_actions) if actions[a]))
+    if actions:
+        lines.append("forbidden actions: " + ", ".join(f"{action_label(props, a)} {actions[a]}"
+                                                       for a in range(props.num_actions) if actions[a]))
     lower, upper = props.boxes()
     width = upper - lower
     names = props.input_names or tuple(f"X_{i}" for i in range(props.input_size))
@@ -216,14 +172,32 @@ def find_property(props: PropertySet, name: str | None) -> Property:
     raise PropertyError(f"no property named {name!r}; the set has {', '.join(repr(p.name) for p in props)}")
 
 
+def _constraint_text(k: LinearConstraint) -> str:
+    parts = [("-" if c < 0 else "+", ("" if abs(c) == 1.0 else f"{number(abs(c))}*") + f"Y_{j}")
+             for j, c in enumerate(k.coefficients) if c != 0.0]
+    if k.constant != 0.0 or not parts:
+        parts.append(("-" if k.constant < 0 else "+", number(abs(k.constant))))
+    (sign, first), rest = parts[0], parts[1:]
+    return ("-" if sign == "-" else "") + first + "".join(f" {s} {t}" for s, t in rest) + " >= 0"
+
+
+def region_text(region: OutputRegion) -> str:
+    """An unsafe region in words, e.g. ``(Y_0 - Y_1 >= 0 and -2.5*Y_2 + 3.0 >= 0) or (always)``."""
+    return " or ".join("(" + (" and ".join(map(_constraint_text, clause)) or "always") + ")"
+                       for clause in region.clauses)
+
+
 def describe(prop: Property, props: PropertySet) -> str:
     """One property as text: what it forbids, its provenance, and every input's interval."""
     names = props.input_names or tuple(f"X_{i}" for i in range(props.input_size))
-    lines = [f"{prop.name} ({prop.source}): never {prop.decision} in "
-             f"{{{', '.join(_action(props, a) for a in prop.forbidden_actions)}}}"]
+    if prop.unsafe is None:
+        lines = [f"{prop.name} ({prop.source}): never {prop.decision} in "
+                 f"{{{', '.join(action_label(props, a) for a in prop.forbidden_actions)}}}"]
+    else:
+        lines = [f"{prop.name} ({prop.source}): never {region_text(prop.unsafe)}"]
     if prop.description:
-        lines.append(f"  {_comment(prop.description)}")
-    lines += [f"  {key}: {_comment(value)}" for key, value in _flatten(prop.provenance, "provenance").items()]
+        lines.append(f"  {one_line(prop.description)}")
+    lines += [f"  {key}: {one_line(value)}" for key, value in flatten(prop.provenance, "provenance").items()]
     size = max(len(n) for n in names)
     lines += [f"  {n:<{size}} [{number(lo)}, {number(hi)}]" for n, lo, hi in zip(names, prop.lower, prop.upper)]
     return "\n".join(lines)

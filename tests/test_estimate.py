@@ -4,14 +4,16 @@ import torch
 
 from crop_verify.estimate import (
     Estimate,
+    Regions,
     counterexamples,
     estimate_properties,
+    property_tensors,
     violates,
     violation_counts,
     wilson_interval,
 )
 from crop_verify.network import Network, random_network
-from crop_verify.properties import Property, PropertySet
+from crop_verify.properties import LinearConstraint, OutputRegion, Property, PropertySet
 
 
 def test_violates_argmax_ties_and_multiple_forbidden():
@@ -115,3 +117,59 @@ def test_counterexamples_lie_in_box_and_violate():
                                torch.Generator().manual_seed(0), limit=25)
     assert found.shape == (25, 2)
     assert np.all(found[:, 0] >= 0.5) and np.all(found <= 1.0)
+
+
+def _region(*clauses) -> OutputRegion:
+    return OutputRegion(tuple(tuple(LinearConstraint(tuple(c), k) for c, k in clause) for clause in clauses))
+
+
+def test_regions_hold_exactly_like_output_region():
+    rng = np.random.default_rng(4)
+    regions = [_region([((1, -1, 0), 0.0), ((0, 0, 1), -0.2)], [((-1, 0, 0), -0.5)]),
+               _region([((0, 1, -1), 0.3)]),
+               Property("f", (0.0,), (1.0,), (0, 2), "argmin").region(3),
+               _region([((1, 0, 0), -100.0)], [])]
+    y = np.concatenate([rng.normal(size=(4, 400, 3)), rng.integers(-1, 2, size=(4, 400, 3)).astype(float)], axis=1)
+    stacked = Regions.stack(regions, torch.float64)
+    assert stacked.spec.shape == (4, 3, 3)
+    assert stacked.valid.tolist() == [[True, True], [True, False], [True, True], [True, True]]
+    held = stacked.holds(torch.tensor(y))
+    assert held.shape == (4, 800) and 0 < held[:3].double().mean() < 1
+    for p, region in enumerate(regions):
+        assert held[p].tolist() == region.holds(y[p]).tolist()
+    assert held[3].all()  # its empty clause always holds
+    assert stacked.rows(slice(1, 3)).holds(torch.tensor(y[1:3])).tolist() == held[1:3].tolist()
+
+
+def test_general_regions_known_shares():
+    """y0 = x0 on [0, 1]: y0 >= 0.75 is 25 %, (y0 <= 0.2) or (y0 >= 0.9) 30 %, 0.5 <= y0 <= 0.75 via y1 25 %."""
+    props = PropertySet(2, 2, (
+        Property("top", (0.0, 0.0), (1.0, 1.0), unsafe=_region([((1, 0), -0.75)])),
+        Property("ends", (0.0, 0.0), (1.0, 1.0), unsafe=_region([((-1, 0), 0.2)], [((1, 0), -0.9)])),
+        Property("band", (0.0, 0.0), (1.0, 1.0), unsafe=_region([((1, -1), 0.0), ((-1, 0), 0.75)])),
+        Property("half", (0.0, 0.0), (1.0, 1.0), (0,)),
+        Property("never", (0.0, 0.0), (1.0, 1.0), unsafe=_region([((1, 0), -2.0)])),
+    ))
+    top, ends, band, half, never = estimate_properties(_half_network(), props, samples=20_000, seed=3)
+    for estimate, share in ((top, 25.0), (ends, 30.0), (band, 25.0), (half, 50.0)):
+        assert abs(estimate.pct - share) < 1.5 and estimate.ci95_pct[0] < share < estimate.ci95_pct[1]
+    assert never.violations == 0
+    alone = estimate_properties(_half_network(), props.with_properties(props.properties[3:4]), samples=20_000, seed=3)
+    assert alone == [half]  # the same points decide forbidden actions through either path
+
+
+def test_property_tensors_pick_the_mask_or_regions_and_counterexamples_violate():
+    props = PropertySet(2, 2, (Property("f", (0.0, 0.0), (1.0, 1.0), (0,)),))
+    assert property_tensors(props, torch.float64)[2].dtype == torch.bool
+    general = props.with_properties([*props, Property("g", (0.0, 0.0), (1.0, 1.0),
+                                                      unsafe=_region([((-1, 0), 0.25)]))])
+    lower, upper, unsafe, argmin = property_tensors(general, torch.float32)
+    assert isinstance(unsafe, Regions) and unsafe.spec.dtype == torch.float32 and len(unsafe) == 2
+    found = counterexamples(_half_network().to_torch(), lower.double(), upper.double(),
+                            Regions.stack(general.regions(), torch.float64), 1000, torch.Generator().manual_seed(0),
+                            argmin, limit=20)
+    assert [f.shape for f in found] == [(20, 2), (20, 2)]
+    assert np.all(found[0][:, 0] >= 0.5) and np.all(found[1][:, 0] <= 0.25)
+    with pytest.raises(ValueError, match="regions must hold P = 1 properties, got 2"):
+        violation_counts(_half_network().to_torch(), lower[:1].double(), upper[:1].double(),
+                         Regions.stack(general.regions(), torch.float64), 10)

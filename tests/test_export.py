@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import csv
 import itertools
+import json
 import re
 
 import numpy as np
 import pytest
 
 from crop_verify.export import (
+    csv_rows,
     describe,
     export_properties,
     find_property,
@@ -19,7 +21,16 @@ from crop_verify.export import (
     vnnlib_text,
 )
 from crop_verify.plots import polar_property, ray_angles_deg, save_figure
-from crop_verify.properties import Property, PropertyError, PropertySet, load_properties, save_properties
+from crop_verify.properties import (
+    LinearConstraint,
+    OutputRegion,
+    Property,
+    PropertyError,
+    PropertySet,
+    load_properties,
+    region_from_dict,
+    save_properties,
+)
 
 N, A = 23, 6
 ACTIONS = ("forward", "left", "right", "forward_left", "forward_right", "stop")
@@ -150,13 +161,15 @@ def test_csv_columns(tmp_path):
     with path.open() as f:
         rows = list(csv.DictReader(f))
     header = list(rows[0])
-    assert header[:6] == ["name", "decision", "forbidden_actions", "forbidden_action_names", "description", "source"]
-    assert header[6:6 + 2 * N] == [f"lower_{i}" for i in range(N)] + [f"upper_{i}" for i in range(N)]
-    assert header[6 + 2 * N:] == ["provenance.episode", "provenance.merged.count", "provenance.merged.ids",
+    assert header[:7] == ["name", "decision", "forbidden_actions", "forbidden_action_names", "description", "source",
+                          "unsafe"]
+    assert header[7:7 + 2 * N] == [f"lower_{i}" for i in range(N)] + [f"upper_{i}" for i in range(N)]
+    assert header[7 + 2 * N:] == ["provenance.episode", "provenance.merged.count", "provenance.merged.ids",
                                   "provenance.step"]
     assert len(rows) == len(props)
     assert rows[1]["forbidden_actions"] == "1;2" and rows[1]["forbidden_action_names"] == "left;right"
     assert rows[3]["provenance.merged.ids"] == "[1, 2]" and rows[4]["provenance.episode"] == ""
+    assert all(row["unsafe"] == "" for row in rows)
     for row, p in zip(rows, props):
         assert tuple(float(row[f"lower_{i}"]) for i in range(N)) == p.lower
         assert tuple(float(row[f"upper_{i}"]) for i in range(N)) == p.upper
@@ -234,3 +247,37 @@ def test_last_episodes_keeps_the_tail_of_a_crop_archive(tmp_path):
     assert [p.name for p in load_properties(path)] == ["crop_5"]
     with pytest.raises(ValueError, match="needs a CROP archive"):
         last_episodes(_set(), 2)
+
+
+def _general_set() -> PropertySet:
+    region = OutputRegion(((LinearConstraint((1.0, -1.0, 0.0)), LinearConstraint((0.0, 0.0, -2.5), 3.0)), ()))
+    return PropertySet(2, 3, (Property("g", (0.0, 0.0), (1.0, 0.5), unsafe=region),
+                              Property("f", (0.0, 0.0), (1.0, 1.0), (2,), "argmin")))
+
+
+def test_general_properties_in_csv_summary_and_describe():
+    props = _general_set()
+    header, rows = csv_rows(props)
+    assert rows[0]["decision"] == "" and rows[0]["forbidden_actions"] == "" and rows[1]["decision"] == "argmin"
+    assert region_from_dict(json.loads(rows[0]["unsafe"])) == props.properties[0].unsafe and rows[1]["unsafe"] == ""
+    lines = summarise(props).splitlines()
+    assert lines[2] == "decisions: argmin 1, general region 1" and lines[3] == "forbidden actions: 2 1"
+    assert describe(props.properties[0], props).splitlines()[0] == \
+        "g (hardcoded): never (Y_0 - Y_1 >= 0 and -2.5*Y_2 + 3.0 >= 0) or (always)"
+    only_general = props.with_properties(props.properties[:1])
+    assert not any(line.startswith("forbidden actions") for line in summarise(only_general).splitlines())
+
+
+def test_general_vnnlib_export_reads_back(tmp_path):
+    from crop_verify.vnnlib import VnnlibError, read_vnnlib
+
+    region = OutputRegion(((LinearConstraint((1.0, -1.0, 0.0)), LinearConstraint((0.0, 0.0, -1.0), 1.2)),
+                           (LinearConstraint((0.0, 0.0, 1.0), -4.0),)))
+    props = _general_set().with_properties([Property("g", (0.0, 0.0), (1.0, 0.5), unsafe=region)])
+    [path] = export_properties(_save(props, tmp_path), "vnnlib", tmp_path / "out")
+    text = path.read_text()
+    assert "; source: hardcoded; general unsafe region of 2 clauses" in text
+    assert text.endswith("(assert (or (and (>= Y_0 Y_1) (<= Y_2 1.2)) (and (>= Y_2 4.0))))\n")
+    assert read_vnnlib(path).properties == props.properties
+    with pytest.raises(VnnlibError, match="property 'g': unsafe.any\\[0\\].all\\[1\\]: cannot be written"):
+        export_properties(_save(_general_set(), tmp_path), "vnnlib", tmp_path / "refused")

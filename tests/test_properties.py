@@ -7,10 +7,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from crop_verify.properties import (
+    LinearConstraint,
+    OutputRegion,
     Property,
     PropertyError,
     PropertySet,
     load_properties,
+    load_property_file,
     property_set_from_dict,
     save_properties,
 )
@@ -152,3 +155,146 @@ def test_contact_set_frees_exactly_the_far_rays_of_the_hardcoded_set():
         for i, (hl, hu, cl, cu) in enumerate(zip(h.lower, h.upper, c.lower, c.upper)):
             far = i < 21 and (hl, hu) == (0.95, 1.0)
             assert (cl, cu) == ((0.0, 1.0) if far else (hl, hu))
+
+
+def _region(*clauses) -> OutputRegion:
+    return OutputRegion(tuple(tuple(LinearConstraint(tuple(c), k) for c, k in clause) for clause in clauses))
+
+
+def _unsafe_doc(unsafe, **changes):
+    return _doc(forbidden_actions=..., unsafe=unsafe, **changes)
+
+
+def test_region_matrices_and_holds():
+    # (y0 - y1 >= 0 and y2 >= 2) or (-y0 + 1 >= 0): ties hold
+    region = _region([((1, -1, 0), 0.0), ((0, 0, 1), -2.0)], [((-1, 0, 0), 1.0)])
+    spec, offset, clause = region.matrices()
+    assert region.num_outputs == 3
+    assert spec.tolist() == [[1, -1, 0], [0, 0, 1], [-1, 0, 0]] and offset.tolist() == [0, -2, 1]
+    assert spec.dtype == offset.dtype == np.float64 and clause.dtype == np.int64 and clause.tolist() == [0, 0, 1]
+    y = np.array([[3.0, 3.0, 2.0], [3.0, 4.0, 5.0], [1.0, 5.0, 0.0], [2.0, 1.0, 1.9]])
+    assert region.holds(y).tolist() == [True, False, True, False]
+    with pytest.raises(ValueError, match="shape \\(N, 3\\)"):
+        region.holds(y[:, :2])
+
+
+def test_empty_clause_always_holds():
+    region = _region([((1.0, 0.0), -5.0)], [])
+    assert region.holds(np.array([[0.0, 0.0], [9.0, 0.0]])).tolist() == [True, True]
+    assert not _region([((1.0, 0.0), -5.0)]).holds(np.array([[0.0, 0.0]]))[0]
+
+
+@pytest.mark.parametrize("clauses, message", [
+    ((), "at least one clause"),
+    (((),), "every clause is empty"),
+    (((LinearConstraint((1.0,)), LinearConstraint((1.0, 2.0))),), "different numbers of coefficients \\[1, 2\\]"),
+    (((1.0,),), "clause 0 must hold only LinearConstraint"),
+])
+def test_region_validation(clauses, message):
+    with pytest.raises(PropertyError, match=message):
+        OutputRegion(clauses)
+
+
+@pytest.mark.parametrize("coefficients, constant, message", [
+    ((), 0.0, "one number per output"),
+    ((1.0, float("nan")), 0.0, "'coefficients'\\[1\\] is not finite"),
+    ((1.0,), float("inf"), "'constant'\\[0\\] is not finite"),
+    ((True,), 0.0, "'coefficients'\\[0\\] is not a number"),
+])
+def test_constraint_validation(coefficients, constant, message):
+    with pytest.raises(PropertyError, match=message):
+        LinearConstraint(coefficients, constant)
+
+
+def test_forbidden_actions_region_is_the_decision_rule():
+    rng = np.random.default_rng(0)
+    y = np.concatenate([rng.normal(size=(300, 4)), rng.integers(0, 2, size=(300, 4)).astype(float)])
+    for forbidden in [(0,), (1, 3), (2, 0, 1)]:
+        for decision in ("argmax", "argmin"):
+            z = -y if decision == "argmin" else y
+            allowed = [j for j in range(4) if j not in forbidden]
+            expected = z[:, list(forbidden)].max(1) >= z[:, allowed].max(1)
+            region = Property("p", (0.0,), (1.0,), forbidden, decision).region(4)
+            assert len(region.clauses) == len(forbidden) and all(len(c) == len(allowed) for c in region.clauses)
+            assert region.holds(y).tolist() == expected.tolist(), (forbidden, decision)
+
+
+def test_every_action_forbidden_region_always_holds():
+    region = Property("p", (0.0,), (1.0,), (1, 0, 2)).region(3)
+    assert region == OutputRegion(((LinearConstraint((0.0, 0.0, 0.0)),),))
+    assert region.holds(np.random.default_rng(1).normal(size=(50, 3))).all()
+    with pytest.raises(PropertyError, match="property 'p': 'forbidden_actions' \\[2\\] out of range for 2"):
+        Property("p", (0.0,), (1.0,), (2,)).region(2)
+
+
+def test_general_property_fields():
+    region = _region([((1.0, 0.0, 0.0), -3.5)])
+    p = Property("g", (0.0, 0.0), (1.0, 1.0), unsafe=region)
+    assert p.forbidden_actions == () and p.region(3) is region
+    with pytest.raises(PropertyError, match="property 'g': 'unsafe' is over 3 outputs, not 4"):
+        p.region(4)
+    with pytest.raises(PropertyError, match="exactly one of 'forbidden_actions' and 'unsafe'"):
+        Property("g", (0.0,), (1.0,), (0,), unsafe=region)
+    with pytest.raises(PropertyError, match="'decision' applies to 'forbidden_actions' only"):
+        Property("g", (0.0,), (1.0,), decision="argmin", unsafe=region)
+    with pytest.raises(PropertyError, match="'unsafe' must be an OutputRegion"):
+        Property("g", (0.0,), (1.0,), unsafe={"any": []})
+    with pytest.raises(PropertyError, match="non-empty list of action indices \\(or give 'unsafe'\\)"):
+        Property("g", (0.0,), (1.0,))
+    with pytest.raises(PropertyError, match="property 'g': 'unsafe' constraints have 3 coefficients, but num_actions"):
+        PropertySet(2, 2, (p,))
+
+
+def test_general_property_json_round_trip_and_mask(tmp_path):
+    unsafe = {"any": [{"all": [{"coefficients": [1, -1, 0], "constant": 0.0},
+                               {"coefficients": [0, 0, 1]}]}, {"all": []}]}
+    props = property_set_from_dict(_unsafe_doc(unsafe))
+    (p,) = props
+    assert p.unsafe == _region([((1, -1, 0), 0.0), ((0, 0, 1), 0.0)], [])
+    assert props.general and props.decisions().tolist() == [False]
+    with pytest.raises(PropertyError, match="property 'P': has a general 'unsafe' region, not forbidden actions"):
+        props.forbidden_mask()
+    written = props.to_dict()["properties"][0]
+    assert "forbidden_actions" not in written and "decision" not in written
+    assert written["unsafe"]["any"][0]["all"][1] == {"coefficients": [0.0, 0.0, 1.0], "constant": 0.0}
+    save_properties(props, tmp_path / "g.json")
+    assert load_properties(tmp_path / "g.json") == props == load_property_file(tmp_path / "g.json")
+    assert not property_set_from_dict(_doc()).general
+    with pytest.raises(PropertyError, match="property 'P': give exactly one of 'forbidden_actions' and 'unsafe'"):
+        property_set_from_dict(_doc(forbidden_actions=...))
+
+
+@pytest.mark.parametrize("unsafe, changes, message", [
+    ({"any": []}, {}, "property 'P': unsafe.any must be a non-empty list of clauses"),
+    ([], {}, "property 'P': unsafe must be an object"),
+    ({"all": []}, {}, "property 'P': unsafe: unknown keys \\['all'\\]"),
+    ({"any": [{"all": [{"coefficients": [1, 0, float("nan")]}]}]}, {},
+     "property 'P': unsafe.any\\[0\\].all\\[0\\]: 'coefficients'\\[2\\] is not finite"),
+    ({"any": [{"all": [{"coefficients": [1, 0, 0], "constant": "x"}]}]}, {},
+     "unsafe.any\\[0\\].all\\[0\\]: 'constant'\\[0\\] is not a number"),
+    ({"any": [{"all": [{"coefficient": [1, 0, 0]}]}]}, {}, "unsafe.any\\[0\\].all\\[0\\]: unknown keys"),
+    ({"any": [{"all": {}}]}, {}, "unsafe.any\\[0\\].all must be a list of constraints"),
+    ({"any": [{"all": []}]}, {}, "property 'P': unsafe: every clause is empty"),
+    ({"any": [{"all": [{"coefficients": [1, 0]}]}]}, {}, "'unsafe' constraints have 2 coefficients, but num_actions"),
+    ({"any": [{"all": [{"coefficients": [1, 0, 0]}]}]}, {"decision": "argmax"},
+     "'decision' applies to 'forbidden_actions' only"),
+    ({"any": [{"all": [{"coefficients": [1, 0, 0]}]}]}, {"forbidden_actions": [0]},
+     "give exactly one of 'forbidden_actions' and 'unsafe'"),
+])
+def test_general_property_errors(unsafe, changes, message):
+    doc = _unsafe_doc(unsafe)
+    doc["properties"][0].update(changes)
+    with pytest.raises(PropertyError, match=message):
+        property_set_from_dict(doc)
+
+
+def test_load_property_file_dispatches_on_suffix(tmp_path):
+    path = tmp_path / "spec.VNNLIB"
+    path.write_text("(declare-const X_0 Real)\n(declare-const Y_0 Real)\n(declare-const Y_1 Real)\n"
+                    "(assert (>= X_0 -1))\n(assert (<= X_0 1e0))\n(assert (>= Y_1 Y_0))\n")
+    props = load_property_file(path)
+    assert (props.input_size, props.num_actions) == (1, 2)
+    (p,) = props
+    assert p.name == "spec" and p.lower == (-1.0,) and p.upper == (1.0,) and p.forbidden_actions == (1,)
+    save_properties(props, tmp_path / "spec.json")
+    assert load_property_file(tmp_path / "spec.json") == props
