@@ -32,7 +32,13 @@ from crop_verify.io import atomic_write_json, parse_json
 from crop_verify.shipped import resolve_properties
 
 METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")
-ENVS = ("crop_verify/FixedObstacles-v0", "crop_verify/DynamicObstacles-v0", "crop_verify/Evaluation-v0")
+ENVS = tuple(f"crop_verify/{name}-{version}" for version in ("v0", "v1")
+             for name in ("FixedObstacles", "DynamicObstacles", "Evaluation"))
+PENALTY_METHODS = ("ppo_cost", "ppo_violation", "ppo_crop")
+"""The penalty-based baselines whose average cost at convergence sets LPPO's cost limit (the paper, Sec. IV)."""
+COST_LIMITS_FILE = "cost_limits.json"
+CONVERGENCE_FRACTION = 0.1
+"""A run's cost at convergence: the mean of ``mean_episode_cost`` over the last 10 % of its updates."""
 BOUNDS = ("ibp", "crown")
 EXPERIMENT_FILE = "experiment.json"
 SUMMARY_FILE = "summary.json"
@@ -148,9 +154,9 @@ class ExperimentConfig:
         for env, limit in self.cost_limits.items():
             _require(env in self.envs, f"'cost_limits': {env!r} is not one of the experiment's envs")
             _require(_is_number(limit) and limit >= 0, f"'cost_limits.\"{env}\"' must be a non-negative number")
-        if "lppo" in self.methods:
-            missing = [e for e in self.envs if e not in self.cost_limits]
-            _require(not missing, f"'cost_limits': lppo needs a cost limit for {missing}")
+        if "lppo" in self.methods and any(e not in self.cost_limits for e in self.envs):
+            _require(any(m in PENALTY_METHODS for m in self.methods),
+                     f"'cost_limits': lppo needs a cost limit per env, or one of {list(PENALTY_METHODS)} to set it")
         object.__setattr__(self, "cost_limits", dict(self.cost_limits))
         object.__setattr__(self, "train_options", _check_options(self.train_options, "train_options"))
         _require(isinstance(self.method_options, Mapping), "'method_options' must be a table of method = options")
@@ -261,12 +267,14 @@ def _flags(options: Mapping[str, Scalar]) -> list[str]:
     return out
 
 
-def train_args(config: ExperimentConfig, run: Run, resume: bool) -> list[str]:
-    """The trainer's arguments for ``run`` (after the train command itself); ``resume`` for a started run."""
+def train_args(config: ExperimentConfig, run: Run, resume: bool,
+               cost_limits: Mapping[str, float] | None = None) -> list[str]:
+    """The trainer's arguments for ``run`` (after the train command itself); ``resume`` for a started run; lppo's
+    limit from ``config.cost_limits``, else from ``cost_limits`` (the ones derived by ``derive_cost_limits``)."""
     args = ["--env", run.env, "--method", run.method, "--steps", str(config.steps), "--seed", str(run.seed),
             "--out", str(run.dir)]
     if run.method == "lppo":
-        args += ["--cost-limit", str(config.cost_limits[run.env])]
+        args += ["--cost-limit", str({**(cost_limits or {}), **config.cost_limits}[run.env])]
     args += _flags(config.train_options) + _flags(config.method_options.get(run.method, {}))
     return args + (["--resume"] if resume else [])
 
@@ -284,6 +292,35 @@ class Outcome:
     def to_dict(self) -> dict[str, Any]:
         return {"method": self.run.method, "env": self.run.env, "seed": self.run.seed, "dir": str(self.run.dir),
                 "status": self.status, "stage": self.stage, "message": self.message, "seconds": self.seconds}
+
+
+def converged_cost(metrics: Path) -> float:
+    """Mean ``mean_episode_cost`` over the last ``CONVERGENCE_FRACTION`` of a metrics.csv's updates (NaN if none)."""
+    import csv
+
+    with metrics.open(encoding="utf-8", newline="") as f:
+        values = [float(row["mean_episode_cost"]) for row in csv.DictReader(f) if row.get("mean_episode_cost")]
+    tail = values[-max(1, math.ceil(len(values) * CONVERGENCE_FRACTION)):]
+    return sum(tail) / len(tail) if tail else math.nan
+
+
+def derive_cost_limits(config: ExperimentConfig, runs: Sequence[Run]) -> dict[str, Any]:
+    """LPPO's cost limit per env without a configured one: the average cost at convergence of the penalty-based
+    baselines, the mean over those methods of their mean over finished seeds. The record written to
+    ``cost_limits.json``."""
+    envs: dict[str, Any] = {}
+    for env in (e for e in config.envs if e not in config.cost_limits):
+        methods = {}
+        for m in (m for m in config.methods if m in PENALTY_METHODS):
+            costs = [c for r in runs if r.env == env and r.method == m and (r.dir / "done").exists()
+                     for c in [converged_cost(r.dir / "metrics.csv")] if math.isfinite(c)]
+            if costs:
+                methods[m] = {"mean": sum(costs) / len(costs), "seeds": len(costs)}
+        if methods:
+            envs[env] = {"limit": sum(v["mean"] for v in methods.values()) / len(methods), "methods": methods}
+    return {"format": "crop-verify/cost-limits", "version": 1,
+            "rule": "mean over the penalty-based methods of their mean cost per episode at convergence (last "
+                    f"{CONVERGENCE_FRACTION:.0%} of updates) over seeds", "envs": envs}
 
 
 def is_complete(run: Run) -> bool:
@@ -345,6 +382,7 @@ class _Runner:
             self.env.setdefault(var, str(threads_per_job))
         self.on_steps = on_steps
         self.stop = threading.Event()
+        self.cost_limits: dict[str, float] = {}
 
     def _call(self, command: list[str], log: Path, run: Run | None = None) -> int:
         log.parent.mkdir(parents=True, exist_ok=True)
@@ -378,7 +416,9 @@ class _Runner:
             resume = (run.dir / "config.json").exists()
             staged = run.dir.with_name(f"{run.dir.name}.train.log")
             began = time.monotonic()
-            rc = self._call(self.train_command + train_args(self.config, run, resume), staged, run)
+            if run.method == "lppo" and run.env not in {**self.config.cost_limits, **self.cost_limits}:
+                return Outcome(run, "failed", "train", "no cost limit: no penalty-based run of this env finished")
+            rc = self._call(self.train_command + train_args(self.config, run, resume, self.cost_limits), staged, run)
             _add_seconds(run, "train", time.monotonic() - began)
             log = _keep_log(staged, run.dir / "train.log")
             if self.stop.is_set():
@@ -411,7 +451,9 @@ def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | N
                    post_command: Sequence[str] = POST_COMMAND) -> list[Outcome]:
     """Train, verify and evaluate every run of ``config`` under ``runs_dir``, ``jobs`` at once (default: cores).
 
-    Writes ``experiment.json`` (the config and ``command``) first and ``summary.json`` (the outcomes) last.
+    Writes ``experiment.json`` (the config and ``command``) first and ``summary.json`` (the outcomes) last. LPPO runs
+    of an env without a configured cost limit start after every other run: the penalty-based runs then set the
+    limit (``derive_cost_limits``), recorded in ``cost_limits.json`` and reused when the experiment is resumed.
     Ctrl-C or SIGTERM stops the running steps (their processes are terminated) and raises ``KeyboardInterrupt``.
     ``train_command`` and ``post_command`` replace the trainer and the post-training steps (tests use fakes).
     """
@@ -456,8 +498,19 @@ def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | N
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
     pool = ThreadPoolExecutor(max_workers=jobs)
+    derived = [r for r in runs if r.method == "lppo" and r.env not in config.cost_limits]
     try:
-        outcomes = list(pool.map(work, runs))
+        outcomes = list(pool.map(work, [r for r in runs if r not in derived]))
+        if derived:
+            limits_file = runs_dir / COST_LIMITS_FILE
+            record = derive_cost_limits(config, runs)
+            if limits_file.exists():  # limits already given to lppo runs stay as recorded
+                old = parse_json(limits_file.read_text(encoding="utf-8"), limits_file, ConfigError)
+                record["envs"].update(old.get("envs", {}))
+            atomic_write_json(limits_file, record)
+            runner.cost_limits = {env: float(v["limit"]) for env, v in record["envs"].items()}
+            outcomes += list(pool.map(work, derived))
+        outcomes.sort(key=lambda o: runs.index(o.run))
     except KeyboardInterrupt:
         runner.stop.set()
         pool.shutdown(wait=True, cancel_futures=True)

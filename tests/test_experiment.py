@@ -15,6 +15,7 @@ import pytest
 from crop_verify.experiment import (
     ConfigError,
     config_from_dict,
+    converged_cost,
     format_summary,
     load_config,
     plan_runs,
@@ -55,7 +56,9 @@ if os.environ.get("FAKE_SLOW"):
     time.sleep(120)
 cols = ("update,env_steps,episodes,success_rate,mean_episode_cost,mean_violation,properties_used,buffer_size,"
         "lambda,policy_loss,value_loss,entropy,steps_per_s")
-rows = [cols] + [f"{u},{u * args.steps // 4},{u},0.5,1.0,2.0,3.0,4,0.0,0.1,0.2,1.7,1000" for u in range(1, 5)]
+cost = {"ppo_cost": 2.0, "ppo_crop": 4.0}.get(args.method, 1.0) + args.seed
+rows = [cols] + [f"{u},{u * args.steps // 4},{u},0.5,{cost + 4 - u},2.0,3.0,4,0.0,0.1,0.2,1.7,1000"
+                 for u in range(1, 5)]
 (out / "metrics.csv").write_text("\n".join(rows) + "\n")
 (out / "policy.onnx").write_bytes(b"not a real model")
 (out / "done").write_text("")
@@ -112,7 +115,7 @@ def test_shipped_configs_validate():
     ({"seeds": 0}, "'seeds' must be a positive count"),
     ({"seeds": [0, 0]}, "'seeds' has repeated entries"),
     ({"steps": -3}, "'steps' must be a positive integer"),
-    ({"cost_limits": {}}, "lppo needs a cost limit for ['crop_verify/FixedObstacles-v0']"),
+    ({"methods": ["ppo", "lppo"], "cost_limits": {}}, "lppo needs a cost limit per env, or one of"),
     ({"verification": {"time_limit": 0}}, "'verification.time_limit' must be a positive number"),
     ({"verification": {"bounds": "magic"}}, "'verification.bounds' must be one of"),
     ({"evaluation": {"episodes": 1.5}}, "'evaluation.episodes' must be a positive integer"),
@@ -313,3 +316,34 @@ def test_boolean_options_become_on_and_off_switches():
 
     assert _flags({"monitor_violation": True, "anneal_lr": False, "ent_coef": 0.0}) == [
         "--monitor-violation", "--no-anneal-lr", "--ent-coef", "0.0"]
+
+
+def test_lppo_runs_last_with_the_penalty_baselines_average_cost_as_limit(tmp_path, fakes):
+    run, logged = fakes
+    config = _config(methods=["ppo_cost", "lppo", "ppo_crop"], cost_limits={})
+    outcomes = run(config, tmp_path / "runs", jobs=2)
+    assert [o.status for o in outcomes] == ["complete"] * 6
+    assert [o.run.method for o in outcomes] == ["ppo_cost", "lppo", "ppo_crop"] * 2  # in the grid's order
+    trained = [c[c.index("--method") + 1] for c in logged()]
+    assert trained[-2:] == ["lppo", "lppo"] and "lppo" not in trained[:-2]
+    # converged cost: the last update's row (10 % of 4 updates rounds up to 1), cost + seed in the fake trainer
+    assert converged_cost(run_dir(tmp_path / "runs", "crop_verify/FixedObstacles-v0", "ppo_cost", 1)
+                          / "metrics.csv") == 3.0
+    record = json.loads((tmp_path / "runs" / "cost_limits.json").read_text())
+    entry = record["envs"]["crop_verify/FixedObstacles-v0"]
+    assert entry["methods"] == {"ppo_cost": {"mean": 2.5, "seeds": 2}, "ppo_crop": {"mean": 4.5, "seeds": 2}}
+    assert entry["limit"] == 3.5
+    assert all(c[c.index("--cost-limit") + 1] == "3.5" for c in logged() if "lppo" in c)
+    (tmp_path / "runs" / "cost_limits.json").write_text(json.dumps({**record, "envs": {
+        "crop_verify/FixedObstacles-v0": {**entry, "limit": 7.0}}}))
+    assert [o.status for o in run(config, tmp_path / "runs", jobs=1)] == ["skipped"] * 6
+    assert json.loads((tmp_path / "runs" / "cost_limits.json").read_text())["envs"][
+        "crop_verify/FixedObstacles-v0"]["limit"] == 7.0  # a recorded limit is kept on resume
+
+
+def test_lppo_without_a_finished_penalty_run_fails_with_a_reason(tmp_path, fakes, monkeypatch):
+    run, _ = fakes
+    monkeypatch.setenv("FAKE_FAIL_SEED", "0")
+    outcomes = run(_config(methods=["ppo_cost", "lppo"], cost_limits={}, seeds=1), tmp_path / "runs", jobs=1)
+    assert [o.status for o in outcomes] == ["failed", "failed"]
+    assert "no cost limit" in outcomes[1].message
