@@ -12,26 +12,30 @@ import sys
 from collections.abc import Iterator, Sequence
 from contextlib import closing
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
-import numpy as np
-import torch
-from tqdm import tqdm
 
 from crop_verify import __version__
-from crop_verify.estimate import counterexamples, estimate_properties, property_tensors
 from crop_verify.export import FORMATS as EXPORT_FORMATS
 from crop_verify.export import describe, export_properties, find_property, load_source, summarise
 from crop_verify.io import atomic_write_json
-from crop_verify.network import Network
-from crop_verify.onnx_io import OnnxError, check_against_onnxruntime, load_onnx
-from crop_verify.properties import Property, PropertyError, PropertySet, load_properties
-from crop_verify.results import FORMATS, ResultsError, render, results_document, witnesses_document
+from crop_verify.properties import Property, PropertySet, load_property_file
 from crop_verify.rl.config import METHODS, TrainConfig, config_from_options, option_kinds
-from crop_verify.verify import BOUNDS, BRANCHINGS, VerificationResult, VerifyOptions, verify_properties
+from crop_verify.shipped import property_set_path, property_sets
 
-BAD_INPUT = (PropertyError, OnnxError, ResultsError, ValueError, OSError)
+if TYPE_CHECKING:
+    import numpy as np
+
+    from crop_verify.network import Network
+    from crop_verify.verify import VerificationResult, VerifyOptions
+
+# torch, onnx and the verifier are imported by the commands that use them, so that --help, bad-input errors and
+# the properties commands start at once; the choices below restate the verifier's (tests check that they agree).
+BOUNDS = ("ibp", "crown")
+BRANCHINGS = ("smart", "influence", "widest")
+FORMATS = ("table", "markdown", "latex", "csv")
+BAD_INPUT = (ValueError, OSError)  # every error of the package (PropertyError, OnnxError, ...) is a ValueError
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 
@@ -86,21 +90,24 @@ def check_model_matches(net: Network, props: PropertySet, model: str | Path, pro
 
 
 def _verify_all(net: Network, props: PropertySet, options: VerifyOptions) -> list[VerificationResult]:
-    """``verify_properties`` with a progress bar (stderr) per property, opened as each property is taken up."""
-    bar: tqdm | None = None
+    """``verify_properties`` with progress on stderr per property, opened as each property is taken up: a bar on
+    a terminal, a plain line every few seconds in a pipe or log."""
+    from crop_verify.progress import Progress
+    from crop_verify.verify import verify_properties
+
+    bar: Progress | None = None
     name = ""
 
     def progress(lower: float, upper: float) -> None:
         if bar is not None:
-            bar.set_description_str(f"{name}: certified [{lower:.4f}, {upper:.4f}] %", refresh=False)
+            bar.set_description(f"{name}: certified [{lower:.4f}, {upper:.4f}] %")
             bar.update(100.0 - (upper - lower) - bar.n)
 
     def each() -> Iterator[Property]:
         nonlocal bar, name
-        for prop in props:
-            name = prop.name
-            bar = tqdm(total=100.0, desc=name, file=sys.stderr, delay=1.0, leave=False, disable=None,
-                       bar_format="{desc} {bar} [{elapsed}]")
+        for k, prop in enumerate(props):
+            name = f"{prop.name} ({k + 1}/{len(props)})"
+            bar = Progress(100.0, name, "% decided", leave=False, bar_format="{desc} {bar} [{elapsed}]")
             try:
                 yield prop
             finally:
@@ -138,8 +145,18 @@ def _verify_all(net: Network, props: PropertySet, options: VerifyOptions) -> lis
 def verify(model: Path, props_path: Path, time_limit: float, tolerance: float, bounds: str, branching: str,
            batch_size: int, max_boxes: int, samples: int, seed: int, check_points: int, fmt: str,
            json_path: str | None, witness_path: Path | None) -> None:
-    """Certified and sampled violation of every property of PROPS for the ONNX policy MODEL."""
-    props = load_properties(props_path)
+    """Certified and sampled violation of every property of PROPS (a file, or a shipped set's name such as
+    'hardcoded') for the ONNX policy MODEL."""
+    props = load_property_file(props_path)
+    if not model.is_file():  # before torch and onnx are imported: a typo is reported at once
+        raise ValueError(f"{model}: no such file")
+    import torch
+
+    from crop_verify.estimate import counterexamples, estimate_properties, property_tensors
+    from crop_verify.onnx_io import check_against_onnxruntime, load_onnx
+    from crop_verify.results import render, results_document, witnesses_document
+    from crop_verify.verify import VerifyOptions
+
     net = load_onnx(model)
     check_model_matches(net, props, model, props_path)
     if len(props):
@@ -166,6 +183,8 @@ def verify(model: Path, props_path: Path, time_limit: float, tolerance: float, b
 
 
 def _boxes(result: VerificationResult) -> np.ndarray | None:
+    import numpy as np
+
     return None if result.violating_boxes is None else np.asarray(result.violating_boxes)
 
 
@@ -269,8 +288,19 @@ def properties() -> None:
     """Audit property sets: export them for other verifiers, summarise and draw them."""
 
 
+@properties.command("path")
+@click.argument("name", required=False)
+def properties_path(name: str | None) -> None:
+    """Print the file of the shipped property set NAME (e.g. hardcoded); without NAME, list the shipped sets."""
+    if name is None:
+        for shipped in property_sets():
+            click.echo(f"{shipped}\t{property_set_path(shipped)}")
+    else:
+        click.echo(str(property_set_path(name, click.BadParameter)))
+
+
 @properties.command("export")
-@click.argument("source", metavar="RUN_OR_FILE", type=click.Path(exists=True, path_type=Path))
+@click.argument("source", metavar="RUN_OR_FILE", type=click.Path(path_type=Path))
 @click.option("--format", "fmt", type=click.Choice(EXPORT_FORMATS), required=True)
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False, path_type=Path))
 @click.option("--last-episodes", "episodes", type=click.IntRange(min=1),
@@ -282,7 +312,7 @@ def properties_export(source: Path, fmt: str, out_dir: Path, episodes: int | Non
 
 
 @properties.command("show")
-@click.argument("source", metavar="FILE", type=click.Path(exists=True, path_type=Path))
+@click.argument("source", metavar="FILE", type=click.Path(path_type=Path))
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Draw one property's lidar intervals around the robot (PNG, PDF or SVG by the suffix).")
 @click.option("--property", "name", help="The property to describe and draw  [default: the first]")

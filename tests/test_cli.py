@@ -12,7 +12,7 @@ import torch
 from click.testing import CliRunner
 from onnx import TensorProto, helper, numpy_helper
 
-import crop_verify.cli as cli_module
+import crop_verify.verify as verify_module
 from crop_verify.cli import cli
 from crop_verify.network import Network, random_network
 from crop_verify.onnx_io import export_onnx
@@ -161,7 +161,7 @@ def test_interrupted_run_still_reports_and_exits_130(files, monkeypatch):
     def interrupted(net, props, options, progress=None):
         return [VerificationResult(p.name, 0.0, 100.0, "bounded", "interrupt", 0, 0.0, options.bounds) for p in props]
 
-    monkeypatch.setattr(cli_module, "verify_properties", interrupted)
+    monkeypatch.setattr(verify_module, "verify_properties", interrupted)  # the CLI imports it when verifying
     result = _run(model, props, *FAST, "--json", "-")
     assert result.exit_code == 130
     rows = validate_results(json.loads(result.stdout))["results"]
