@@ -1,25 +1,41 @@
-"""The networks the verifier reasons about: affine layers with ReLU between them, in float64.
+"""The networks the verifier reasons about: affine layers with an activation between them, in float64.
 
-``Network(weights, biases)`` computes ``W_L relu(... relu(W_1 x + b_1) ...) + b_L``: a ReLU after every
-layer but the last. Input normalisation and other affine pre-processing are folded into the first layer
-by the ONNX loader, so this is the whole model.
+``Network(weights, biases, activations)`` computes ``W_L act_{L-1}(... act_1(W_1 x + b_1) ...) + b_L``: an
+element-wise activation after every layer but the last, ``activations[i]`` after layer ``i``, one of
+``ACTIVATIONS``. Without ``activations`` every one is a ReLU. Input normalisation and other affine
+pre-processing are folded into the first layer by the ONNX loader, so this is the whole model.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+ACTIVATIONS = ("relu", "tanh", "sigmoid")
+
+_NUMPY: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "relu": lambda h: np.maximum(h, 0.0),
+    "tanh": np.tanh,
+    "sigmoid": lambda h: 0.5 * (1.0 + np.tanh(0.5 * h)),  # = 1 / (1 + exp(-h)), without overflow
+}
+_TORCH: dict[str, type[torch.nn.Module]] = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "sigmoid": torch.nn.Sigmoid}
+_PASSIVE = (torch.nn.Identity, torch.nn.Flatten, torch.nn.Dropout)  # identities on a batch of vectors (eval mode)
+
 
 @dataclass(frozen=True)
 class Network:
-    """A feed-forward ReLU network; ``weights[i]`` has shape (out, in), ``biases[i]`` shape (out,)."""
+    """A feed-forward network; ``weights[i]`` has shape (out, in), ``biases[i]`` shape (out,).
+
+    ``activations`` has one name per hidden layer (``len(weights) - 1``); left empty it means all ReLU, so
+    ``Network(weights, biases)`` is the ReLU network it always was.
+    """
 
     weights: tuple[np.ndarray, ...]
     biases: tuple[np.ndarray, ...]
+    activations: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         weights = tuple(np.array(w, dtype=np.float64) for w in self.weights)
@@ -37,8 +53,15 @@ class Network:
                 raise ValueError(f"network: layer {i} has non-finite parameters")
             w.setflags(write=False)
             b.setflags(write=False)
+        activations = tuple(self.activations) or ("relu",) * (len(weights) - 1)
+        if len(activations) != len(weights) - 1:
+            raise ValueError(f"network: {len(activations)} activations for {len(weights) - 1} hidden layers")
+        unknown = sorted(set(activations) - set(ACTIVATIONS))
+        if unknown:
+            raise ValueError(f"network: unknown activation {unknown[0]!r}; expected one of {', '.join(ACTIVATIONS)}")
         object.__setattr__(self, "weights", weights)
         object.__setattr__(self, "biases", biases)
+        object.__setattr__(self, "activations", activations)
 
     @property
     def input_size(self) -> int:
@@ -52,18 +75,22 @@ class Network:
     def layer_sizes(self) -> tuple[int, ...]:
         return (self.input_size, *(w.shape[0] for w in self.weights))
 
+    @property
+    def is_relu(self) -> bool:
+        """Every hidden activation is a ReLU (the network is piecewise linear)."""
+        return all(a == "relu" for a in self.activations)
+
     def forward(self, x: np.ndarray) -> np.ndarray:
         """Outputs for a batch ``x`` of shape (..., input_size), in float64."""
         h = np.asarray(x, dtype=np.float64)
-        last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             h = h @ w.T + b
-            if i < last:
-                h = np.maximum(h, 0.0)
+            if i < len(self.activations):
+                h = _NUMPY[self.activations[i]](h)
         return h
 
     def to_torch(self, dtype: torch.dtype = torch.float64) -> torch.nn.Sequential:
-        """The same function as a ``torch.nn.Sequential`` of Linear and ReLU modules."""
+        """The same function as a ``torch.nn.Sequential`` of Linear and activation modules."""
         layers: list[torch.nn.Module] = []
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             lin = torch.nn.Linear(w.shape[1], w.shape[0], dtype=dtype)
@@ -71,27 +98,54 @@ class Network:
                 lin.weight.copy_(torch.tensor(w))
                 lin.bias.copy_(torch.tensor(b))
             layers.append(lin)
-            if i < len(self.weights) - 1:
-                layers.append(torch.nn.ReLU())
+            if i < len(self.activations):
+                layers.append(_TORCH[self.activations[i]]())
         return torch.nn.Sequential(*layers).requires_grad_(False)
 
     @classmethod
     def from_torch(cls, module: torch.nn.Module) -> Network:
-        """Extract a network from a module made of ``nn.Linear`` and ``nn.ReLU`` layers, alternating."""
-        linears = [m for m in module.modules() if isinstance(m, torch.nn.Linear)]
-        return cls.from_layers([(lin.weight.detach().double().cpu().numpy(),
-                                 lin.bias.detach().double().cpu().numpy()) for lin in linears])
+        """Extract a network from a module whose leaf modules, in order, are Linear, activation, ..., Linear.
+
+        The activations are ``nn.ReLU``, ``nn.Tanh`` and ``nn.Sigmoid``; ``nn.Identity``, ``nn.Flatten`` and
+        ``nn.Dropout`` are skipped. The order of registration is taken as the order of evaluation, so a module
+        whose ``forward`` does something else must be checked by its caller (``onnx_io.export_onnx`` does).
+        """
+        layers: list[tuple[np.ndarray, np.ndarray]] = []
+        activations: list[str] = []
+        for name, m in module.named_modules():
+            if isinstance(m, torch.nn.Linear):
+                if len(layers) > len(activations):
+                    raise ValueError(f"network: Linear {name!r} follows another Linear without an activation")
+                w = m.weight.detach().double().cpu().numpy()
+                b = np.zeros(w.shape[0]) if m.bias is None else m.bias.detach().double().cpu().numpy()
+                layers.append((w, b))
+            elif type(m) in _TORCH.values():
+                kind = next(k for k, t in _TORCH.items() if type(m) is t)
+                if len(layers) != len(activations) + 1:
+                    raise ValueError(f"network: activation {name!r} ({type(m).__name__}) does not follow a Linear")
+                activations.append(kind)
+            elif isinstance(m, _PASSIVE) or next(m.children(), None) is not None:
+                continue
+            else:
+                raise ValueError(f"network: unsupported module {name!r} ({type(m).__name__}); only Linear, ReLU, "
+                                 "Tanh, Sigmoid, Identity, Flatten and Dropout")
+        if not layers or len(activations) == len(layers):
+            raise ValueError("network: the module must start and end with a Linear layer")
+        return cls.from_layers(layers, activations)
 
     @classmethod
-    def from_layers(cls, layers: Sequence[tuple[np.ndarray, np.ndarray]]) -> Network:
-        return cls(tuple(w for w, _ in layers), tuple(b for _, b in layers))
+    def from_layers(cls, layers: Sequence[tuple[np.ndarray, np.ndarray]],
+                    activations: Sequence[str] = ()) -> Network:
+        """A network from ``(weight, bias)`` pairs and the activations between them (default: all ReLU)."""
+        return cls(tuple(w for w, _ in layers), tuple(b for _, b in layers), tuple(activations))
 
 
-def random_network(sizes: Sequence[int], seed: int = 0, scale: float = 1.0) -> Network:
-    """A random ReLU network with He-style initialisation; used by tests and benchmarks."""
+def random_network(sizes: Sequence[int], seed: int = 0, scale: float = 1.0,
+                   activations: Sequence[str] = ()) -> Network:
+    """A random network with He-style initialisation (ReLU unless ``activations`` says otherwise); for tests."""
     rng = np.random.default_rng(seed)
     weights, biases = [], []
     for n_in, n_out in zip(sizes[:-1], sizes[1:]):
         weights.append(rng.normal(0.0, scale * np.sqrt(2.0 / n_in), size=(n_out, n_in)))
         biases.append(rng.normal(0.0, 0.1 * scale, size=n_out))
-    return Network(tuple(weights), tuple(biases))
+    return Network(tuple(weights), tuple(biases), tuple(activations))

@@ -1,18 +1,24 @@
-"""ONNX policies: extract a ``Network`` from a feed-forward ReLU graph, cross-check it, and export one.
+"""ONNX policies: extract a ``Network`` from a feed-forward graph, cross-check it, and export one.
 
 ``load_onnx`` interprets the graph symbolically: every tensor is either a constant or an affine function
-``A h + c`` of the current base (the network input, or the output of the last ReLU). Affine nodes (Gemm,
-MatMul, Add/Sub/Mul/Div by constants, shape-only nodes) compose into the pending layer, Relu closes it, shape
-arithmetic on constants (Shape, Gather, Concat, Cast) is evaluated, inference-mode Dropout and
-BatchNormalization are an identity and an affine map, and a final Softmax/LogSoftmax is dropped (it is
-monotone, so argmax and argmin are unchanged). External tensor data is read only from regular files
-inside the model's folder.
+``A h + c`` of the current base (the network input, or the output of the last activation). Affine nodes (Gemm,
+MatMul, Add/Sub/Mul/Div by constants, shape-only nodes) compose into the pending layer, Relu, Tanh and Sigmoid
+close it, shape arithmetic on constants (Shape, Gather, Concat, Cast) is evaluated, inference-mode Dropout and
+BatchNormalization are an identity and an affine map.
+
+After the last affine layer any chain of nodes that keeps the order of each row's entries is dropped, since it
+leaves argmax and argmin unchanged: Softmax, LogSoftmax, Identity and shape-only nodes, adding or subtracting a
+per-row scalar (``logits - ReduceLogSumExp(logits)``, what torch exports for a categorical distribution's
+log-probabilities) or a scalar constant, and scaling by a positive scalar constant. (In float arithmetic such a
+tail can round two close scores to a tie; the extracted network gives the scores before it.) External tensor
+data is read only from regular files inside the model's folder.
 """
 
 from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,7 +37,7 @@ MAX_ELEMENTS = 100_000_000  # elements of one tensor (800 MB as float64): larger
 
 
 class OnnxError(ValueError):
-    """The ONNX file cannot be read as a feed-forward ReLU network, or disagrees with onnxruntime."""
+    """The ONNX file cannot be read as a feed-forward network, or disagrees with onnxruntime."""
 
 
 @dataclass
@@ -46,10 +52,25 @@ class _Affine:
 
 @dataclass
 class _Monotone:
-    """The output of a final Softmax: allowed only as the graph output."""
+    """An order-preserving transform of each row of the logits ``value`` (tensor ``source``): only in the tail."""
 
     value: _Affine
+    source: str
     node: str
+
+
+@dataclass
+class _RowScalar:
+    """An input-dependent tensor with one value per row (e.g. ReduceLogSumExp): only to shift the tail's rows."""
+
+    shape: tuple[int, ...]
+    node: str
+
+
+_ACTIVATIONS = {"Relu": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid"}
+_ON_CONSTANTS = {"Relu": lambda v: np.maximum(v, 0.0), "Tanh": np.tanh,
+                 "Sigmoid": lambda v: 0.5 * (1.0 + np.tanh(0.5 * v))}
+_REDUCE_OPS = {"ReduceLogSumExp", "ReduceMax", "ReduceMin", "ReduceMean", "ReduceSum"}
 
 
 _SHAPE_OPS = {"Identity", "Flatten", "Reshape", "Squeeze", "Unsqueeze"}
@@ -190,11 +211,11 @@ def _new_shape(op: str, shape: tuple[int, ...], attrs: dict, extra: np.ndarray |
 
 
 def load_onnx(path: str | Path) -> Network:
-    """Extract the feed-forward ReLU network of an ONNX file; anything else raises ``OnnxError`` naming the node."""
+    """Extract the feed-forward network of an ONNX file; anything else raises ``OnnxError`` naming the node."""
     path = Path(path)
     model = _read_model(path)
     try:
-        return _extract(model)
+        return _extract(model)[0]
     except OnnxError as exc:
         raise OnnxError(f"{path}: {exc}") from None
 
@@ -213,17 +234,20 @@ def _first_line(exc: Exception) -> str:
     return (str(exc).splitlines() or [type(exc).__name__])[0][:200]
 
 
-def _extract(model: onnx.ModelProto) -> Network:
+def _extract(model: onnx.ModelProto) -> tuple[Network, str]:
+    """The network and the name of the tensor holding its outputs (before any decision-preserving tail)."""
     opset = _opset(model)
     if opset < MIN_OPSET:
         raise OnnxError(f"opset {opset} is older than {MIN_OPSET}, not supported")
     graph = model.graph
     inp, dims = _graph_input(model)
-    values: dict[str, np.ndarray | _Affine | _Monotone] = {t.name: _initializer(t) for t in graph.initializer}
+    values: dict[str, np.ndarray | _Affine | _Monotone | _RowScalar] = {
+        t.name: _initializer(t) for t in graph.initializer}
     shape = (1, *dims[1:]) if len(dims) > 1 else dims
     n = math.prod(shape)
     values[inp.name] = _Affine(np.eye(n), np.zeros(n), shape, 0)
     layers: list[tuple[np.ndarray, np.ndarray]] = []
+    activations: list[str] = []
 
     for node in graph.node:
         label = f"node {node.name or node.output[0]!r} ({node.op_type})"
@@ -231,35 +255,40 @@ def _extract(model: onnx.ModelProto) -> Network:
             raise OnnxError(f"unsupported op {node.domain}.{node.op_type} in {label}")
         args = []
         for name in node.input:
-            if name == "":
-                args.append(None)
-            elif name not in values:
+            if name and name not in values:
                 raise OnnxError(f"{label} reads {name!r}, which no earlier node produces")
-            elif isinstance(values[name], _Monotone):
-                raise OnnxError(f"{label} uses the output of {values[name].node}, which is only allowed at the end")
-            else:
-                args.append(values[name])
-        out = _apply(node, args, opset, label, layers)
+            args.append(values[name] if name else None)
+        first = args[0] if args else None
+        if any(isinstance(a, _Monotone | _RowScalar) for a in args) or (
+                isinstance(first, _Affine) and node.op_type in _TAIL_STARTS):
+            out = _tail(node, args, opset, label)
+        else:
+            out = _apply(node, args, opset, label, layers, activations)
         values[node.output[0]] = out
 
     if len(graph.output) != 1:
         raise OnnxError(f"expected one graph output, found {len(graph.output)}: {[o.name for o in graph.output]}")
-    result = values.get(graph.output[0].name)
+    name = graph.output[0].name
+    result = values.get(name)
     if isinstance(result, _Monotone):
-        result = result.value
+        result, name = result.value, result.source
+    if isinstance(result, _RowScalar):
+        raise OnnxError(f"the graph output is one value per row ({result.node}), not action scores")
     if not isinstance(result, _Affine):
         raise OnnxError(f"the graph output {graph.output[0].name!r} does not depend on the input")
     if result.shape[-1] != len(result.c) or math.prod(result.shape) != len(result.c):
         raise OnnxError(f"the graph output has shape {result.shape}, expected a vector of action scores")
+    if result.base != len(layers):
+        raise OnnxError("the graph output skips the last activation; only a chain of layers is supported")
     layers.append((result.A, result.c))
     try:
-        return Network.from_layers(layers)
+        return Network.from_layers(layers, activations), name
     except ValueError as exc:
         raise OnnxError(str(exc)) from None
 
 
 def _apply(node: onnx.NodeProto, args: list, opset: int, label: str,
-           layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray | _Affine | _Monotone:
+           layers: list[tuple[np.ndarray, np.ndarray]], activations: list[str]) -> np.ndarray | _Affine:
     op, attrs = node.op_type, _attrs(node)
     first = args[0] if args else None
     if op == "Constant":
@@ -278,21 +307,18 @@ def _apply(node: onnx.NodeProto, args: list, opset: int, label: str,
             return np.concatenate([np.atleast_1d(a) for a in args], axis=attrs.get("axis", 0))
         return first.astype(helper.tensor_dtype_to_np_dtype(attrs["to"]))
     if op in _SHAPE_OPS:
-        extra = args[1] if len(args) > 1 else None
-        if isinstance(extra, _Affine):
-            raise OnnxError(f"{label}: the shape argument depends on the input")
         if isinstance(first, np.ndarray):
-            return first.reshape(_new_shape(op, first.shape, attrs, extra))
-        new = _new_shape(op, first.shape, attrs, extra)
-        if math.prod(new) != math.prod(first.shape) or any(d < 1 for d in new):
-            raise OnnxError(f"{label}: cannot reshape {first.shape} to {new}")
-        return _Affine(first.A, first.c, new, first.base)
+            return first.reshape(_new_shape(op, first.shape, attrs, _shape_argument(args, label)))
+        return _Affine(first.A, first.c, _reshaped(op, first.shape, attrs, args, label), first.base)
     if op in _ARITH_OPS:
         return _arith(op, args, label)
-    if op == "Relu":
+    if op in _ACTIVATIONS:
         if isinstance(first, np.ndarray):
-            return np.maximum(first, 0.0)
+            return _ON_CONSTANTS[op](first)
+        if first.base != len(layers):
+            raise OnnxError(f"{label}: its input skips an activation; only a chain of layers is supported")
         layers.append((first.A, first.c))
+        activations.append(_ACTIVATIONS[op])
         m = len(first.c)
         return _Affine(np.eye(m), np.zeros(m), first.shape, len(layers))
     if op == "Dropout" and isinstance(first, _Affine) and len(node.output) == 1:
@@ -303,14 +329,115 @@ def _apply(node: onnx.NodeProto, args: list, opset: int, label: str,
         return _gemm(args, attrs, label)
     if op == "MatMul":
         return _matmul(args, label)
-    if op in ("Softmax", "LogSoftmax") and isinstance(first, _Affine):
-        default = -1 if opset >= 13 else 1
-        axis = attrs.get("axis", default) % len(first.shape)
-        span = first.shape[axis] if opset >= 13 else math.prod(first.shape[axis:])
-        if span != len(first.c):
-            raise OnnxError(f"{label}: must act on the whole output vector, not axis {axis} of {first.shape}")
-        return _Monotone(first, label)
     raise OnnxError(f"unsupported op {op} in {label}")
+
+
+def _shape_argument(args: list, label: str) -> np.ndarray | None:
+    extra = args[1] if len(args) > 1 else None
+    if extra is not None and not isinstance(extra, np.ndarray):
+        raise OnnxError(f"{label}: the shape argument depends on the input")
+    return extra
+
+
+def _reshaped(op: str, shape: tuple[int, ...], attrs: dict, args: list, label: str) -> tuple[int, ...]:
+    """The new shape of an input-dependent tensor after a shape-only node, checked to keep every element."""
+    new = _new_shape(op, shape, attrs, _shape_argument(args, label))
+    if math.prod(new) != math.prod(shape) or any(d < 1 for d in new):
+        raise OnnxError(f"{label}: cannot reshape {shape} to {new}")
+    return new
+
+
+_TAIL_STARTS = {"Softmax", "LogSoftmax", *_REDUCE_OPS}
+
+
+def _tail(node: onnx.NodeProto, args: list, opset: int, label: str) -> _Monotone | _RowScalar:
+    """A node of the decision-preserving tail: it keeps the order of each row's scores, or gives a per-row scalar.
+
+    Scores are the last affine layer's output (``_Affine``) or an order-preserving transform of it (``_Monotone``).
+    """
+    op, attrs = node.op_type, _attrs(node)
+    first = args[0]
+
+    def scores(value: object, index: int) -> _Monotone | None:
+        if isinstance(value, _Affine):
+            return _Monotone(value, node.input[index], label)
+        return value if isinstance(value, _Monotone) else None
+
+    def with_shape(m: _Monotone, shape: tuple[int, ...]) -> _Monotone:
+        return _Monotone(_Affine(m.value.A, m.value.c, shape, m.value.base), m.source, label)
+
+    if op in _SHAPE_OPS and isinstance(first, _Monotone):
+        return with_shape(first, _reshaped(op, first.value.shape, attrs, args, label))
+    if op in _SHAPE_OPS and isinstance(first, _RowScalar):
+        return _RowScalar(_reshaped(op, first.shape, attrs, args, label), label)
+    if op in ("Softmax", "LogSoftmax") and scores(first, 0) is not None:
+        m = scores(first, 0)
+        shape = m.value.shape
+        axis = attrs.get("axis", -1 if opset >= 13 else 1) % len(shape)
+        span = shape[axis] if opset >= 13 else math.prod(shape[axis:])
+        if span != len(m.value.c):
+            raise OnnxError(f"{label}: must act on the whole output vector, not axis {axis} of {shape}")
+        return with_shape(m, shape)
+    if op in _REDUCE_OPS and scores(first, 0) is not None:
+        return _RowScalar(_reduced_shape(scores(first, 0).value.shape, attrs, args, opset, op, label), label)
+    if op in _ARITH_OPS and len(args) == 2:
+        out = _tail_arith(op, args, [scores(a, i) for i, a in enumerate(args)], label)
+        if out is not None:
+            return out
+    tail = next(a for a in args if isinstance(a, _Monotone | _RowScalar))
+    raise OnnxError(f"unsupported op {op} on the output of {tail.node}, which only a decision-preserving tail "
+                    f"may follow, in {label}")
+
+
+def _tail_arith(op: str, args: list, scores: list, label: str) -> _Monotone | _RowScalar | None:
+    """Shifts of scores by a per-row or constant scalar, positive scalings; ``None`` if the node is none of these."""
+    a, b = args
+    sa, sb = scores
+
+    def scalar(v: object) -> bool:
+        return isinstance(v, _RowScalar) or (isinstance(v, np.ndarray) and v.size == 1)
+
+    def shifted(m: _Monotone, other: object) -> _Monotone | None:
+        other_shape = other.shape
+        shape = np.broadcast_shapes(m.value.shape, other_shape)
+        if math.prod(shape) != len(m.value.c):
+            return None
+        return _Monotone(_Affine(m.value.A, m.value.c, shape, m.value.base), m.source, label)
+
+    if op in ("Add", "Sub") and sa is not None and sb is None and scalar(b):
+        return shifted(sa, b)
+    if op == "Add" and sb is not None and sa is None and scalar(a):
+        return shifted(sb, a)
+    if op in ("Mul", "Div") and sa is not None and isinstance(b, np.ndarray) and b.size == 1 and b.item() > 0:
+        return shifted(sa, b)
+    if op == "Mul" and sb is not None and isinstance(a, np.ndarray) and a.size == 1 and a.item() > 0:
+        return shifted(sb, a)
+    if op in ("Add", "Sub") and sa is None and sb is None and all(scalar(v) for v in args):
+        return _RowScalar(np.broadcast_shapes(a.shape, b.shape), label)
+    return None
+
+
+def _reduced_shape(shape: tuple[int, ...], attrs: dict, args: list, opset: int, op: str,
+                   label: str) -> tuple[int, ...]:
+    """The shape after a Reduce node; it must leave one value per row (batch dimension 1)."""
+    axes_from_input = opset >= 18 or (op == "ReduceSum" and opset >= 13)
+    axes = attrs.get("axes")
+    if axes_from_input:
+        given = args[1] if len(args) > 1 else None
+        if given is not None and not isinstance(given, np.ndarray):
+            raise OnnxError(f"{label}: the axes depend on the input")
+        axes = None if given is None or given.size == 0 else [int(v) for v in given.reshape(-1)]
+    if axes is None and attrs.get("noop_with_empty_axes", 0):
+        axes = []
+    rank = len(shape)
+    axes = set(range(rank)) if axes is None else {a % rank for a in axes}
+    if attrs.get("keepdims", 1):
+        out = tuple(1 if i in axes else d for i, d in enumerate(shape))
+    else:
+        out = tuple(d for i, d in enumerate(shape) if i not in axes)
+    if math.prod(out) != 1:
+        raise OnnxError(f"{label}: only a reduction of each row to one value is supported, not to shape {out}")
+    return out
 
 
 def _arith(op: str, args: list, label: str) -> np.ndarray | _Affine:
@@ -395,34 +522,90 @@ def _session(model: onnx.ModelProto) -> ort.InferenceSession:
 _NUMPY_DTYPES = {TensorProto.FLOAT: np.float32, TensorProto.DOUBLE: np.float64, TensorProto.FLOAT16: np.float16}
 
 
-def run_onnxruntime(model: onnx.ModelProto, x: np.ndarray) -> np.ndarray:
-    """Outputs of onnxruntime for points ``x`` (k, n), re-batched when the graph fixes the batch size."""
+BATCH_ROWS = 65_536  # points per onnxruntime call: bounds its memory on large checks
+MAX_UNBATCHED = 20_000  # points checked when the graph takes one point per call (about 0.5 s)
+_PROBES = 8  # points that must agree one by one and batched before a fixed-batch graph is run batched
+
+
+def _dynamic_batch(model: onnx.ModelProto) -> onnx.ModelProto:
+    """A copy of a fixed-batch model whose input and outputs have a symbolic batch dimension."""
+    model = onnx.ModelProto.FromString(model.SerializeToString())
+    inp, _ = _graph_input(model)
+    dim = inp.type.tensor_type.shape.dim[0]
+    dim.Clear()
+    dim.dim_param = "batch"
+    for out in model.graph.output:
+        out.type.tensor_type.ClearField("shape")
+    del model.graph.value_info[:]
+    return model
+
+
+def _runner(model: onnx.ModelProto) -> tuple[Callable[[np.ndarray], np.ndarray], bool]:
+    """A function from points (k, n) to onnxruntime's outputs (k, m), and whether it runs them in batches.
+
+    A graph with a fixed batch of 1 is run with a symbolic batch dimension when that gives the outputs of one
+    point at a time on a few probe points (the graph allows it: no shape constant pins the batch); otherwise it
+    is run one point per call.
+    """
     inp, dims = _graph_input(model)
     dtype = _NUMPY_DTYPES.get(inp.type.tensor_type.elem_type)
     if dtype is None:
         raise OnnxError(f"input {inp.name!r} has a non-float element type")
-    session = _session(model)
-    x = np.asarray(x).astype(dtype)
+
+    def batched(session: ort.InferenceSession) -> Callable[[np.ndarray], np.ndarray]:
+        def run(x: np.ndarray) -> np.ndarray:
+            x = np.asarray(x).astype(dtype).reshape(len(x), *dims[1:])
+            parts = [session.run(None, {inp.name: x[i:i + BATCH_ROWS]})[0].reshape(len(x[i:i + BATCH_ROWS]), -1)
+                     for i in range(0, len(x), BATCH_ROWS)]
+            return np.concatenate(parts).astype(np.float64) if parts else np.zeros((0, 0))
+        return run
+
     if dims[0] is None:
-        (y,) = session.run(None, {inp.name: x.reshape(len(x), *dims[1:])})
-        return np.asarray(y, dtype=np.float64).reshape(len(x), -1)
-    rows = [session.run(None, {inp.name: point.reshape(dims)})[0] for point in x]
-    return np.asarray(rows, dtype=np.float64).reshape(len(x), -1)
+        return batched(_session(model)), True
+    single = _session(model)
+
+    def one_by_one(x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x).astype(dtype)
+        rows = [single.run(None, {inp.name: point.reshape(dims)})[0] for point in x]
+        return np.asarray(rows, dtype=np.float64).reshape(len(x), -1)
+
+    if len(dims) == 1:
+        return one_by_one, False
+    probe = np.random.default_rng(0).uniform(-1.0, 1.0, size=(_PROBES, math.prod(dims[1:])))
+    expected = one_by_one(probe)
+    try:
+        run = batched(_session(_dynamic_batch(model)))
+        got = run(probe)
+    except Exception:  # onnxruntime refuses the batch: a Reshape or another node pins it
+        return one_by_one, False
+    scale = max(1.0, float(np.max(np.abs(expected))))
+    if got.shape != expected.shape or not np.max(np.abs(got - expected)) <= 1e-5 * scale:
+        return one_by_one, False
+    return run, True
 
 
-def _logits_model(model: onnx.ModelProto) -> onnx.ModelProto:
-    """The model with a final Softmax/LogSoftmax removed, so onnxruntime returns what the network computes."""
+def run_onnxruntime(model: onnx.ModelProto, x: np.ndarray) -> np.ndarray:
+    """Outputs of onnxruntime for points ``x`` (k, n); a fixed-batch graph is re-batched when it allows it."""
+    return _runner(model)[0](x)
+
+
+def _with_output(model: onnx.ModelProto, name: str) -> onnx.ModelProto:
+    """A copy of the model whose only output is the tensor ``name``, without the nodes it does not need."""
     graph = model.graph
-    last = [n for n in graph.node if graph.output and graph.output[0].name in n.output]
-    if not last or last[0].op_type not in ("Softmax", "LogSoftmax"):
+    if graph.output and graph.output[0].name == name:
         return model
+    elem = graph.output[0].type.tensor_type.elem_type if graph.output else TensorProto.FLOAT
     model = onnx.ModelProto.FromString(model.SerializeToString())
     graph = model.graph
-    node = next(n for n in graph.node if n.output[0] == graph.output[0].name)
-    elem = graph.output[0].type.tensor_type.elem_type or TensorProto.FLOAT
-    graph.node.remove(node)
+    needed, keep = {name}, []
+    for node in reversed(graph.node):
+        if needed.intersection(node.output):
+            keep.append(node)
+            needed.update(i for i in node.input if i)
+    del graph.node[:]
+    graph.node.extend(reversed(keep))
     del graph.output[:]
-    graph.output.append(helper.make_tensor_value_info(node.input[0], elem, None))
+    graph.output.append(helper.make_tensor_value_info(name, elem or TensorProto.FLOAT, None))
     return model
 
 
@@ -430,20 +613,29 @@ def check_against_onnxruntime(path: str | Path, net: Network, lower: np.ndarray,
                               points: int = 64, seed: int = 0, rtol: float = 1e-4) -> float:
     """Compare ``net`` with onnxruntime on the corners, centres and ``points`` random points of every box.
 
-    A final Softmax is left out on both sides. Returns the largest difference relative to the largest output
-    magnitude (at least 1); raises ``OnnxError`` when it exceeds ``rtol`` (the network must not be verified then).
+    onnxruntime is run up to the network's outputs, so a decision-preserving tail (Softmax, ...) is left out on
+    both sides. A graph that only takes one point per call is checked on a fixed, seeded sample of
+    ``MAX_UNBATCHED`` of those points. Returns the largest difference relative to the largest output magnitude
+    (at least 1); raises ``OnnxError`` when it exceeds ``rtol`` (the network must not be verified then).
     """
-    model = _logits_model(_read_model(path))
+    model = _read_model(path)
+    try:
+        model = _with_output(model, _extract(model)[1])
+    except OnnxError as exc:
+        raise OnnxError(f"{path}: {exc}") from None
     lower = np.atleast_2d(np.asarray(lower, dtype=np.float64))
     upper = np.atleast_2d(np.asarray(upper, dtype=np.float64))
     rng = np.random.default_rng(seed)
     u = rng.random((points, lower.shape[1]))
     x = np.concatenate([lower, upper, (lower + upper) / 2,
                         (lower[:, None, :] + (upper - lower)[:, None, :] * u).reshape(-1, lower.shape[1])])
+    run, batched = _runner(model)
+    if not batched and len(x) > MAX_UNBATCHED:
+        x = x[np.sort(rng.choice(len(x), MAX_UNBATCHED, replace=False))]
     inp, _ = _graph_input(model)
     x = x.astype(_NUMPY_DTYPES.get(inp.type.tensor_type.elem_type, np.float64)).astype(np.float64)
     expected = net.forward(x)
-    got = run_onnxruntime(model, x)
+    got = run(x)
     if got.shape != expected.shape:
         raise OnnxError(f"{path}: onnxruntime gives {got.shape[1]} outputs, the extracted network {net.output_size}")
     error = float(np.max(np.abs(got - expected)) / max(1.0, float(np.max(np.abs(expected)))))
@@ -455,8 +647,9 @@ def check_against_onnxruntime(path: str | Path, net: Network, lower: np.ndarray,
 
 def network_to_onnx(net: Network, input_name: str = "obs", output_name: str = "logits",
                     opset: int = 17, dtype: type = np.float32) -> onnx.ModelProto:
-    """An ONNX graph (Gemm and Relu nodes, dynamic batch axis) computing ``net``."""
+    """An ONNX graph (Gemm nodes, a Relu, Tanh or Sigmoid node between them; dynamic batch axis) computing ``net``."""
     elem = helper.np_dtype_to_tensor_dtype(np.dtype(dtype))
+    op_types = {kind: op for op, kind in _ACTIVATIONS.items()}
     nodes, inits, current = [], [], input_name
     last = len(net.weights) - 1
     for i, (w, b) in enumerate(zip(net.weights, net.biases)):
@@ -464,7 +657,8 @@ def network_to_onnx(net: Network, input_name: str = "obs", output_name: str = "l
         out = output_name if i == last else f"z{i}"
         nodes.append(helper.make_node("Gemm", [current, f"W{i}", f"b{i}"], [out], name=f"gemm{i}", transB=1))
         if i < last:
-            nodes.append(helper.make_node("Relu", [out], [f"h{i}"], name=f"relu{i}"))
+            kind = net.activations[i]
+            nodes.append(helper.make_node(op_types[kind], [out], [f"h{i}"], name=f"{kind}{i}"))
             current = f"h{i}"
     graph = helper.make_graph(
         nodes, "policy", [helper.make_tensor_value_info(input_name, elem, ["batch", net.input_size])],
@@ -475,25 +669,59 @@ def network_to_onnx(net: Network, input_name: str = "obs", output_name: str = "l
     return model
 
 
+def _logits_path(module: torch.nn.Module) -> tuple[torch.nn.Module, Callable[[torch.Tensor], torch.Tensor]]:
+    """The layers from observation to action scores, and the module's own computation of those scores.
+
+    A plain module is its own path. A stable-baselines3 ``ActorCriticPolicy`` (recognised by its attributes, so
+    the package need not be imported) holds an actor and a critic; its path is the actor's features extractor,
+    ``mlp_extractor.policy_net`` and ``action_net``, and the reference is the policy's own actor computation.
+    """
+    if not all(hasattr(module, a) for a in ("mlp_extractor", "action_net", "pi_features_extractor", "action_dist")):
+        return module, module
+    dist = type(module.action_dist).__name__
+    if dist != "CategoricalDistribution":
+        raise OnnxError(f"the stable-baselines3 policy has a {dist}; only a discrete action space "
+                        "(CategoricalDistribution, whose logits decide the action) can be exported")
+    shape = getattr(getattr(module, "observation_space", None), "shape", None)
+    if shape is None or len(shape) != 1:
+        raise OnnxError(f"the stable-baselines3 policy observes shape {shape}; only vector observations are supported")
+
+    def logits(obs: torch.Tensor) -> torch.Tensor:
+        features = module.extract_features(obs, module.pi_features_extractor)
+        return module.action_net(module.mlp_extractor.forward_actor(features))
+
+    actor = torch.nn.Sequential(module.pi_features_extractor, module.mlp_extractor.policy_net, module.action_net)
+    return actor, logits
+
+
 def export_onnx(module: torch.nn.Module, path: str | Path, input_size: int, input_name: str = "obs",
                 output_name: str = "logits", points: int = 256, seed: int = 0, rtol: float = 1e-4) -> Network:
-    """Write ``module`` (Linear and ReLU layers) as an obs -> logits ONNX graph, atomically, and check it.
+    """Write ``module`` as an obs -> logits ONNX graph, atomically, and check it; return the network written.
 
-    The written file is run with onnxruntime on ``points`` random observations in [-1, 1] and compared with the
-    module itself; a disagreement (e.g. a module with other layers) raises ``OnnxError`` and writes nothing.
+    ``module`` is a chain of Linear layers with ReLU, Tanh or Sigmoid between them, or a stable-baselines3
+    ``ActorCriticPolicy`` with discrete actions (its actor's logits are written; the critic is left out). The
+    written file is run with onnxruntime on ``points`` random observations in [-1, 1] and compared with the
+    module's own output; a disagreement (e.g. a ``forward`` that is not the chain of its layers) raises
+    ``OnnxError`` and writes nothing.
     """
-    net = Network.from_torch(module)
+    actor, reference = _logits_path(module)
+    try:
+        net = Network.from_torch(actor)
+    except ValueError as exc:
+        raise OnnxError(f"exporting to {path}: {exc}") from None
     if net.input_size != input_size:
         raise OnnxError(f"the module takes {net.input_size} inputs, not {input_size}")
     model = network_to_onnx(net, input_name, output_name)
     x = np.random.default_rng(seed).uniform(-1.0, 1.0, size=(points, input_size)).astype(np.float32)
-    param = next(iter(module.parameters()))
+    param = next(iter(actor.parameters()))
     with torch.no_grad():
-        expected = module(torch.from_numpy(x).to(dtype=param.dtype, device=param.device)).double().cpu().numpy()
+        expected = reference(torch.from_numpy(x).to(dtype=param.dtype, device=param.device)).double().cpu().numpy()
     got = run_onnxruntime(model, x)
-    error = float(np.max(np.abs(got - expected)) / max(1.0, float(np.max(np.abs(expected)))))
-    if got.shape != expected.shape or not error <= rtol:
+    error = (float(np.max(np.abs(got - expected)) / max(1.0, float(np.max(np.abs(expected)))))
+             if got.shape == expected.shape else math.inf)
+    if not error <= rtol:
         raise OnnxError(f"exporting to {path}: the ONNX graph disagrees with the module (max relative error "
-                        f"{error:.3g}); only alternating Linear and ReLU layers can be exported")
+                        f"{error:.3g}); only a chain of Linear layers with ReLU, Tanh or Sigmoid between them "
+                        "can be exported")
     atomic_write_bytes(path, model.SerializeToString())
     return net

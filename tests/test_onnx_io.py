@@ -6,6 +6,7 @@ import pytest
 import torch
 from onnx import TensorProto, helper, numpy_helper
 
+from crop_verify import onnx_io
 from crop_verify.network import Network, random_network
 from crop_verify.onnx_io import OnnxError, check_against_onnxruntime, export_onnx, load_onnx, run_onnxruntime
 
@@ -161,7 +162,7 @@ def test_inference_batch_norm_and_dropout(tmp_path):
     _agrees(_save(tmp_path, nodes, inits, ["batch", N_IN]), reference)
 
 
-@pytest.mark.parametrize("op", ["Tanh", "Sigmoid"])
+@pytest.mark.parametrize("op", ["Elu", "LeakyRelu"])
 def test_unsupported_op_names_op_and_node(tmp_path, op):
     nodes = [helper.make_node(op, ["x"], ["t"], name="squash"), helper.make_node("Gemm", ["t", "W"], ["y"])]
     path = _save(tmp_path, nodes, [_const("W", np.ones((N_IN, N_OUT)))], [1, N_IN])
@@ -239,10 +240,212 @@ def test_export_roundtrip_dynamic_batch(tmp_path):
     assert [p.name for p in tmp_path.joinpath("out").iterdir()] == ["policy.onnx"]
 
 
+class _Residual(torch.nn.Module):
+    """Linear and ReLU layers whose forward is not their chain."""
+
+    def __init__(self):
+        super().__init__()
+        self.a, self.act, self.b = torch.nn.Linear(N_IN, N_IN), torch.nn.ReLU(), torch.nn.Linear(N_IN, N_OUT)
+
+    def forward(self, x):
+        return self.b(self.act(self.a(x)) + x)
+
+
 def test_export_refuses_modules_it_cannot_represent(tmp_path):
-    module = torch.nn.Sequential(torch.nn.Linear(N_IN, 16), torch.nn.Tanh(), torch.nn.Linear(16, N_OUT))
+    torch.manual_seed(0)
     with pytest.raises(OnnxError, match="disagrees with the module"):
+        export_onnx(_Residual(), tmp_path / "p.onnx", N_IN)
+    module = torch.nn.Sequential(torch.nn.Linear(N_IN, 16), torch.nn.ELU(), torch.nn.Linear(16, N_OUT))
+    with pytest.raises(OnnxError, match=r"unsupported module '1' \(ELU\)"):
         export_onnx(module, tmp_path / "p.onnx", N_IN)
     assert not (tmp_path / "p.onnx").exists()
+    module = torch.nn.Sequential(torch.nn.Linear(N_IN, 16), torch.nn.Tanh(), torch.nn.Linear(16, N_OUT))
     with pytest.raises(OnnxError, match="takes 5 inputs"):
         export_onnx(module, tmp_path / "p.onnx", 7)
+
+
+def test_export_tanh_sigmoid_roundtrip(tmp_path):
+    torch.manual_seed(1)
+    module = torch.nn.Sequential(torch.nn.Linear(N_IN, 16), torch.nn.Tanh(), torch.nn.Linear(16, 8),
+                                 torch.nn.Sigmoid(), torch.nn.Linear(8, N_OUT))
+    path = tmp_path / "policy.onnx"
+    net = export_onnx(module, path, N_IN)
+    assert net.activations == ("tanh", "sigmoid") == load_onnx(path).activations
+    assert [n.op_type for n in onnx.load(str(path)).graph.node] == ["Gemm", "Tanh", "Gemm", "Sigmoid", "Gemm"]
+    with torch.no_grad():
+        expected = module(torch.tensor(_points(), dtype=torch.float32)).double().numpy()
+    np.testing.assert_allclose(load_onnx(path).forward(_points()), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_tanh_and_sigmoid_nodes_close_layers(tmp_path):
+    ref = random_network([N_IN, 8, 7, N_OUT], seed=11, activations=("tanh", "sigmoid"))
+    nodes, inits, cur = [], [], "x"
+    for i, (w, b) in enumerate(zip(ref.weights, ref.biases)):
+        inits += [_const(f"W{i}", w.T), _const(f"b{i}", b)]
+        nodes += [helper.make_node("MatMul", [cur, f"W{i}"], [f"m{i}"]),
+                  helper.make_node("Add", [f"m{i}", f"b{i}"], ["y" if i == 2 else f"a{i}"])]
+        if i < 2:
+            nodes.append(helper.make_node(("Tanh", "Sigmoid")[i], [f"a{i}"], [f"h{i}"]))
+            cur = f"h{i}"
+    net = _agrees(_save(tmp_path, nodes, inits, ["batch", N_IN]), ref.forward)
+    assert net.activations == ("tanh", "sigmoid")
+
+
+def test_a_layer_skipping_an_activation_is_refused(tmp_path):
+    w = _const("W", np.ones((N_IN, N_IN)))
+    first = [helper.make_node("MatMul", ["x", "W"], ["m"]), helper.make_node("Relu", ["m"], ["h"])]
+    for rest in ([helper.make_node("MatMul", ["x", "W"], ["y"])],
+                 [helper.make_node("Relu", ["m"], ["h2"]), helper.make_node("MatMul", ["h2", "W"], ["y"])]):
+        with pytest.raises(OnnxError, match="only a chain of layers"):
+            load_onnx(_save(tmp_path, first + rest, [w], [1, N_IN]))
+
+
+class _Head(torch.nn.Module):
+    """A Tanh body with one of the output heads exporters write after the logits."""
+
+    def __init__(self, head):
+        super().__init__()
+        self.body = torch.nn.Sequential(torch.nn.Linear(N_IN, 8), torch.nn.Tanh(), torch.nn.Linear(8, N_OUT))
+        self.head = head
+
+    def forward(self, x):
+        return self.head(self.body(x))
+
+
+HEADS = {
+    "distribution probs (SB3)": lambda z: torch.distributions.Categorical(logits=z, validate_args=False).probs,
+    "distribution log-probs": lambda z: torch.distributions.Categorical(logits=z, validate_args=False).logits,
+    "log_softmax then softmax": lambda z: torch.softmax(torch.log_softmax(z, -1), -1),
+    "softmax then clone": lambda z: torch.softmax(z, -1).clone(),
+}
+
+
+def _export_and_compare(tmp_path, head, **export):
+    torch.manual_seed(3)
+    module = _Head(head).eval()
+    path = tmp_path / "head.onnx"
+    torch.onnx.export(module, (torch.zeros(1, N_IN),), str(path), input_names=["obs"], **export)
+    net = load_onnx(path)
+    x = _points(200) * 3
+    with torch.no_grad():
+        logits = module.body(torch.tensor(x, dtype=torch.float32)).double().numpy()
+    np.testing.assert_allclose(net.forward(x), logits, rtol=1e-5, atol=1e-5)
+    full = run_onnxruntime(onnx.load(str(path)), x)
+    assert np.array_equal(full.argmax(1), net.forward(x).argmax(1))
+    assert check_against_onnxruntime(path, net, -3 * np.ones(N_IN), 3 * np.ones(N_IN), points=50) < 1e-4
+    return [n.op_type for n in onnx.load(str(path)).graph.node], net
+
+
+@pytest.mark.filterwarnings("ignore")
+@pytest.mark.parametrize("head", HEADS)
+def test_torch_exported_heads_are_dropped(tmp_path, head):
+    ops, net = _export_and_compare(tmp_path, HEADS[head], dynamo=False, dynamic_axes={"obs": {0: "batch"}})
+    assert net.activations == ("tanh",) and ops[:3] == ["Gemm", "Tanh", "Gemm"] and len(ops) > 3
+    if head == "distribution probs (SB3)":
+        assert ops[3:] == ["Constant", "ReduceLogSumExp", "Sub", "Softmax"]
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_torch_dynamo_export_softmax_identity(tmp_path):
+    pytest.importorskip("onnxscript")
+    ops, _ = _export_and_compare(tmp_path, HEADS["softmax then clone"], dynamo=True, optimize=False,
+                                 dynamic_shapes=({0: torch.export.Dim("batch")},))
+    assert ops[-2:] == ["Softmax", "Identity"]
+
+
+def _tail_graph(tmp_path, tail, extra_inits=(), opset=13):
+    ref, ws, bs = _mlp(seed=12)
+    nodes = [helper.make_node("Gemm", ["x", "W0", "b0"], ["z0"], transB=1), helper.make_node("Relu", ["z0"], ["h0"]),
+             helper.make_node("Gemm", ["h0", "W1", "b1"], ["z1"], transB=1), helper.make_node("Relu", ["z1"], ["h1"]),
+             helper.make_node("Gemm", ["h1", "W2", "b2"], ["logits"], transB=1), *tail]
+    inits = [_const(f"W{i}", w) for i, w in enumerate(ws)] + [_const(f"b{i}", b) for i, b in enumerate(bs)]
+    return ref, _save(tmp_path, nodes, inits + list(extra_inits), ["batch", N_IN], opset=opset)
+
+
+def test_handwritten_tails_in_any_order_are_dropped(tmp_path):
+    tail = [helper.make_node("Softmax", ["logits"], ["p"], axis=-1), helper.make_node("Identity", ["p"], ["p1"]),
+            helper.make_node("ReduceMax", ["p1"], ["mx"], axes=[1], keepdims=1),
+            helper.make_node("Sub", ["p1", "mx"], ["s"]), helper.make_node("Mul", ["s", "two"], ["s2"]),
+            helper.make_node("Add", ["half", "s2"], ["s3"]), helper.make_node("Flatten", ["s3"], ["f"]),
+            helper.make_node("LogSoftmax", ["f"], ["ls"], axis=1), helper.make_node("Identity", ["ls"], ["y"])]
+    ref, path = _tail_graph(tmp_path, tail, [_const("two", 2.0), _const("half", [[0.5]])])
+    net = load_onnx(path)
+    x = _points()
+    np.testing.assert_allclose(net.forward(x), ref.forward(x), rtol=1e-5, atol=1e-5)
+    assert np.array_equal(run_onnxruntime(onnx.load(str(path)), x).argmax(1), ref.forward(x).argmax(1))
+    assert check_against_onnxruntime(path, net, -np.ones(N_IN), np.ones(N_IN), points=20) < 1e-4
+
+
+def test_reduce_log_sum_exp_with_axes_input_opset18(tmp_path):
+    tail = [helper.make_node("ReduceLogSumExp", ["logits", "axes"], ["lse"], keepdims=0),
+            helper.make_node("Unsqueeze", ["lse", "axes"], ["lse1"]),
+            helper.make_node("Sub", ["logits", "lse1"], ["y"])]
+    ref, path = _tail_graph(tmp_path, tail, [_const("axes", [1], np.int64)], opset=18)
+    np.testing.assert_allclose(load_onnx(path).forward(_points()), ref.forward(_points()), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("tail, inits, message", [
+    ([helper.make_node("ReduceLogSumExp", ["logits"], ["lse"], axes=[1]),
+      helper.make_node("Sub", ["lse", "logits"], ["y"])], [], "unsupported op Sub on the output of node 'lse'"),
+    ([helper.make_node("Softmax", ["logits"], ["p"]), helper.make_node("Mul", ["p", "neg"], ["y"])],
+     [_const("neg", -1.0)], "unsupported op Mul"),
+    ([helper.make_node("Softmax", ["logits"], ["p"]), helper.make_node("Add", ["p", "vec"], ["y"])],
+     [_const("vec", np.arange(N_OUT))], "unsupported op Add"),
+    ([helper.make_node("ReduceMax", ["logits"], ["m"], axes=[0]), helper.make_node("Sub", ["logits", "m"], ["y"])],
+     [], "one value"),
+    ([helper.make_node("Softmax", ["logits"], ["p"], name="sm"), helper.make_node("Gemm", ["p", "Wx"], ["y"])],
+     [_const("Wx", np.ones((N_OUT, 2)))], "only a decision-preserving tail may follow"),
+    ([helper.make_node("ReduceLogSumExp", ["logits"], ["y"], axes=[1])], [], "one value per row"),
+])
+def test_tails_that_can_change_the_decision_are_refused(tmp_path, tail, inits, message):
+    _, path = _tail_graph(tmp_path, tail, inits)
+    with pytest.raises(OnnxError, match=message):
+        load_onnx(path)
+
+
+def _pinned_batch_graph(tmp_path):
+    """A fixed batch of 1 pinned by a Reshape to [1, N_IN]: onnxruntime cannot batch it."""
+    ref, ws, bs = _mlp(seed=13)
+    nodes = [helper.make_node("Reshape", ["x", "shape"], ["r"]),
+             helper.make_node("Gemm", ["r", "W0", "b0"], ["z0"], transB=1), helper.make_node("Relu", ["z0"], ["h0"]),
+             helper.make_node("Gemm", ["h0", "W1", "b1"], ["z1"], transB=1), helper.make_node("Relu", ["z1"], ["h1"]),
+             helper.make_node("Gemm", ["h1", "W2", "b2"], ["y"], transB=1)]
+    inits = [_const("shape", [1, N_IN], np.int64)]
+    inits += [_const(f"W{i}", w) for i, w in enumerate(ws)] + [_const(f"b{i}", b) for i, b in enumerate(bs)]
+    return ref, _save(tmp_path, nodes, inits, [1, 1, N_IN])
+
+
+def test_fixed_batch_graphs_run_batched_when_they_allow_it(tmp_path):
+    ref, path = _tail_graph(tmp_path, [helper.make_node("Softmax", ["logits"], ["y"])])
+    model = onnx.load(str(path))
+    model.graph.input[0].type.tensor_type.shape.dim[0].dim_value = 1
+    run, batched = onnx_io._runner(model)
+    assert batched
+    x = _points()
+    probs = run(x)
+    assert probs.shape == (len(x), N_OUT) and np.array_equal(probs.argmax(1), ref.forward(x).argmax(1))
+    ref, path = _pinned_batch_graph(tmp_path)
+    run, batched = onnx_io._runner(onnx.load(str(path)))
+    assert not batched
+    np.testing.assert_allclose(run(x), ref.forward(x), rtol=1e-5, atol=1e-5)
+
+
+def test_unbatchable_graphs_are_checked_on_a_bounded_sample(tmp_path, monkeypatch):
+    ref, path = _pinned_batch_graph(tmp_path)
+    calls = []
+    real = onnx_io._session
+
+    def counting(model):
+        session = real(model)
+        run = session.run
+        session_proxy = type("S", (), {"run": lambda self, *a: calls.append(1) or run(*a)})()
+        return session_proxy
+
+    monkeypatch.setattr(onnx_io, "_session", counting)
+    monkeypatch.setattr(onnx_io, "MAX_UNBATCHED", 30)
+    lower, upper = -np.ones((20, N_IN)), np.ones((20, N_IN))
+    assert check_against_onnxruntime(path, load_onnx(path), lower, upper, points=10) < 1e-4
+    assert len(calls) <= 30 + onnx_io._PROBES + 1
+    other = Network(ref.weights, (*ref.biases[:-1], ref.biases[-1] + 0.01))
+    with pytest.raises(OnnxError, match="disagrees with onnxruntime"):
+        check_against_onnxruntime(path, other, lower, upper, points=10)
