@@ -7,10 +7,11 @@ asserts (a conjunction), ``;`` comments, numbers in any decimal or scientific fo
 asserts may form a disjunction of boxes (e.g. ACAS Xu property 6): each box becomes one property with the same
 unsafe region. Anything else raises ``VnnlibError`` with one line naming the construct and its line.
 
-A region that is exactly the one of a forbidden-action set (``Property.region``) is read back as that set, argmax
-preferred where both decisions give the same region (two outputs, or every action forbidden), so JSON -> VNN-LIB ->
-JSON round-trips. The writer emits the same subset; it refuses constraints that compare anything other than one
-output with another output or a number, which this subset cannot state.
+A region that is exactly the one of a forbidden-action set (``Property.region``) is read back as that set (in the
+order of its clauses), argmax preferred where both decisions give the same region (two outputs, or every action
+forbidden, read as all actions in ascending order), so JSON -> VNN-LIB -> JSON round-trips. The writer emits the
+same subset; it refuses constraints that compare anything other than one output with another output or a number,
+which this subset cannot state, and writes an empty clause as ``(<= Y_0 Y_0)`` (read back as ``0 >= 0``).
 """
 
 from __future__ import annotations
