@@ -687,7 +687,9 @@ def _logits_path(module: torch.nn.Module) -> tuple[torch.nn.Module, Callable[[to
         raise OnnxError(f"the stable-baselines3 policy observes shape {shape}; only vector observations are supported")
 
     def logits(obs: torch.Tensor) -> torch.Tensor:
-        features = module.extract_features(obs, module.pi_features_extractor)
+        features = module.extract_features(obs)  # a pair (actor's, critic's) when the extractor is not shared
+        if isinstance(features, tuple):
+            features = features[0]
         return module.action_net(module.mlp_extractor.forward_actor(features))
 
     actor = torch.nn.Sequential(module.pi_features_extractor, module.mlp_extractor.policy_net, module.action_net)

@@ -89,3 +89,12 @@ def test_network_to_onnx_writes_each_activation(tmp_path):
     back = load_onnx(path)
     assert back.activations == net.activations
     np.testing.assert_allclose(back.forward(_x()), net.forward(_x()), rtol=1e-5, atol=1e-5)
+
+
+def test_verifier_refuses_non_relu_networks_in_one_line():
+    from crop_verify.properties import Property
+    from crop_verify.verify import verify_property
+
+    net = random_network(SIZES, activations=("tanh", "relu"))
+    with pytest.raises(ValueError, match="^certified bounds need ReLU activations, this network has tanh:[^\n]*$"):
+        verify_property(net, Property("p", (-1.0,) * 4, (1.0,) * 4, (0,)))

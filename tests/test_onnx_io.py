@@ -449,3 +449,38 @@ def test_unbatchable_graphs_are_checked_on_a_bounded_sample(tmp_path, monkeypatc
     other = Network(ref.weights, (*ref.biases[:-1], ref.biases[-1] + 0.01))
     with pytest.raises(OnnxError, match="disagrees with onnxruntime"):
         check_against_onnxruntime(path, other, lower, upper, points=10)
+
+
+def _sb3_policy(action_space, **kwargs):
+    pytest.importorskip("stable_baselines3")
+    import gymnasium as gym
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    torch.manual_seed(0)
+    space = gym.spaces.Box(-1.0, 1.0, shape=(23,), dtype=np.float32)
+    return ActorCriticPolicy(space, action_space, lambda _: 3e-4, **kwargs)
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"share_features_extractor": False, "net_arch": [16]}])
+def test_export_sb3_actor_critic_policy_writes_the_logits(tmp_path, kwargs):
+    import gymnasium as gym
+
+    policy = _sb3_policy(gym.spaces.Discrete(6), **kwargs)
+    path = tmp_path / "sb3.onnx"
+    net = export_onnx(policy, path, 23)
+    assert net.activations == ("tanh",) * (len(net.weights) - 1) and net.output_size == 6
+    obs = np.random.default_rng(0).uniform(-1, 1, size=(100, 23)).astype(np.float32)
+    with torch.no_grad():
+        dist = policy.get_distribution(torch.from_numpy(obs)).distribution
+    loaded = load_onnx(path)
+    assert np.array_equal(loaded.forward(obs).argmax(1), dist.logits.numpy().argmax(1))
+    shift = loaded.forward(obs) - dist.logits.double().numpy()  # SB3 normalises the logits by a per-row constant
+    np.testing.assert_allclose(shift - shift[:, :1], 0.0, atol=1e-5)
+
+
+def test_export_sb3_policy_with_continuous_actions_is_refused(tmp_path):
+    import gymnasium as gym
+
+    policy = _sb3_policy(gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32))
+    with pytest.raises(OnnxError, match="DiagGaussianDistribution; only a discrete action space"):
+        export_onnx(policy, tmp_path / "sb3.onnx", 23)
