@@ -177,10 +177,9 @@ class _Reader:
                 raise VnnlibError(f"line {e.line}: '({head})' needs at least one operand")
             parts = [self.dnf(a) for a in args]
             if head == "or":
-                return _capped([clause for part in parts for clause in part], e.line)
-            size = math.prod(len(p) for p in parts)
-            _capped(range(size), e.line)
-            return [[a for clause in combo for a in clause] for combo in itertools.product(*parts)]
+                _check_clauses(sum(len(p) for p in parts), e.line)
+                return [clause for part in parts for clause in part]
+            return _product(parts, e.line)
         if head in ("<=", ">="):
             if len(args) != 2:
                 raise VnnlibError(f"line {e.line}: {head!r} takes two operands, got {len(args)}")
@@ -240,12 +239,12 @@ class _Reader:
         return len(self.inputs), len(self.outputs)
 
     def boxes(self, n: int) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
-        combos = list(itertools.product(*self.input_dnfs))
-        _capped(combos, 0)
+        """The input boxes: the input asserts' conjunction, one box per clause of its disjunctive form."""
+        combos = _product(self.input_dnfs)
         out = []
         for b, combo in enumerate(combos):
             lower, upper = [-math.inf] * n, [math.inf] * n
-            for bound in itertools.chain.from_iterable(combo):
+            for bound in combo:
                 if bound.upper:
                     upper[bound.index] = min(upper[bound.index], bound.value)
                 else:
@@ -262,14 +261,13 @@ class _Reader:
         return out
 
     def region(self, m: int) -> OutputRegion:
+        """The unsafe outputs: the output asserts' conjunction in disjunctive form."""
         if not self.output_dnfs:
             raise VnnlibError("no assert constrains the outputs Y; the unsafe output region is missing")
-        combos = list(itertools.product(*self.output_dnfs))
-        _capped(combos, 0)
         clauses = []
-        for combo in combos:
+        for combo in _product(self.output_dnfs):
             clause = []
-            for row in itertools.chain.from_iterable(combo):
+            for row in combo:
                 coefficients = [0.0] * m
                 for j, c in row.coefficients.items():
                     coefficients[j] = c
@@ -278,11 +276,16 @@ class _Reader:
         return OutputRegion(tuple(clauses))
 
 
-def _capped(items: Sequence[Any], line: int) -> Sequence[Any]:
-    if len(items) > MAX_CLAUSES:
+def _check_clauses(count: int, line: int) -> None:
+    if count > MAX_CLAUSES:
         at = f"line {line}: " if line else ""
         raise VnnlibError(f"{at}the formula expands to more than {MAX_CLAUSES} clauses")
-    return items
+
+
+def _product(dnfs: Sequence[list[list[Any]]], line: int = 0) -> list[list[Any]]:
+    """The conjunction of disjunctive forms, in disjunctive form (one clause per choice of a clause from each)."""
+    _check_clauses(math.prod(len(d) for d in dnfs), line)
+    return [[a for clause in combo for a in clause] for combo in itertools.product(*dnfs)]
 
 
 def _canonical(region: OutputRegion) -> frozenset[frozenset[LinearConstraint]]:

@@ -36,7 +36,7 @@ def _region(*clauses) -> OutputRegion:
 
 
 def test_box_and_one_comparison_with_a_constant():
-    spec = _spec("; unsafe if Y_2 is large\n(assert (>= Y_2 3.5))  ; trailing comment\n")
+    spec = _spec("; unsafe if Y_2 is large\n(assert (>= Y_2 3.5))  ; trailing comment\n(check-sat)\n(get-model)\n")
     assert (spec.name, spec.input_size, spec.output_size) == ("q", 2, 3)
     (p,) = spec.properties
     assert p.name == "q" and p.lower == (0.0, -2.0) and p.upper == (1.0, 2.0)
@@ -126,6 +126,12 @@ def test_unsupported_constructs_are_one_line_errors(text, message):
 def test_every_input_bounded_on_both_sides(box, message):
     with pytest.raises(VnnlibError, match=message):
         _spec("(assert (>= Y_0 0))", box=box)
+
+
+def test_clause_count_is_capped():
+    with pytest.raises(VnnlibError, match="expands to more than 100000 clauses"):
+        _spec("(assert (or (>= Y_0 1) (>= Y_1 1)))\n" * 17)
+    assert len(_spec("(assert (or (>= Y_0 1) (>= Y_1 1)))\n" * 3).properties[0].unsafe.clauses) == 8
 
 
 def test_line_numbers_and_file_names(tmp_path):
