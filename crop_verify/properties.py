@@ -77,6 +77,7 @@ class OutputRegion:
 
     @property
     def num_outputs(self) -> int:
+        """The number of outputs ``m`` every constraint is over."""
         return next(len(k.coefficients) for clause in self.clauses for k in clause)
 
     def matrices(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
