@@ -2,14 +2,21 @@
 
 On every step with cost > 0, a property is generated from the state ``s_{t-1}`` and action ``a_{t-1}`` that led to
 it: the box ``[x_i - eps, x_i]`` for every input (clipped to the observation bounds), forbidding ``a_{t-1}``. It is
-compared with the episode buffer's properties that forbid the same action; two properties are *not similar* iff some
-input ``i`` has either interval inside ``psi`` and the Moore lower bound of ``|P_i - P'_i|`` (the gap between the
-intervals, 0 when they overlap) exceeds ``beta``. The new property is merged (minimum lower, maximum upper) into the
-first similar one, or else added. The buffer is emptied at the start of every episode; every buffer's final
-properties are kept in an archive with their provenance.
+compared with the episode buffer's candidates (``CropRule.match``):
 
-The paper's Algorithm 1, read literally, loops over the (initially empty) buffer and so never adds a property; this
-module implements the reading above: add unless a similar property exists.
+- ``"action"`` (the default): every property that forbids the same action;
+- ``"contains"``: Alg. 1 line 6 as written, only those properties forbidding the same action whose box contains
+  ``s_{t-1}``.
+
+Two properties are *not similar* iff some input ``i`` has either interval inside ``psi`` and the Moore lower bound of
+``|P_i - P'_i|`` (the gap between the intervals, 0 when they overlap) exceeds ``beta``. The new property is merged
+(minimum lower, maximum upper) into the first similar candidate, or else added. The buffer is emptied at the start of
+every episode; every buffer's final properties are kept in an archive with their provenance.
+
+The paper's Algorithm 1, read literally, loops over the (initially empty) candidates and so never adds a property;
+both readings add unless a similar candidate exists. With ``"contains"`` a candidate's box already holds ``s_{t-1}``,
+so a merge extends it by at most ``eps`` below the state and the similarity test rarely matters: boxes stay small
+and many more are kept. docs/training.md gives the measured difference and the protocol's choice.
 """
 
 from __future__ import annotations
@@ -23,10 +30,14 @@ import numpy as np
 
 from crop_verify.properties import Property, PropertySet
 
+MATCHES = ("action", "contains")
+"""The candidate rules: same forbidden action; same forbidden action and a box containing the state (Alg. 1 line 6)."""
+
 
 @dataclass(frozen=True)
 class CropRule:
-    """The generation and similarity parameters; ``psi_inputs`` are the inputs where ``psi`` applies (lidar)."""
+    """The generation and similarity parameters; ``psi_inputs`` are the inputs where ``psi`` applies (lidar);
+    ``match`` which buffer properties a new one is compared with (``MATCHES``, see the module docstring)."""
 
     low: tuple[float, ...]
     high: tuple[float, ...]
@@ -34,8 +45,11 @@ class CropRule:
     beta: float = 0.1
     psi: tuple[float, float] = (0.0, 0.09)
     psi_inputs: tuple[int, ...] = tuple(range(21))
+    match: str = "action"
 
     def __post_init__(self) -> None:
+        if self.match not in MATCHES:
+            raise ValueError(f"CROP: match must be one of {list(MATCHES)}, got {self.match!r}")
         if len(self.low) != len(self.high):
             raise ValueError(f"CROP: low has {len(self.low)} values, high has {len(self.high)}")
         if not self.eps >= 0 or not self.beta >= 0:
@@ -92,6 +106,9 @@ class CropBuffer:
         """Generate a property from ``(state, action)``, merge it or add it; return the index it landed at."""
         lower, upper = self.rule.generate(state)
         same = [j for j, a in enumerate(self.action) if a == action]
+        if self.rule.match == "contains":
+            x = np.asarray(state, dtype=np.float64)
+            same = [j for j in same if np.all(self.lower[j] <= x) and np.all(x <= self.upper[j])]
         if same:
             differs = self.rule.not_similar(lower, upper, np.stack([self.lower[j] for j in same]),
                                             np.stack([self.upper[j] for j in same]))

@@ -79,6 +79,19 @@ def test_buffer_merges_similar_properties_and_adds_different_ones():
     assert buf.action == [0, 2, 0]
 
 
+def test_contains_match_compares_only_with_boxes_that_hold_the_state():
+    by_action, as_written = CropBuffer(rule()), CropBuffer(rule(match="contains"))
+    for buf in (by_action, as_written):
+        buf.add(state(x10=0.05), 0, {})
+        buf.add(state(x10=0.06, x3=0.2), 0, {})  # similar to the first, but outside its box
+    assert len(by_action) == 1 and len(as_written) == 2
+    as_written.add(state(x10=0.055, x3=0.2), 0, {})  # inside the second box (x10 in 0.05..0.06, x3 in 0.19..0.2)
+    assert len(as_written) == 2 and as_written.provenance[1]["merges"] == 1
+    np.testing.assert_allclose(as_written.lower[1][[3, 10]], [0.19, 0.045])  # extended by eps below the state only
+    with pytest.raises(ValueError, match="match must be one of"):
+        rule(match="nearest")
+
+
 def test_the_first_property_is_added_to_an_empty_buffer():
     buf = CropBuffer(rule())
     buf.add(state(), 1, {})

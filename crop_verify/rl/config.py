@@ -13,6 +13,8 @@ from dataclasses import dataclass
 from typing import Any
 
 METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")
+CROP_MATCHES = ("action", "contains")
+"""``crop_match`` values, as ``crop.MATCHES`` (not imported: this module stays free of numpy)."""
 # The paper's cost thresholds for LPPO (Sec. IV): 5 in Fixed obstacles, 12 in Dynamic obstacles.
 COST_LIMITS = {"crop_verify/FixedObstacles-v0": 5.0, "crop_verify/DynamicObstacles-v0": 12.0}
 DEFAULT_COST_LIMIT = 5.0
@@ -58,6 +60,9 @@ class TrainConfig:
     crop_beta: float = 0.1
     crop_psi: tuple[float, float] = (0.0, 0.09)
     crop_psi_inputs: tuple[int, ...] = tuple(range(21))
+    # which buffer properties a new one is compared with: "action" (same forbidden action) or "contains" (also a box
+    # containing s_{t-1}, Alg. 1 line 6 as written); docs/training.md says which the protocol uses and why
+    crop_match: str = "action"
     monitor_violation: bool = False
     # LPPO: lambda >= 0, projected gradient ascent on (mean episode cost - cost_limit) once per rollout
     lagrange_init: float = 0.001
@@ -96,6 +101,8 @@ class TrainConfig:
             raise ConfigError(f"hidden must be a list of positive layer sizes, got {list(self.hidden)}")
         if len(self.crop_psi) != 2 or not self.crop_psi[0] <= self.crop_psi[1]:
             raise ConfigError(f"crop_psi must be an interval lo,hi with lo <= hi, got {list(self.crop_psi)}")
+        if self.crop_match not in CROP_MATCHES:
+            raise ConfigError(f"crop_match must be one of {', '.join(CROP_MATCHES)}, got {self.crop_match!r}")
         if any(not isinstance(i, int) or i < 0 for i in self.crop_psi_inputs):
             raise ConfigError(f"crop_psi_inputs must be input indices, got {list(self.crop_psi_inputs)}")
 

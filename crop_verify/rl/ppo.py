@@ -135,7 +135,7 @@ class Trainer:
         self.agent = Agent(self.obs_size, self.num_actions, c.hidden, cost_critic=c.method == "lppo")
         self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=c.learning_rate, eps=1e-5)
         rule = CropRule(tuple(obs_space.low.tolist()), tuple(obs_space.high.tolist()), c.crop_eps, c.crop_beta,
-                        tuple(c.crop_psi), tuple(c.crop_psi_inputs))
+                        tuple(c.crop_psi), tuple(c.crop_psi_inputs), c.crop_match)
         self.collector = CropCollector(rule, c.num_envs)
         self.penalty = make_penalty(c, self.num_actions, self.obs_size)
         self.lagrange = Lagrange(c.lagrange_init, c.lagrange_lr, c.resolved_cost_limit) if c.method == "lppo" else None
