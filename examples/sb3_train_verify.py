@@ -77,7 +77,7 @@ def verify(policy: Path, properties: str, time_limit: float, samples: int, seed:
 def main(argv: Sequence[str] | None = None) -> int:
     """Train, export, verify and evaluate; the exit status is 0 on success, 2 on bad input (one line)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="crop_verify/FixedObstacles-v0", help="environment id")
+    parser.add_argument("--env", default="crop_verify/FixedObstacles-v1", help="environment id")
     parser.add_argument("--steps", type=int, default=50_000, help="PPO environment steps")
     parser.add_argument("--activation", choices=ACTIVATIONS, default="tanh", help="hidden-layer activation")
     parser.add_argument("--seed", type=int, default=0)
