@@ -254,14 +254,19 @@ def evaluate(policy: Path, env: str, episodes: int, seed: int, props_path: Path 
 @click.option("--jobs", type=click.IntRange(min=1), default=None, help="Runs at once  [default: the CPU count]")
 @click.option("--out", "runs_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Runs directory  [default: runs/<name>]")
-def experiment(config_path: Path, jobs: int | None, runs_dir: Path | None) -> None:
+@click.option("--backend", type=click.Choice(("local", "ray")), default="local", show_default=True,
+              help="Where the runs execute: processes on this machine, or Ray tasks (pip install 'crop-verify[ray]').")
+@click.option("--address", default=None, help="The Ray cluster to join (e.g. auto, ray://head:10001)  "
+              "[default: a local Ray instance]")
+def experiment(config_path: Path, jobs: int | None, runs_dir: Path | None, backend: str, address: str | None) -> None:
     """Train, verify and evaluate every (method, env, seed) of CONFIG (docs/experiments.md); reruns resume."""
     from crop_verify.experiment import format_summary, load_config, run_experiment
 
     config = load_config(config_path)
     runs_dir = runs_dir or Path("runs") / config.name
-    command = f"crop-verify experiment {config_path} --out {runs_dir}" + (f" --jobs {jobs}" if jobs else "")
-    outcomes = run_experiment(config, runs_dir, jobs, command)
+    command = (f"crop-verify experiment {config_path} --out {runs_dir}" + (f" --jobs {jobs}" if jobs else "")
+               + (f" --backend {backend}" if backend != "local" else "") + (f" --address {address}" if address else ""))
+    outcomes = run_experiment(config, runs_dir, jobs, command, backend=backend, address=address)
     click.echo(format_summary(outcomes))
     if any(o.status == "failed" for o in outcomes):
         sys.exit(1)

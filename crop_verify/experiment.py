@@ -21,14 +21,15 @@ import threading
 import time
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
-from crop_verify.io import atomic_write_json, parse_json
+from crop_verify.backend import map_jobs
+from crop_verify.io import atomic_write_json, locked_dir, parse_json, remove_stale_tmp
+from crop_verify.progress import Progress
+from crop_verify.rl.config import ConfigError as TrainConfigError
+from crop_verify.rl.config import config_from_options, option_kinds
 from crop_verify.shipped import resolve_properties
 
 METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")
@@ -164,6 +165,8 @@ class ExperimentConfig:
             _require(method in self.methods, f"'method_options': {method!r} is not one of the experiment's methods")
             _check_options(options, f"method_options.{method}")
         object.__setattr__(self, "method_options", {m: dict(o) for m, o in self.method_options.items()})
+        for method in self.methods:
+            _check_train_options(self, method)
         _require(isinstance(self.verification, VerificationOptions), "'verification' must be a table")
         _require(isinstance(self.evaluation, EvaluationOptions), "'evaluation' must be a table")
 
@@ -171,6 +174,38 @@ class ExperimentConfig:
         out = asdict(self)
         out.update(methods=list(self.methods), envs=list(self.envs), seeds=list(self.seeds))
         return out
+
+    def options_of(self, method: str) -> dict[str, Scalar]:
+        """The trainer options of ``method``'s runs: ``train_options`` overridden by its ``method_options``."""
+        return {**self.train_options, **self.method_options.get(method, {})}
+
+
+def _check_train_options(config: ExperimentConfig, method: str) -> None:
+    """Validate ``method``'s trainer options as ``crop-verify train`` will (names, types, ranges), so that a typo
+    fails when the config is loaded, not in every run."""
+    kinds = option_kinds()
+    options = config.options_of(method)
+    where = f"method_options.{method}" if config.method_options.get(method) else "train_options"
+    unknown = sorted(set(options) - set(kinds))
+    _require(not unknown, f"'{where}': unknown trainer options {unknown} (crop-verify train --help lists them)")
+    values: dict[str, Any] = {}
+    for key, value in options.items():
+        kind = kinds[key][0]
+        if kind is bool:
+            _require(isinstance(value, bool), f"'{where}.{key}' must be true or false, got {value!r}")
+            values[key] = value
+            continue
+        try:
+            values[key] = str(value) if kind in (tuple, str) else kind(str(value))
+        except ValueError:
+            raise ConfigError(f"'{where}.{key}' must be {'an integer' if kind is int else 'a number'}, "
+                              f"got {value!r}") from None
+    if method == "lppo" and config.envs[0] in config.cost_limits:
+        values.setdefault("cost_limit", config.cost_limits[config.envs[0]])
+    try:
+        config_from_options(config.envs[0], method, config.steps, 0, values)
+    except TrainConfigError as exc:
+        raise ConfigError(f"'{where}': {exc}") from None
 
 
 def _table(data: Any, cls: type, where: str) -> Any:
@@ -219,8 +254,10 @@ def load_config(path: str | Path, check_files: bool = True) -> ExperimentConfig:
     try:
         config = config_from_dict(data)
         if check_files:
+            hardcoded = [(f"options of {m}: hardcoded", config.options_of(m)["hardcoded"]) for m in config.methods
+                         if "hardcoded" in config.options_of(m)]
             for where, file in (("verification.properties", config.verification.properties),
-                                ("evaluation.properties", config.evaluation.properties)):
+                                ("evaluation.properties", config.evaluation.properties), *hardcoded):
                 _require(resolve_properties(file, ConfigError).is_file(), f"'{where}': no such file {file!r}")
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
@@ -323,8 +360,17 @@ def derive_cost_limits(config: ExperimentConfig, runs: Sequence[Run]) -> dict[st
                     f"{CONVERGENCE_FRACTION:.0%} of updates) over seeds", "envs": envs}
 
 
+def output_ok(path: Path) -> bool:
+    """True when a post-training step's output is a readable JSON object; a truncated or corrupt one is not, so
+    its step is redone."""
+    try:
+        return isinstance(json.loads(path.read_text(encoding="utf-8")), dict)
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return False
+
+
 def is_complete(run: Run) -> bool:
-    return (run.dir / "done").exists() and all((run.dir / f).exists() for f in POST_STEPS.values())
+    return (run.dir / "done").exists() and all(output_ok(run.dir / f) for f in POST_STEPS.values())
 
 
 def _last_env_steps(metrics: Path) -> int:
@@ -355,7 +401,11 @@ def _add_seconds(run: Run, step: str, seconds: float) -> None:
     path = run.dir / TIMING_FILE
     if not run.dir.is_dir():
         return
-    timing = json.loads(path.read_text(encoding="utf-8")) if path.exists() else {}
+    try:
+        timing = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        timing = {}  # none yet, or corrupt: the times of this attempt on
+    timing = timing if isinstance(timing, dict) else {}
     timing[step] = timing.get(step, 0.0) + seconds
     atomic_write_json(path, timing)
 
@@ -370,12 +420,52 @@ def _keep_log(staged: Path, log: Path) -> Path:
     return log
 
 
+def _die_with_parent() -> Callable[[], None] | None:
+    """A ``preexec_fn`` that has the child killed (SIGTERM) when its parent dies, on Linux (prctl PR_SET_PDEATHSIG):
+    a SIGKILLed runner leaves no trainer behind to race its restart. None where prctl is missing."""
+    if not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl  # resolved here: the child only calls it
+    except (OSError, AttributeError):
+        return None
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(1, signal.SIGTERM, 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the parent died before the signal was armed
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return preexec
+
+
+def _stop_process(proc: subprocess.Popen) -> None:
+    """Terminate the process group of ``proc`` (its own, see ``_Runner._call``); kill it after 10 s."""
+    for sig, wait in ((signal.SIGTERM, 10), (signal.SIGKILL, None)):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            return
+        try:
+            proc.wait(timeout=wait)
+            return
+        except subprocess.TimeoutExpired:
+            continue
+
+
 class _Runner:
-    """Runs the steps of many runs in threads, each step a subprocess; stops them all on ``stop``."""
+    """Runs the steps of many runs in threads, each step a subprocess; stops them all on ``stop``.
+
+    Every step runs in its own process group (a Ctrl-C meant for the runner reaches it through the runner, which
+    stops the whole group) and dies with the runner (``_die_with_parent``). ``cwd`` is where steps run.
+    """
 
     def __init__(self, config: ExperimentConfig, experiment_file: Path, train_command: Sequence[str],
-                 post_command: Sequence[str], threads_per_job: int, on_steps: Callable[[Run, int], None]):
-        self.config, self.experiment_file = config, experiment_file
+                 post_command: Sequence[str], threads_per_job: int, on_steps: Callable[[Run, int], None],
+                 cwd: str | None = None):
+        self.config, self.experiment_file, self.cwd = config, experiment_file, cwd
         self.train_command, self.post_command = list(train_command), list(post_command)
         self.env = {**os.environ}
         for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
@@ -389,18 +479,15 @@ class _Runner:
         with log.open("a", encoding="utf-8") as out:
             out.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%S')} $ {subprocess.list2cmdline(command)}\n")
             out.flush()
-            proc = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=self.env)
+            proc = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=self.env, cwd=self.cwd,
+                                    start_new_session=True, preexec_fn=_die_with_parent())
             while True:
                 try:
                     rc = proc.wait(timeout=1.0)
                     break
                 except subprocess.TimeoutExpired:
                     if self.stop.is_set():
-                        proc.terminate()
-                        try:
-                            proc.wait(timeout=10)
-                        except subprocess.TimeoutExpired:
-                            proc.kill()
+                        _stop_process(proc)
                         out.write("# stopped by the runner\n")
                         return proc.wait()
                     if run is not None:
@@ -427,10 +514,15 @@ class _Runner:
                 why = f"exit status {rc}" if rc else "the trainer exited without writing 'done'"
                 return Outcome(run, "failed", "train", f"{why}; see {log}: {_log_tail(log)}", time.monotonic() - start)
         self.on_steps(run, self.config.steps)
+        remove_stale_tmp(run.dir)  # the trainer has finished; only this runner writes here now
         for step, file in POST_STEPS.items():
-            if (run.dir / file).exists():
-                continue
             log = run.dir / f"{step}.log"
+            if output_ok(run.dir / file):
+                continue
+            if (run.dir / file).exists():
+                (run.dir / file).replace(run.dir / f"{file}.corrupt")
+                with log.open("a", encoding="utf-8") as out:
+                    out.write(f"# {file} was unreadable; moved to {file}.corrupt and redone\n")
             began = time.monotonic()
             rc = self._call(self.post_command + [step, str(run.dir), str(self.experiment_file)], log)
             _add_seconds(run, step, time.monotonic() - began)
@@ -447,32 +539,52 @@ def _raise_interrupt(signum: int, frame: Any) -> None:
 
 
 def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | None = None,
-                   command: str = "", progress: bool = True, train_command: Sequence[str] = TRAIN_COMMAND,
-                   post_command: Sequence[str] = POST_COMMAND) -> list[Outcome]:
+                   command: str = "", progress: bool = True, train_command: Sequence[str] | None = None,
+                   post_command: Sequence[str] | None = None, backend: str = "local",
+                   address: str | None = None) -> list[Outcome]:
     """Train, verify and evaluate every run of ``config`` under ``runs_dir``, ``jobs`` at once (default: cores).
 
     Writes ``experiment.json`` (the config and ``command``) first and ``summary.json`` (the outcomes) last. LPPO runs
     of an env without a configured cost limit start after every other run: the penalty-based runs then set the
     limit (``derive_cost_limits``), recorded in ``cost_limits.json`` and reused when the experiment is resumed.
+    ``runs_dir`` is locked for the call: a second runner on it raises ``InUseError``.
+    ``backend`` ``ray`` runs each run as a Ray task (``address``: the cluster; see ``crop_verify.backend``) with the
+    same skip, resume and failure rules; ``jobs`` then caps the runs in flight (default: as many as Ray schedules).
     Ctrl-C or SIGTERM stops the running steps (their processes are terminated) and raises ``KeyboardInterrupt``.
     ``train_command`` and ``post_command`` replace the trainer and the post-training steps (tests use fakes).
     """
     began = time.monotonic()
     runs_dir = Path(runs_dir)
-    jobs = jobs or os.cpu_count() or 1
-    if jobs < 1:
+    if jobs is not None and jobs < 1:
         raise ValueError(f"jobs must be positive, got {jobs}")
-    experiment_file = runs_dir / EXPERIMENT_FILE
-    if experiment_file.exists() and read_experiment(experiment_file)[0] != config:
-        raise ConfigError(f"{runs_dir} holds runs of a different config; choose another --out")
-    atomic_write_json(experiment_file, {"format": "crop-verify/experiment", "version": 1, "command": command,
-                                        "cwd": os.getcwd(), "config": config.to_dict()})
-    runs = plan_runs(config, runs_dir)
+    if backend == "local":
+        jobs = jobs or os.cpu_count() or 1
+    with locked_dir(runs_dir, "experiment runner"):
+        remove_stale_tmp(runs_dir)
+        experiment_file = runs_dir / EXPERIMENT_FILE
+        if experiment_file.exists() and read_experiment(experiment_file)[0] != config:
+            raise ConfigError(f"{runs_dir} holds runs of a different config; choose another --out")
+        atomic_write_json(experiment_file, {"format": "crop-verify/experiment", "version": 1, "command": command,
+                                            "cwd": os.getcwd(), "config": config.to_dict()})
+        runs = plan_runs(config, runs_dir)
+        with Progress(len(runs) * config.steps, config.name, "step", unit_scale=True, enabled=progress) as bar:
+            outcomes = _run_all(config, runs, runs_dir, experiment_file, bar, progress, jobs, backend, address,
+                                train_command, post_command)
+        atomic_write_json(runs_dir / SUMMARY_FILE, {"jobs": jobs, "backend": backend,
+                                                    "wall_seconds": time.monotonic() - began,
+                                                    "outcomes": [o.to_dict() for o in outcomes]})
+    return outcomes
+
+
+def _run_all(config: ExperimentConfig, runs: list[Run], runs_dir: Path, experiment_file: Path, bar: Progress,
+             progress: bool, jobs: int | None, backend: str, address: str | None,
+             train_command: Sequence[str] | None, post_command: Sequence[str] | None) -> list[Outcome]:
+    """Every run through ``map_jobs``: the penalty-based ones first when LPPO's cost limits derive from them."""
     done_steps: dict[Run, int] = {}
     lock = threading.Lock()
-    bar = tqdm(total=len(runs) * config.steps, unit="step", unit_scale=True, disable=not progress,
-               desc=config.name, dynamic_ncols=True)
     counts = {"complete": 0, "skipped": 0, "failed": 0}
+    local = backend == "local"
+    threads = max(1, (os.cpu_count() or 1) // jobs) if local and jobs else 1
 
     def on_steps(run: Run, steps: int) -> None:
         with lock:
@@ -480,49 +592,72 @@ def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | N
             bar.update(steps - done_steps.get(run, 0))
             done_steps[run] = steps
 
-    runner = _Runner(config, experiment_file, train_command, post_command,
-                     max(1, (os.cpu_count() or 1) // jobs), on_steps)
+    runner = _Runner(config, experiment_file, train_command or TRAIN_COMMAND, post_command or POST_COMMAND,
+                     threads, on_steps)
 
-    def work(run: Run) -> Outcome:
-        outcome = runner.execute(run)
-        if runner.stop.is_set():
-            return outcome
-        on_steps(run, config.steps)
+    def executor() -> Callable[[Run], Outcome]:
+        if local:
+            return runner.execute
+        # a Ray task carries plain data only and builds its runner on the worker (its python, its environment)
+        return _RemoteRuns(config, experiment_file.resolve(), train_command, post_command, os.getcwd(),
+                           dict(runner.cost_limits)).execute
+
+    def failed(run: Run, exc: BaseException) -> Outcome:
+        return Outcome(run, "failed", "backend", f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]}")
+
+    def record(outcome: Outcome) -> Outcome:
+        on_steps(outcome.run, config.steps)
         with lock:
             counts[outcome.status] += 1
-            bar.set_postfix(counts, refresh=True)
+            bar.set_postfix(counts)
             if progress and outcome.status == "failed":
-                bar.write(f"failed: {run.label} ({outcome.stage}): {outcome.message}", file=sys.stderr)
+                bar.write(f"failed: {outcome.run.label} ({outcome.stage}): {outcome.message}")
         return outcome
+
+    def each(batch: list[Run]) -> list[Outcome]:
+        return [record(o) for o in map_jobs(executor(), batch, backend, address, jobs, on_error=failed,
+                                            on_stop=runner.stop.set, num_cpus=threads)]
 
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
-    pool = ThreadPoolExecutor(max_workers=jobs)
     derived = [r for r in runs if r.method == "lppo" and r.env not in config.cost_limits]
     try:
-        outcomes = list(pool.map(work, [r for r in runs if r not in derived]))
+        outcomes = each([r for r in runs if r not in derived])
         if derived:
             limits_file = runs_dir / COST_LIMITS_FILE
-            record = derive_cost_limits(config, runs)
+            record_ = derive_cost_limits(config, runs)
             if limits_file.exists():  # limits already given to lppo runs stay as recorded
                 old = parse_json(limits_file.read_text(encoding="utf-8"), limits_file, ConfigError)
-                record["envs"].update(old.get("envs", {}))
-            atomic_write_json(limits_file, record)
-            runner.cost_limits = {env: float(v["limit"]) for env, v in record["envs"].items()}
-            outcomes += list(pool.map(work, derived))
-        outcomes.sort(key=lambda o: runs.index(o.run))
-    except KeyboardInterrupt:
-        runner.stop.set()
-        pool.shutdown(wait=True, cancel_futures=True)
-        raise
+                record_["envs"].update(old.get("envs", {}))
+            atomic_write_json(limits_file, record_)
+            runner.cost_limits = {env: float(v["limit"]) for env, v in record_["envs"].items()}
+            outcomes += each(derived)
     finally:
-        pool.shutdown(wait=True)
-        bar.close()
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
-    atomic_write_json(runs_dir / SUMMARY_FILE, {"jobs": jobs, "wall_seconds": time.monotonic() - began,
-                                                "outcomes": [o.to_dict() for o in outcomes]})
-    return outcomes
+    return sorted(outcomes, key=lambda o: runs.index(o.run))
+
+
+@dataclass(frozen=True)
+class _RemoteRuns:
+    """What a Ray task needs to execute one run: plain, picklable data; the runner is built on the worker, so its
+    commands use the worker's python and environment. Paths are absolute (a file system shared by every node)."""
+
+    config: ExperimentConfig
+    experiment_file: Path
+    train_command: Sequence[str] | None
+    post_command: Sequence[str] | None
+    cwd: str
+    cost_limits: dict[str, float] = field(default_factory=dict)
+
+    def execute(self, run: Run) -> Outcome:
+        runner = _Runner(self.config, self.experiment_file, self.train_command or TRAIN_COMMAND,
+                         self.post_command or POST_COMMAND, 1, lambda r, steps: None,
+                         self.cwd if os.path.isdir(self.cwd) else None)
+        runner.cost_limits = dict(self.cost_limits)
+        remote = Run(run.method, run.env, run.seed, Path(self.cwd, run.dir) if not run.dir.is_absolute() else run.dir)
+        outcome = runner.execute(remote)
+        return Outcome(run, outcome.status, outcome.stage, outcome.message, outcome.seconds)
 
 
 def format_summary(outcomes: Sequence[Outcome]) -> str:

@@ -142,8 +142,8 @@ def test_load_config_names_the_file(tmp_path):
 
 
 def test_train_args_carry_cost_limit_and_options():
-    config = _config(train_options={"num_envs": 4, "deterministic": True, "quiet": False},
-                     method_options={"ppo_crop": {"beta": 0.1}})
+    config = _config(train_options={"num_envs": 4, "anneal_lr": True, "clip_vloss": False},
+                     method_options={"ppo_crop": {"crop_beta": 0.1}})
     crop, lppo = plan_runs(config, "R")[:2]
     assert (crop.method, lppo.method) == ("ppo_crop", "lppo")
     args = train_args(config, lppo, resume=True)
@@ -151,9 +151,10 @@ def test_train_args_carry_cost_limit_and_options():
                          "--seed", "0", "--out", str(Path("R/FixedObstacles-v0/lppo/seed0"))]
     assert args[args.index("--cost-limit") + 1] == "5"
     assert args[args.index("--num-envs") + 1] == "4"
-    assert args[-1] == "--resume" and "--deterministic" in args and "--quiet" not in args and "--beta" not in args
+    assert args[-1] == "--resume" and "--anneal-lr" in args and "--no-clip-vloss" in args
+    assert "--clip-vloss" not in args and "--crop-beta" not in args
     args = train_args(config, crop, resume=False)
-    assert "--cost-limit" not in args and "--resume" not in args and args[-2:] == ["--beta", "0.1"]
+    assert "--cost-limit" not in args and "--resume" not in args and args[-2:] == ["--crop-beta", "0.1"]
 
 
 def test_runs_complete_then_skip(tmp_path, fakes):
@@ -347,3 +348,133 @@ def test_lppo_without_a_finished_penalty_run_fails_with_a_reason(tmp_path, fakes
     outcomes = run(_config(methods=["ppo_cost", "lppo"], cost_limits={}, seeds=1), tmp_path / "runs", jobs=1)
     assert [o.status for o in outcomes] == ["failed", "failed"]
     assert "no cost limit" in outcomes[1].message
+
+
+@pytest.mark.parametrize("override, message", [
+    ({"train_options": {"num_env": 4}}, "'train_options': unknown trainer options ['num_env']"),
+    ({"train_options": {"num_envs": "four"}}, "'train_options.num_envs' must be an integer, got 'four'"),
+    ({"train_options": {"anneal_lr": 1}}, "'train_options.anneal_lr' must be true or false"),
+    ({"train_options": {"gamma": 2.0}}, "'train_options': gamma must be in [0.0, 1.0]"),
+    ({"train_options": {"seed": 3}}, "unknown trainer options ['seed']"),  # the runner sets it per run
+    ({"method_options": {"ppo_crop": {"crop_bta": 0.1}}}, "'method_options.ppo_crop': unknown trainer options"),
+])
+def test_trainer_option_typos_are_rejected_when_the_config_loads(tmp_path, override, message):
+    with pytest.raises(ConfigError) as err:
+        _config(**override)
+    assert message in str(err.value) and "\n" not in str(err.value)
+    toml = tmp_path / "typo.toml"
+    toml.write_text('name = "t"\nmethods = ["ppo"]\nenvs = ["crop_verify/FixedObstacles-v0"]\nseeds = 1\n'
+                    'steps = 10\n[train_options]\nlearning_rat = 0.001\n')
+    with pytest.raises(ConfigError, match=r"typo.toml: 'train_options': unknown trainer options \['learning_rat'\]"):
+        load_config(toml)
+
+
+def test_a_second_runner_on_one_runs_dir_is_refused(tmp_path, fakes, capfd):
+    from crop_verify import cli as cli_module
+    from crop_verify.io import InUseError, locked_dir
+
+    run, logged = fakes
+    with locked_dir(tmp_path / "runs", "experiment runner"):
+        with pytest.raises(InUseError, match="in use by another experiment runner"):
+            run(_config(), tmp_path / "runs")
+        config = tmp_path / "c.json"
+        config.write_text(json.dumps(_config().to_dict() | {"verification": {}, "evaluation": {}}))
+        with pytest.raises(SystemExit) as exc:
+            cli_module.main(["experiment", str(config), "--out", str(tmp_path / "runs")])
+        err = capfd.readouterr().err
+        assert exc.value.code == 2 and err.count("\n") == 1 and "in use by another experiment runner" in err
+    assert logged() == [] and not (tmp_path / "runs/experiment.json").exists()
+    assert [o.status for o in run(_config(), tmp_path / "runs")] == ["complete"] * 4  # free again
+
+
+def _alive(pid: int) -> bool:
+    """True while ``pid`` runs (a zombie nobody reaped yet counts as dead)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ("Z", "X")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's prctl")
+def test_a_sigkilled_runner_takes_its_trainers_with_it(tmp_path, fakes):
+    run, logged = fakes
+    trainer, post = tmp_path / "fake_train.py", tmp_path / "fake_post.py"
+    pid_file = tmp_path / "trainer.pid"
+    script = (f"import sys; from crop_verify.experiment import config_from_dict, run_experiment\n"
+              f"config = config_from_dict({{'name': 't', 'methods': ['ppo_crop'], "
+              f"'envs': ['crop_verify/FixedObstacles-v0'], 'seeds': [0], 'steps': 100}})\n"
+              f"run_experiment(config, {str(tmp_path / 'runs')!r}, progress=False, "
+              f"train_command=[sys.executable, {str(trainer)!r}], post_command=[sys.executable, {str(post)!r}])\n")
+    runner = subprocess.Popen([sys.executable, "-c", script], cwd=REPO,
+                              env={**os.environ, "FAKE_SLOW": str(pid_file)})
+    deadline = time.monotonic() + 30
+    while not pid_file.exists() or not pid_file.read_text():
+        assert time.monotonic() < deadline and runner.poll() is None
+        time.sleep(0.05)
+    child = int(pid_file.read_text())
+    assert os.getpgid(child) == child != os.getpgid(runner.pid)  # the trainer leads its own process group
+    runner.kill()
+    runner.wait(timeout=30)
+    deadline = time.monotonic() + 10
+    while _alive(child):
+        assert time.monotonic() < deadline, "the trainer outlived its SIGKILLed runner"
+        time.sleep(0.05)
+    [outcome] = run(config_from_dict({"name": "t", "methods": ["ppo_crop"], "envs": ["crop_verify/FixedObstacles-v0"],
+                                      "seeds": [0], "steps": 100}), tmp_path / "runs")
+    assert outcome.status == "complete" and logged()[-1][-1] == "--resume"
+
+
+def test_corrupt_outputs_are_redone_and_stale_temporaries_removed(tmp_path, fakes):
+    run, logged = fakes
+    config = _config(methods=["ppo_crop"], seeds=[0])
+    [first] = run(config, tmp_path / "runs")
+    verification = first.run.dir / "verification.json"
+    verification.write_text('{"format": "crop-verify/res')  # truncated
+    (first.run.dir / "timing.json").write_text("{")
+    stale = [first.run.dir / ".verification.json.abc123.tmp", tmp_path / "runs/.summary.json.x1.tmp"]
+    for path in stale:
+        path.write_text("half")
+    [again] = run(config, tmp_path / "runs")
+    assert again.status == "complete" and json.loads(verification.read_text()) == {"step": "verify"}
+    assert (first.run.dir / "verification.json.corrupt").read_text().startswith('{"format"')
+    assert "verification.json was unreadable" in (first.run.dir / "verify.log").read_text()
+    assert not any(p.exists() for p in stale) and len(logged()) == 1  # trained once, not again
+    [skipped] = run(config, tmp_path / "runs")
+    assert skipped.status == "skipped"
+
+
+def test_unknown_backend_is_one_line(tmp_path, fakes):
+    from crop_verify.backend import BackendError
+
+    run, _ = fakes
+    with pytest.raises(BackendError, match="unknown backend 'slurm'"):
+        run(_config(), tmp_path / "runs", backend="slurm")
+
+
+@pytest.mark.slow
+def test_ray_backend_has_the_local_pools_semantics(tmp_path, fakes, monkeypatch):
+    ray = pytest.importorskip("ray")
+    run, logged = fakes
+    monkeypatch.setenv("FAKE_FAIL_SEED", "1")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        monkeypatch.chdir(tmp_path)  # relative run dirs are resolved against the driver's cwd on the workers
+        outcomes = run(_config(), Path("runs"), backend="ray")
+        assert [(o.run.label, o.status) for o in outcomes] == [
+            ("ppo_crop/FixedObstacles-v0/seed0", "complete"), ("lppo/FixedObstacles-v0/seed0", "complete"),
+            ("ppo_crop/FixedObstacles-v0/seed1", "failed"), ("lppo/FixedObstacles-v0/seed1", "failed")]
+        assert "exit status 3" in outcomes[2].message and outcomes[0].run.dir == Path("runs/FixedObstacles-v0/"
+                                                                                      "ppo_crop/seed0")
+        assert (tmp_path / "runs/FixedObstacles-v0/ppo_crop/seed0/verification.json").exists()
+    finally:
+        ray.shutdown()  # its workers keep the environment they started with
+    monkeypatch.delenv("FAKE_FAIL_SEED")
+    with monkeypatch.context() as m:
+        m.chdir(tmp_path)
+        again = run(_config(), Path("runs"), backend="ray", jobs=1)  # starts and stops a local instance itself
+        assert not ray.is_initialized()
+        assert [o.status for o in again] == ["skipped", "skipped", "complete", "complete"]
+        assert [call[-1] for call in logged()[-2:]] == ["--resume", "--resume"]  # the failed runs resumed
+        summary = json.loads((tmp_path / "runs/summary.json").read_text())
+        assert summary["backend"] == "ray" and len(summary["outcomes"]) == 4
