@@ -19,6 +19,7 @@ from crop_verify.properties import (
 )
 
 HARDCODED = Path(__file__).resolve().parents[1] / "properties" / "hardcoded.json"
+PRIOR_WORK = Path(__file__).resolve().parents[1] / "properties" / "prior_work.json"
 
 
 def _doc(**prop_changes):
@@ -124,8 +125,25 @@ def test_save_load_roundtrip(tmp_path_factory, bounds, action, decision):
     assert load_properties(path) == props
 
 
-def test_hardcoded_set():
+def test_hardcoded_set_reaches_visited_states_and_forbids_moving_towards_the_obstacle():
     props = load_properties(HARDCODED)
+    assert [p.name for p in props] == [p.name for p in load_properties(PRIOR_WORK)]
+    close = {"P_forward": [10], "P_right": [6], "P_left": [14], "P_forward_right": [7], "P_forward_left": [13],
+             "P_back": [0, 20], "P_back_right": [3], "P_back_left": [17]}
+    towards = {"P_forward": (0, 1, 2), "P_right": (0, 2), "P_left": (0, 1), "P_forward_right": (0, 2),
+               "P_forward_left": (0, 1)}
+    for p in props:
+        lower, upper = np.array(p.lower[:21]), np.array(p.upper[:21])
+        assert p.forbidden_actions == towards.get(p.name, (5,)) and p.source == "hardcoded"
+        assert set(np.flatnonzero(upper <= 0.06)) == set(close[p.name]), p.name
+        free = {(k + d) % 21 for k in close[p.name] for d in range(-2, 3)}
+        assert set(np.flatnonzero(lower == 0.0)) == free, p.name
+        assert np.all(lower[sorted(set(range(21)) - free)] == 0.15)  # "far": 0.53 m, reached in these arenas
+        assert (p.lower[21:], p.upper[21:]) == ((0.0, -1.0), (1.0, 1.0))
+
+
+def test_prior_work_set():
+    props = load_properties(PRIOR_WORK)
     assert props.input_size == 23 and props.num_actions == 6
     assert props.action_names == ("forward", "forward_left", "forward_right", "rotate_left", "rotate_right", "stop")
     names = [p.name for p in props]
@@ -147,8 +165,8 @@ def test_hardcoded_set():
         assert np.all(lower[:21][(upper[:21] == 1.0)] == 0.95)
 
 
-def test_contact_set_frees_exactly_the_far_rays_of_the_hardcoded_set():
-    hard, contact = load_properties("properties/hardcoded.json"), load_properties("properties/contact.json")
+def test_contact_set_frees_exactly_the_far_rays_of_the_prior_work_set():
+    hard, contact = load_properties(PRIOR_WORK), load_properties("properties/contact.json")
     assert [p.name for p in hard] == [p.name for p in contact]
     for h, c in zip(hard, contact):
         assert h.forbidden_actions == c.forbidden_actions
