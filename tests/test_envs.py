@@ -268,7 +268,7 @@ def test_v0_is_unchanged_and_v1_has_its_own_arena_actions_and_friction():
         env = gym.make(env_id).unwrapped
         assert env.layout.size == ARENA_SIZE and env.actions == ACTIONS and env.friction == 0.0
         assert env.goal_range == (1.0, 3.0)
-    assert [ENV_IDS[i][1] for i in V1_IDS] == [300, 300, 400]
+    assert [ENV_IDS[i][1] for i in V1_IDS] == [250, 250, 400]
     for env_id in V1_IDS:
         env = gym.make(env_id).unwrapped
         assert env.layout.size == 6.0 and env.actions == ACTIONS_V1 and env.friction == 1.0

@@ -26,8 +26,8 @@ ENV_IDS = {
     "crop_verify/FixedObstacles-v0": ("fixed", 300),
     "crop_verify/DynamicObstacles-v0": ("dynamic", 300),
     "crop_verify/Evaluation-v0": ("evaluation", 400),
-    "crop_verify/FixedObstacles-v1": ("fixed_v1", 300),
-    "crop_verify/DynamicObstacles-v1": ("dynamic_v1", 300),
+    "crop_verify/FixedObstacles-v1": ("fixed_v1", 250),
+    "crop_verify/DynamicObstacles-v1": ("dynamic_v1", 250),
     "crop_verify/Evaluation-v1": ("evaluation_v1", 400),
 }
 """Registered id -> (layout name, max_episode_steps)."""
