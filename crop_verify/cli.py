@@ -19,7 +19,7 @@ import click
 from crop_verify import __version__
 from crop_verify.export import FORMATS as EXPORT_FORMATS
 from crop_verify.export import describe, export_properties, find_property, load_source, summarise
-from crop_verify.io import atomic_write_json
+from crop_verify.io import atomic_write_json, atomic_write_text
 from crop_verify.properties import Property, PropertySet, load_property_file
 from crop_verify.rl.config import METHODS, TrainConfig, config_from_options, option_kinds
 from crop_verify.shipped import property_set_path, property_sets
@@ -333,6 +333,58 @@ def properties_show(source: Path, plot_path: Path | None, name: str | None) -> N
 
             save_figure(polar_property(prop, props), plot_path)
             click.echo(f"{plot_path}: {prop.name}")
+
+@cli.group()
+def vnncomp() -> None:
+    """Answer VNN-COMP instances (onnx, vnnlib, timeout) as sat, unsat or timeout, one or a whole list."""
+
+
+@vnncomp.command("run")
+@click.argument("model", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("spec", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--timeout", type=click.FloatRange(min=0, min_open=True), required=True, help="Seconds in all.")
+@click.option("--result", "result_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Write the competition's result file here.")
+def vnncomp_run(model: Path, spec: Path, timeout: float, result_path: Path | None) -> None:
+    """Answer one instance: the answer word on the first line of stdout, then a confirmed counterexample."""
+    for path in (model, spec):
+        if not path.is_file():
+            raise ValueError(f"{path}: no such file")
+    from crop_verify.vnncomp import solve
+
+    answer = solve(model, spec, timeout)
+    click.echo(answer.text(), nl=False)
+    click.echo(f"{answer.result} in {answer.seconds:.2f} s ({answer.how})", err=True)
+    if result_path is not None:
+        atomic_write_text(result_path, answer.text())
+
+
+@vnncomp.command("batch")
+@click.argument("instances", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--reference", type=click.Path(dir_okay=False, path_type=Path),
+              help="Published answers (onnx, vnnlib, answer columns) to count wrong answers against.")
+@click.option("--out", "out_path", type=click.Path(dir_okay=False, path_type=Path), default=Path("vnncomp.csv"),
+              show_default=True, help="Results CSV, written after every instance; a rerun resumes from it.")
+def vnncomp_batch(instances: Path, reference: Path | None, out_path: Path) -> None:
+    """Answer every instance of the list INSTANCES (onnx,vnnlib,timeout; paths relative to its folder)."""
+    from crop_verify.progress import Progress
+    from crop_verify.vnncomp import read_instances, read_reference, run_batch, summary
+
+    todo = read_instances(instances)
+    known = read_reference(reference) if reference is not None else {}
+    bar = Progress(len(todo), "vnncomp", "instances")
+
+    def on_result(row: dict[str, str]) -> None:
+        mark = " WRONG" if row["wrong"] else ""
+        bar.write(f"{row['onnx']} {row['vnnlib']}: {row['result']} {float(row['seconds']):.2f} s{mark}")
+        bar.update(1)
+
+    try:
+        rows = run_batch(todo, out_path, known, on_result)
+    finally:
+        bar.close()
+    click.echo(summary(rows, known))
+
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of the ``crop-verify`` console script and of ``python -m crop_verify``."""

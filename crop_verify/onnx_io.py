@@ -584,6 +584,12 @@ def _runner(model: onnx.ModelProto) -> tuple[Callable[[np.ndarray], np.ndarray],
     return run, True
 
 
+def onnx_runner(path: str | Path) -> Callable[[np.ndarray], np.ndarray]:
+    """A function from points (k, n) to the outputs (k, m) of the whole model at ``path``, run by onnxruntime
+    (as a competition checks a counterexample: every node, its own input type)."""
+    return _runner(_read_model(path))[0]
+
+
 def run_onnxruntime(model: onnx.ModelProto, x: np.ndarray) -> np.ndarray:
     """Outputs of onnxruntime for points ``x`` (k, n); a fixed-batch graph is re-batched when it allows it."""
     return _runner(model)[0](x)

@@ -1,0 +1,268 @@
+"""VNN-COMP instances: one (onnx, vnnlib, timeout) answered as ``sat``, ``unsat`` or ``timeout``, and batches.
+
+``sat`` comes with a counterexample that onnxruntime has confirmed on the model as given (float32 input inside
+the box, outputs in the unsafe region); ``unsat`` only when the certified violation is exactly 0 on every input
+box. Counterexamples are searched first (``falsify``), so most failing instances end in milliseconds.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from crop_verify.falsify import SearchOptions, find_counterexamples
+from crop_verify.io import atomic_write_text
+from crop_verify.network import Network
+from crop_verify.onnx_io import OnnxError, load_onnx, onnx_runner
+from crop_verify.properties import Property
+from crop_verify.verify import VerifyOptions, verify_property
+from crop_verify.vnnlib import VnnlibSpec, read_vnnlib
+
+RESULTS = ("sat", "unsat", "timeout")
+OVERHEAD = 0.5  # seconds of the timeout kept back for loading and writing
+
+
+class InstanceError(ValueError):
+    """An instance list, reference file or instance that cannot be answered; one line naming the file."""
+
+
+@dataclass(frozen=True)
+class Answer:
+    """The answer to one instance: ``result`` (one of ``RESULTS``), the time it took, how it was reached, and for
+    ``sat`` the confirmed counterexample ``x`` with onnxruntime's outputs ``y``."""
+
+    result: str
+    seconds: float
+    how: str
+    x: np.ndarray | None = None
+    y: np.ndarray | None = None
+
+    def text(self) -> str:
+        """The competition's result file: the answer word, then for ``sat`` ``((X_0 v) ... (Y_0 v) ...)``."""
+        if self.result != "sat" or self.x is None or self.y is None:
+            return self.result + "\n"
+        pairs = [f"(X_{i} {float(v)!r})" for i, v in enumerate(self.x)]
+        pairs += [f"(Y_{j} {float(v)!r})" for j, v in enumerate(self.y)]
+        return "sat\n(" + "\n ".join(pairs) + ")\n"
+
+
+def _float32_inside(x: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray | None:
+    """``x`` as float32 values that lie inside the box (moved inwards by one float32 step where rounding left it);
+    None when the box holds no float32 point in some dimension."""
+    lo32, hi32 = lower.astype(np.float32), upper.astype(np.float32)
+    lo32 = np.where(lo32.astype(np.float64) < lower, np.nextafter(lo32, np.float32(np.inf)), lo32)
+    hi32 = np.where(hi32.astype(np.float64) > upper, np.nextafter(hi32, np.float32(-np.inf)), hi32)
+    if np.any(lo32 > hi32):
+        return None
+    return np.clip(x.astype(np.float32), lo32, hi32)
+
+
+class _Confirmer:
+    """Checks candidate counterexamples on the model with onnxruntime, as the competition does."""
+
+    def __init__(self, onnx_path: Path) -> None:
+        self.run = onnx_runner(onnx_path)
+
+    def confirm(self, prop: Property, candidates: np.ndarray, num_outputs: int) -> tuple[np.ndarray, np.ndarray] | None:
+        region = prop.region(num_outputs)
+        lower, upper = np.array(prop.lower), np.array(prop.upper)
+        points = [p for p in (_float32_inside(c, lower, upper) for c in candidates) if p is not None]
+        if not points:
+            return None
+        x = np.stack(points)
+        y = np.asarray(self.run(x.astype(np.float64)), dtype=np.float64).reshape(len(x), -1)
+        unsafe = np.flatnonzero(region.holds(y))
+        if unsafe.size == 0:
+            return None
+        return x[unsafe[0]].astype(np.float64), y[unsafe[0]]
+
+
+def _check_values(net: Network, confirmer: _Confirmer, prop: Property, path: Path) -> None:
+    """Refuse a model whose outputs are not the extracted network's: a dropped Softmax keeps the decision but
+    not the values that VNN-LIB constraints compare."""
+    rng = np.random.default_rng(0)
+    lower, upper = np.array(prop.lower), np.array(prop.upper)
+    x = (lower + (upper - lower) * rng.random((8, len(lower)))).astype(np.float32).astype(np.float64)
+    expected = net.forward(x)
+    got = np.asarray(confirmer.run(x), dtype=np.float64).reshape(expected.shape)
+    scale = max(1.0, float(np.abs(expected).max()))
+    if float(np.abs(got - expected).max()) > 1e-4 * scale:
+        raise InstanceError(f"{path}: the model's outputs are not its last affine layer's (a Softmax or similar "
+                            f"tail?), and VNN-LIB constraints refer to the outputs' values")
+
+
+DEFAULT_SEARCH = SearchOptions()
+
+
+def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
+          search: SearchOptions = DEFAULT_SEARCH, bounds: str = "crown") -> Answer:
+    """Answer one instance within ``timeout`` seconds (wall time from the call)."""
+    start = time.perf_counter()
+    onnx_path, vnnlib_path = Path(onnx_path), Path(vnnlib_path)
+    net = load_onnx(onnx_path)
+    spec: VnnlibSpec = read_vnnlib(vnnlib_path)
+    if (spec.input_size, spec.output_size) != (net.input_size, net.output_size):
+        raise InstanceError(f"{vnnlib_path}: declares {spec.input_size} inputs and {spec.output_size} outputs, "
+                            f"{onnx_path} has {net.input_size} and {net.output_size}")
+    confirmer = _Confirmer(onnx_path)
+    _check_values(net, confirmer, spec.properties[0], onnx_path)
+    for prop in spec.properties:
+        witness = confirmer.confirm(prop, find_counterexamples(net, prop, search), net.output_size)
+        if witness is not None:
+            return Answer("sat", time.perf_counter() - start, "counterexample search", *witness)
+    for prop in spec.properties:
+        left = timeout - (time.perf_counter() - start) - OVERHEAD
+        if left <= 0:
+            return Answer("timeout", time.perf_counter() - start, "time limit")
+        # tolerance 100: stop at the first certified violating box; otherwise run until decided or out of time
+        result = verify_property(net, prop, VerifyOptions(bounds=bounds, tolerance_pct=100.0, time_limit=left,
+                                                          witnesses=True))
+        if result.lower_pct > 0:
+            boxes = result.violating_boxes
+            centres = (boxes[:, 0] + boxes[:, 1]) / 2 if boxes is not None and len(boxes) else np.zeros((0, 0))
+            candidates = np.concatenate([centres[:64], find_counterexamples(
+                net, prop, SearchOptions(samples=search.samples, steps=search.steps, starts=search.starts,
+                                         seed=search.seed + 1))]) if len(centres) else np.zeros((0, net.input_size))
+            witness = confirmer.confirm(prop, candidates, net.output_size)
+            if witness is not None:
+                return Answer("sat", time.perf_counter() - start, "certified violating box", *witness)
+            return Answer("timeout", time.perf_counter() - start, "violation certified, no float32 witness")
+        if not (result.upper_pct == 0.0 and result.status == "exact"):
+            return Answer("timeout", time.perf_counter() - start, f"verification stopped ({result.stop})")
+    return Answer("unsat", time.perf_counter() - start, "verified")
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One line of a competition instance list; paths resolved against the list's folder."""
+
+    onnx: Path
+    vnnlib: Path
+    timeout: float
+
+    @property
+    def key(self) -> tuple[str, str]:
+        return self.onnx.name, self.vnnlib.name
+
+
+def read_instances(path: str | Path) -> list[Instance]:
+    """Read ``onnx,vnnlib,timeout`` lines (no header), checking that every file exists and every timeout is > 0."""
+    path = Path(path)
+    try:
+        lines = list(csv.reader(io.StringIO(path.read_text())))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InstanceError(f"{path}: cannot read ({exc.__class__.__name__})") from None
+    out = []
+    for number, row in enumerate(lines, start=1):
+        if not row or not "".join(row).strip():
+            continue
+        if len(row) != 3:
+            raise InstanceError(f"{path}:{number}: expected onnx,vnnlib,timeout, got {len(row)} fields")
+        onnx_name, vnnlib_name, timeout = (v.strip() for v in row)
+        try:
+            seconds = float(timeout)
+        except ValueError:
+            raise InstanceError(f"{path}:{number}: timeout {timeout!r} is not a number") from None
+        if not seconds > 0:
+            raise InstanceError(f"{path}:{number}: timeout must be positive, got {timeout}")
+        instance = Instance(path.parent / onnx_name, path.parent / vnnlib_name, seconds)
+        for file in (instance.onnx, instance.vnnlib):
+            if not file.is_file():
+                raise InstanceError(f"{path}:{number}: no such file {file}")
+        out.append(instance)
+    if not out:
+        raise InstanceError(f"{path}: no instances")
+    return out
+
+
+def read_reference(path: str | Path) -> dict[tuple[str, str], Mapping[str, str]]:
+    """Published answers, keyed by (onnx file name, vnnlib file name): a CSV with ``onnx``, ``vnnlib`` and
+    ``answer`` columns (other columns, e.g. other tools' times, are kept)."""
+    path = Path(path)
+    try:
+        rows = list(csv.DictReader(io.StringIO(path.read_text())))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InstanceError(f"{path}: cannot read ({exc.__class__.__name__})") from None
+    if not rows or not {"onnx", "vnnlib", "answer"} <= set(rows[0]):
+        raise InstanceError(f"{path}: needs a header with onnx, vnnlib and answer columns")
+    return {(Path(r["onnx"]).name, Path(r["vnnlib"]).name): r for r in rows}
+
+
+RESULT_COLUMNS = ("onnx", "vnnlib", "timeout", "result", "seconds", "how", "reference", "wrong")
+
+
+def _read_done(path: Path) -> dict[tuple[str, str], dict[str, str]]:
+    if not path.exists():
+        return {}
+    try:
+        rows = list(csv.DictReader(io.StringIO(path.read_text())))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InstanceError(f"{path}: cannot read ({exc.__class__.__name__})") from None
+    if rows and tuple(rows[0]) != RESULT_COLUMNS:
+        raise InstanceError(f"{path}: not a results file of vnncomp batch; move it away or pick another --out")
+    return {(r["onnx"], r["vnnlib"]): r for r in rows}
+
+
+def _write_rows(path: Path, rows: Iterable[Mapping[str, str]]) -> None:
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, RESULT_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, buffer.getvalue())
+
+
+def _row(instance: Instance, answer: Answer, reference: Mapping[tuple[str, str], Mapping[str, str]]) -> dict:
+    expected = reference.get(instance.key, {}).get("answer", "")
+    wrong = bool(expected) and answer.result in ("sat", "unsat") and answer.result != expected
+    return {"onnx": instance.onnx.name, "vnnlib": instance.vnnlib.name, "timeout": f"{instance.timeout:g}",
+            "result": answer.result, "seconds": f"{answer.seconds:.3f}", "how": answer.how,
+            "reference": expected, "wrong": "yes" if wrong else ""}
+
+
+def run_batch(instances: Sequence[Instance], out: str | Path,
+              reference: Mapping[tuple[str, str], Mapping[str, str]] | None = None,
+              on_result: Callable[[dict[str, str]], None] | None = None) -> list[dict[str, str]]:
+    """Answer every instance in order, writing ``out`` (CSV) atomically after each; instances already in ``out``
+    are kept, not rerun, so a killed batch resumes where it stopped."""
+    out, reference = Path(out), reference or {}
+    done = _read_done(out)
+    rows = []
+    for instance in instances:
+        key = instance.key
+        if key in done:
+            row = done[key]
+        else:
+            try:
+                answer = solve(instance.onnx, instance.vnnlib, instance.timeout)
+            except (InstanceError, OnnxError, ValueError) as exc:
+                answer = Answer("timeout", 0.0, f"error: {' '.join(str(exc).split())}"[:200])
+            row = _row(instance, answer, reference)
+            done[key] = row
+            _write_rows(out, [*rows, row, *(r for k, r in done.items() if k not in {i.key for i in instances})])
+        rows.append(row)
+        if on_result is not None:
+            on_result(row)
+    return rows
+
+
+def summary(rows: Sequence[Mapping[str, str]], reference: Mapping[tuple[str, str], Mapping[str, str]] | None = None
+            ) -> str:
+    """Solved, sat, unsat, timeout and wrong counts, total time, and the reference tools' total times."""
+    count = {r: sum(row["result"] == r for row in rows) for r in RESULTS}
+    wrong = sum(row["wrong"] == "yes" for row in rows)
+    total = sum(float(row["seconds"]) for row in rows)
+    lines = [f"instances {len(rows)}: solved {count['sat'] + count['unsat']} (sat {count['sat']}, unsat "
+             f"{count['unsat']}), timeout {count['timeout']}, wrong {wrong}; total {total:.1f} s"]
+    if reference:
+        keys = {(row["onnx"], row["vnnlib"]) for row in rows}
+        for column in [c for c in next(iter(reference.values())) if c.endswith("_s")]:
+            times = [float(reference[k][column]) for k in keys if k in reference and reference[k].get(column)]
+            if times:
+                lines.append(f"reference {column[:-2]}: {sum(times):.1f} s on the same {len(times)} instances")
+    return "\n".join(lines)
