@@ -117,7 +117,7 @@ def _load_external(tensor: TensorProto, folder: Path, path: Path) -> None:
     if offset < 0 or (length is not None and length < 0):
         raise OnnxError(f"{where}: negative offset or length")
     length = size - offset if length is None else length
-    if offset + length > size:  # checked before reading: a huge declared length must not be allocated
+    if offset > size or offset + length > size:  # checked before reading: a huge declared length must not be allocated
         raise OnnxError(f"{where}: the file is shorter than the data it should hold ({offset + length} > {size} bytes)")
     if declared is not None and length != declared:
         raise OnnxError(f"{where}: {length} bytes for a tensor of {declared} bytes")

@@ -24,3 +24,44 @@ def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
         atomic_write_json(path, {"x": object()})
     assert path.read_text() == '{\n "x": 1\n}\n'
     assert [p.name for p in tmp_path.iterdir()] == ["a.json"]
+
+
+def test_deeply_nested_json_is_one_line(tmp_path):
+    from crop_verify.properties import PropertyError, load_properties
+
+    path = tmp_path / "deep.json"
+    path.write_text("[" * 200_000 + "]" * 200_000)
+    with pytest.raises(PropertyError) as err:
+        load_properties(path)
+    assert str(err.value) == f"{path}: JSON nested too deeply to read"
+
+
+def test_a_locked_folder_refuses_a_second_holder_and_frees_with_the_first(tmp_path):
+    import subprocess
+    import sys
+
+    from crop_verify.io import InUseError, locked_dir
+
+    folder = tmp_path / "run"
+    with locked_dir(folder, "training run") as held:
+        assert held == folder and folder.is_dir() and list(folder.iterdir()) == []  # no lock file left in it
+        with pytest.raises(InUseError, match=f"{folder} is in use by another training run"), \
+                locked_dir(folder, "training run"):
+            pass
+        other = subprocess.run([sys.executable, "-c", "import sys; from crop_verify.io import locked_dir\n"
+                                f"with locked_dir({str(folder)!r}, 'x'): pass"], capture_output=True, text=True)
+        assert other.returncode != 0 and "InUseError" in other.stderr  # another process too
+    with locked_dir(folder, "training run"):
+        pass
+
+
+def test_stale_temporaries_are_removed_and_nothing_else(tmp_path):
+    from crop_verify.io import remove_stale_tmp
+
+    keep = [tmp_path / "a.json", tmp_path / "notes.tmp", tmp_path / ".hidden"]
+    stale = [tmp_path / ".a.json.x7k2.tmp", tmp_path / ".metrics.csv.abc.tmp"]
+    for path in keep + stale:
+        path.write_text("x")
+    assert sorted(remove_stale_tmp(tmp_path)) == sorted(stale)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in keep)
+    assert remove_stale_tmp(tmp_path / "missing") == []

@@ -1,0 +1,67 @@
+"""map_jobs: the local pool and Ray behind one interface."""
+
+import math
+import threading
+import time
+
+import pytest
+
+from crop_verify.backend import BackendError, map_jobs, ray_available
+
+
+def _square(x):
+    if x == 3:
+        raise ValueError("three")
+    time.sleep(0.01 * (5 - x))
+    return x * x
+
+
+def test_local_pool_yields_every_result_and_routes_errors():
+    out = list(map_jobs(_square, range(5), jobs=3, on_error=lambda item, exc: f"{item}: {exc}"))
+    assert sorted(map(str, out)) == ["0", "1", "16", "3: three", "4"]
+    with pytest.raises(ValueError, match="three"):
+        list(map_jobs(_square, range(5), jobs=2))
+
+
+def test_local_pool_runs_jobs_at_once_and_stops_on_interrupt():
+    running, peak, stop = [0], [0], threading.Event()
+    lock = threading.Lock()
+
+    def job(x):
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        if x:
+            stop.wait(5)
+        with lock:
+            running[0] -= 1
+        return x
+
+    results = map_jobs(job, range(8), jobs=3, on_stop=stop.set)
+    began = time.monotonic()
+    assert next(results) == 0
+    time.sleep(0.1)
+    results.close()  # what a KeyboardInterrupt in the consumer does: on_stop, queued jobs dropped
+    assert stop.is_set() and peak[0] == 3 and running[0] == 0 and time.monotonic() - began < 4
+
+
+@pytest.mark.parametrize("kwargs, message", [({"backend": "slurm"}, "unknown backend 'slurm'"),
+                                             ({"jobs": 0}, "jobs must be positive"),
+                                             ({"address": "auto"}, "--address is for the ray backend")])
+def test_bad_arguments_are_one_line(kwargs, message):
+    with pytest.raises(BackendError, match=message):
+        map_jobs(_square, [1], **kwargs)
+
+
+@pytest.mark.skipif(ray_available(), reason="Ray is installed")
+def test_ray_missing_is_one_line():
+    with pytest.raises(BackendError, match=r"pip install 'crop-verify\[ray\]'"):
+        list(map_jobs(_square, [1], backend="ray"))
+
+
+@pytest.mark.slow
+def test_ray_runs_the_jobs_and_routes_errors():
+    pytest.importorskip("ray")
+    # the function must be importable on the workers: a library function, not one of this test module
+    out = list(map_jobs(math.sqrt, [4.0, -1.0, 9.0], backend="ray", jobs=2, on_error=lambda item, exc: "error"))
+    assert sorted(map(str, out)) == ["2.0", "3.0", "error"]

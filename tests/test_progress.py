@@ -1,0 +1,56 @@
+"""Progress: a bar on a terminal, timed plain lines in a pipe or a log."""
+
+import io
+
+from click.testing import CliRunner
+
+from crop_verify.cli import cli
+from crop_verify.progress import Progress
+
+
+class Clock:
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_plain_lines_every_interval_and_a_last_one():
+    out, clock = io.StringIO(), Clock()
+    with Progress(300_000, "demo", "step", file=out, tty=False, interval=10.0, unit_scale=True, clock=clock) as bar:
+        for _ in range(30):
+            clock.now += 1.0
+            bar.update(10_000)
+            bar.set_postfix({"failed": 0, "cost": 1.23456})
+    lines = out.getvalue().splitlines()
+    assert lines == ["demo: 100k/300k step (33 %), 00:10, failed=0, cost=1.235",
+                     "demo: 200k/300k step (67 %), 00:20, failed=0, cost=1.235",
+                     "demo: 300k/300k step (100 %), 00:30, failed=0, cost=1.235"]
+    assert "\r" not in out.getvalue()
+
+
+def test_nothing_when_disabled_and_no_line_when_nothing_moved():
+    out = io.StringIO()
+    with Progress(10, "x", file=out, tty=False, enabled=False) as bar:
+        bar.update(5)
+    with Progress(10, "y", file=out, tty=False):
+        pass
+    assert out.getvalue() == ""
+
+
+def test_a_terminal_gets_the_tqdm_bar():
+    out = io.StringIO()
+    with Progress(4, "bar", "update", file=out, tty=True) as bar:
+        bar.update(4)
+    assert "\r" in out.getvalue() and "4/4" in out.getvalue()
+
+
+def test_train_in_a_pipe_prints_plain_progress_lines(tmp_path):
+    result = CliRunner().invoke(cli, ["train", "--env", "crop_verify/FixedObstacles-v0", "--steps", "64", "--out",
+                                      str(tmp_path / "run"), "--num-envs", "2", "--num-steps", "32",
+                                      "--num-minibatches", "2", "--update-epochs", "1", "--hidden", "8"])
+    assert result.exit_code == 0, result.output
+    lines = result.stderr.splitlines()
+    assert lines and lines[-1].startswith("ppo FixedObstacles-v0: 1/1 update (100 %), ") and "success=" in lines[-1]
+    assert "\r" not in result.stderr
