@@ -15,6 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.ticker import FuncFormatter  # noqa: E402
 
 from crop_verify.io import atomic_write_bytes  # noqa: E402
 from crop_verify.properties import Property, PropertySet  # noqa: E402
@@ -22,6 +23,22 @@ from crop_verify.properties import Property, PropertySet  # noqa: E402
 LIDAR_RAYS = 21
 LIDAR_RANGE_M = 3.5
 Curve = tuple[np.ndarray, np.ndarray, np.ndarray]  # x, mean, std
+METRIC_RANGES: dict[str, tuple[float | None, float | None]] = {
+    "success_rate": (0.0, 1.0), "mean_episode_cost": (0.0, None), "mean_violation": (0.0, 100.0),
+    "properties_used": (0.0, None)}
+"""The values a metric can take: a curve's +-std band is clipped to them (a rate's band never leaves [0, 1])."""
+
+
+def _clip(values: np.ndarray, lo: float | None, hi: float | None) -> np.ndarray:
+    return values if lo is None and hi is None else np.clip(values, lo, hi)
+
+
+def short_number(x: float, pos: int | None = None) -> str:
+    """An axis tick as 0, 25k, 150k, 1.5M: long step counts overlap as 150000."""
+    for div, suffix in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
+        if abs(x) >= div:
+            return f"{x / div:g}{suffix}"
+    return f"{x:g}"
 
 
 def save_figure(fig: Figure, path: str | Path, formats: Sequence[str] = ()) -> list[Path]:
@@ -92,22 +109,26 @@ def polar_property(prop: Property, props: PropertySet, rays: int = LIDAR_RAYS,
 
 def curves(panels: Mapping[tuple[str, str], Mapping[str, Curve]], rows: Sequence[str], cols: Sequence[str],
            series: Sequence[str], row_label: Mapping[str, str], col_label: Mapping[str, str], xlabel: str,
-           colours: Mapping[str, str], hlines: Mapping[tuple[str, str], tuple[float, str]] | None = None
-           ) -> Figure:
+           colours: Mapping[str, str], hlines: Mapping[tuple[str, str], tuple[float, str]] | None = None,
+           ranges: Mapping[str, tuple[float | None, float | None]] = METRIC_RANGES) -> Figure:
     """A grid of mean curves with a +-std band: ``panels[(row, col)][name] = (x, mean, std)``, names in ``series``
-    order, each in its ``colours[name]``; ``hlines[(row, col)] = (y, label)`` adds a dashed reference line."""
+    order, each in its ``colours[name]``; ``hlines[(row, col)] = (y, label)`` adds a dashed reference line, named
+    in the panel's own legend (placed where it hides the least). A row or column named in ``ranges`` clips its
+    bands to that metric's values; x ticks read 50k, 150k."""
     fig, axes = plt.subplots(len(rows), len(cols), figsize=(4.2 * len(cols), 3.0 * len(rows)), squeeze=False)
     for r, row in enumerate(rows):
         for c, col in enumerate(cols):
             ax = axes[r][c]
+            lo, hi = ranges.get(col, ranges.get(row, (None, None)))
             for name, (x, mean, std) in panels.get((row, col), {}).items():
                 ax.plot(x, mean, color=colours[name], label=name, lw=1.4)
-                ax.fill_between(x, mean - std, mean + std, color=colours[name], alpha=0.2, lw=0)
+                ax.fill_between(x, _clip(mean - std, lo, hi), _clip(mean + std, lo, hi), color=colours[name],
+                                alpha=0.2, lw=0)
             if hlines and (row, col) in hlines:
                 y, label = hlines[(row, col)]
-                ax.axhline(y, color="0.3", ls="--", lw=1)
-                ax.annotate(label, (0.99, y), xycoords=("axes fraction", "data"), ha="right", va="bottom",
-                            fontsize=7, color="0.3")
+                line = ax.axhline(y, color="0.3", ls="--", lw=1)
+                ax.legend([line], [label], loc="best", fontsize=7, frameon=True, framealpha=0.85)
+            ax.xaxis.set_major_formatter(FuncFormatter(short_number))
             ax.grid(alpha=0.3)
             ax.set_title(f"{row_label.get(row, row)}: {col_label.get(col, col)}", fontsize=10)
             if r == len(rows) - 1:
