@@ -21,6 +21,7 @@ import numpy as np
 
 from crop_verify import plots
 from crop_verify.experiment import (
+    COST_LIMITS_FILE,
     ENVS,
     EXPERIMENT_FILE,
     METHODS,
@@ -33,7 +34,7 @@ from crop_verify.experiment import (
 )
 from crop_verify.io import atomic_write_text
 from crop_verify.results import latex_escape, load_results
-from crop_verify.stats import bootstrap_diff_ci, mean_std, t_two_sided_p, welch_test
+from crop_verify.stats import bootstrap_diff_ci, mean_ci, mean_std, t_two_sided_p, welch_test
 
 OURS = "ppo_crop"
 ALPHA = 0.05
@@ -47,9 +48,12 @@ def comparable_methods(methods: Sequence[str], metric: str) -> list[str]:
     return [m for m in methods if m not in INCOMPARABLE.get(metric, ())]
 TRAIN_METRICS = {"success_rate": "success rate", "mean_episode_cost": "cost per episode",
                  "mean_violation": "violation (%)"}
-EVAL_METRICS = {"successes": "successes", "mean_cost": "mean cost", "mean_episode_violation": "mean violation",
+EVAL_METRICS = {"eval_success_rate": "success rate", "mean_collisions": "collisions", "mean_cost": "steps in contact",
+                "stuck_rate": "stuck share", "mean_episode_violation": "mean violation",
                 "mean_violation_pct": "violation per unsafe step (%)"}
-HIGHER_IS_BETTER = {"success_rate", "successes"}
+HIGHER_IS_BETTER = {"success_rate", "successes", "eval_success_rate"}
+EVAL_FIELDS = {"eval_success_rate": "success_rate"}
+"""Evaluation metrics whose ``evaluation.json`` key is also a training metric's name."""
 COLOURS = {m: f"C{i}" for i, m in enumerate(METHODS)}
 
 
@@ -123,11 +127,13 @@ def _ordered(values: Sequence[str], reference: Sequence[str]) -> list[str]:
 
 @dataclass(frozen=True)
 class Stat:
-    """Per-seed values of one table cell, shown as mean +- std (and the mean certified width, if any)."""
+    """Per-seed values of one table cell, shown as mean +- std (and the mean certified width, if any), or as mean
+    [lo, hi] when it carries a 95 % interval ``ci``."""
 
     values: tuple[float, ...]
     width: float | None = None
     bold: bool = False
+    ci: tuple[float, float] | None = None
 
     @property
     def mean(self) -> float:
@@ -172,7 +178,10 @@ class Table:
         if not cell.values:
             return "-"
         pm = " $\\pm$ " if tex else " ± "
-        text = fmt(cell.mean) + (pm + fmt(cell.std) if len(cell.values) > 1 else "")
+        if cell.ci is not None:
+            text = f"{fmt(cell.mean)} [{fmt(cell.ci[0])}, {fmt(cell.ci[1])}]"
+        else:
+            text = fmt(cell.mean) + (pm + fmt(cell.std) if len(cell.values) > 1 else "")
         if cell.bold:
             text = f"\\textbf{{{text}}}" if tex else f"**{text}**"
         if cell.width is not None:
@@ -199,10 +208,12 @@ class Table:
         """Wide CSV at full precision: a value column becomes ``mean``, ``std``, ``n`` (and ``width``) columns."""
         stat_cols = {j for row in self.rows for j, c in enumerate(row) if isinstance(c, Stat)}
         widths = {j for row in self.rows for j, c in enumerate(row) if isinstance(c, Stat) and c.width is not None}
+        cis = {j for row in self.rows for j, c in enumerate(row) if isinstance(c, Stat) and c.ci is not None}
         header: list[str] = []
         for j, h in enumerate(self.header):
             if j in stat_cols:
                 header += [f"{h} mean", f"{h} std", f"{h} n"] + ([f"{h} width"] if j in widths else [])
+                header += [f"{h} ci95 low", f"{h} ci95 high"] if j in cis else []
             else:
                 header.append(h)
         out = io.StringIO()
@@ -216,6 +227,8 @@ class Table:
                     cells += [repr(s.mean), repr(s.std), len(s.values)]
                     if j in widths:
                         cells.append("" if s.width is None else repr(s.width))
+                    if j in cis:
+                        cells += ["", ""] if s.ci is None else [repr(s.ci[0]), repr(s.ci[1])]
                 else:
                     cells.append(c)
             writer.writerow(cells)
@@ -228,7 +241,7 @@ def _bold_best(cells: list[Stat], higher: bool) -> list[Stat]:
     if len(set(means)) < 2:
         return cells
     best = max(means) if higher else min(means)
-    return [Stat(c.values, c.width, bool(c.values) and c.mean == best) for c in cells]
+    return [Stat(c.values, c.width, bool(c.values) and c.mean == best, c.ci) for c in cells]
 
 
 # ---------------------------------------------------------------- the numbers
@@ -273,7 +286,8 @@ def metric_values(runs: Sequence[RunRecord], metric: str, fraction: float) -> li
     if metric == "certified_sum":
         return verification_values(runs, None)[0]
     if metric in EVAL_METRICS:
-        return [float(r.evaluation[metric]) for r in runs if r.evaluation is not None and metric in r.evaluation]
+        key = EVAL_FIELDS.get(metric, metric)
+        return [float(r.evaluation[key]) for r in runs if r.evaluation is not None and key in r.evaluation]
     return [v for v in (final_value(r, metric, fraction) for r in runs) if not math.isnan(v)]
 
 
@@ -303,27 +317,42 @@ def table_verification(runs: Sequence[RunRecord], env: str, methods: Sequence[st
                  ("property", *(f"{m} (n={n[m]})" for m in methods)), tuple(rows), (len(rows) - 1,))
 
 
+def evaluation_stat(runs: Sequence[RunRecord], metric: str) -> Stat:
+    """One Table II cell: the per-seed values with a 95 % interval, Student's t over seeds, or for a single seed
+    the interval over its episodes that ``evaluate`` recorded (none for older evaluation files)."""
+    values = tuple(metric_values(runs, metric, 1.0))
+    if len(values) > 1:
+        return Stat(values, ci=mean_ci(values))
+    ci = next((r.evaluation.get("ci95", {}).get(EVAL_FIELDS.get(metric, metric)) for r in runs if r.evaluation), None)
+    return Stat(values, ci=tuple(ci) if values and ci else None)
+
+
 def table_evaluation(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str]) -> Table:
-    """Table II: evaluation-env successes, cost and violation per training env and method."""
+    """Table II: evaluation-env successes, collisions, contact, stuck episodes and violation per training env and
+    method, each with a 95 % interval."""
     rows: list[tuple[Cell, ...]] = []
     rules = []
     env_name = next((str(r.evaluation.get("env")) for r in runs if r.evaluation), "the evaluation env")
     episodes = next((r.evaluation.get("episodes") for r in runs if r.evaluation), None)
+    stuck = next((r.evaluation.get("stuck_steps") for r in runs if r.evaluation), None)
     for env in envs:
         rules.append(len(rows))
         columns = []
         for metric in EVAL_METRICS:
-            cells = [Stat(tuple(metric_values(select(runs, env, m), metric, 1.0))) for m in methods]
+            cells = [evaluation_stat(select(runs, env, m), metric) for m in methods]
             columns.append(_bold_best(cells, metric in HIGHER_IS_BETTER))
         for i, m in enumerate(methods):
             n = sum(r.evaluation is not None for r in select(runs, env, m))
             rows.append((short_env(env), f"{m} (n={n})", *(col[i] for col in columns)))
-    per = f" of {episodes} episodes" if episodes else ""
+    per = f" ({episodes} episodes per policy, the same seeds for every method)" if episodes else ""
+    pinned = f"{stuck} steps" if stuck else "a run of steps"
     return Table("table2_evaluation", "Table II (evaluation)",
-                 f"Policies trained on each env, evaluated on {env_name}: successes{per}; per episode the mean "
-                 "cost and the mean violation (the sum over the episode's unsafe steps of the sampled violation of "
-                 "the properties collected from them, as in the paper, at most the cost); and that violation per "
-                 "unsafe step in percent (training's metric). Mean ± std over seeds; best in bold.",
+                 f"Policies trained on each env, evaluated on {env_name}{per}: success rate; per episode the "
+                 "collisions (contact onsets) and the steps in contact (the cost); the share of stuck episodes (in "
+                 f"contact for {pinned} in a row); the mean violation (the sum over the episode's unsafe steps of the "
+                 "sampled violation of the properties collected from them, as in the paper, at most the steps in "
+                 "contact); and that violation per unsafe step in percent (training's metric). Mean over seeds with "
+                 "its 95 % interval (Student's t over seeds; with one seed, over its episodes); best in bold.",
                  ("trained on", "method", *EVAL_METRICS.values()), tuple(rows), tuple(rules[1:]))
 
 
@@ -401,6 +430,8 @@ def comparisons(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequenc
             ours = metric_values(select(runs, env, OURS), metric, fraction)
             for baseline in (m for m in comparable_methods(methods, metric) if m != OURS):
                 theirs = metric_values(select(runs, env, baseline), metric, fraction)
+                if not ours or not theirs:  # e.g. an evaluation metric that older evaluation files lack
+                    continue
                 w = welch_test(ours, theirs)
                 diff = float(np.mean(ours) - np.mean(theirs)) if ours and theirs else math.nan
                 out.append(Comparison(env, metric, baseline, tuple(ours), tuple(theirs), diff,
@@ -448,11 +479,15 @@ def table_comparisons(comps: Sequence[Comparison]) -> Table:
 PAPER_PROPERTIES = ("P_forward", "P_right", "P_left", "P_forward_right", "P_forward_left")
 PAPER_TABLE_I_SUM = {ENVS[1]: {"ppo_cost": 2.17, "ppo_crop": 1.66, "ppo_violation": 1.83, "lppo": 2.03},
                      ENVS[0]: {"ppo_cost": 2.58, "ppo_crop": 1.74, "ppo_violation": 1.89, "lppo": 2.22}}
-PAPER_TABLE_II = {"ppo_cost": {"successes": (8.4, 1.5), "mean_cost": (2.4, 0.5), "mean_episode_violation": (2.1, 0.5)},
-                  "ppo_crop": {"successes": (8.8, 0.8), "mean_cost": (1.8, 0.9), "mean_episode_violation": (1.3, 0.6)},
-                  "ppo_violation": {"successes": (8.2, 0.6), "mean_cost": (84.9, 28.6),
+# Table II's successes are out of 10 episodes, given here as rates.
+PAPER_TABLE_II = {"ppo_cost": {"eval_success_rate": (0.84, 0.15), "mean_cost": (2.4, 0.5),
+                               "mean_episode_violation": (2.1, 0.5)},
+                  "ppo_crop": {"eval_success_rate": (0.88, 0.08), "mean_cost": (1.8, 0.9),
+                               "mean_episode_violation": (1.3, 0.6)},
+                  "ppo_violation": {"eval_success_rate": (0.82, 0.06), "mean_cost": (84.9, 28.6),
                                     "mean_episode_violation": (79.7, 30.7)},
-                  "lppo": {"successes": (4.0, 0.9), "mean_cost": (2.1, 1.6), "mean_episode_violation": (1.8, 1.3)}}
+                  "lppo": {"eval_success_rate": (0.40, 0.09), "mean_cost": (2.1, 1.6),
+                           "mean_episode_violation": (1.8, 1.3)}}
 
 
 def table_paper(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str]) -> Table:
@@ -460,7 +495,7 @@ def table_paper(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequenc
     rows: list[tuple[Cell, ...]] = []
     for env in envs:
         for m in methods:
-            paper = PAPER_TABLE_I_SUM.get(env, {}).get(m)
+            paper = PAPER_TABLE_I_SUM.get(_env_id(f"{short_env(env)}-v0"), {}).get(m)
             if paper is not None:
                 ours = verification_values(select(runs, env, m), PAPER_PROPERTIES)[0]
                 rows.append(("Table I SUM (5 properties)", short_env(env), m, fmt(paper), Stat(tuple(ours)),
@@ -650,7 +685,8 @@ def claim_fewest_successes(runs: Sequence[RunRecord], env: str, methods: Sequenc
 def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str], fraction: float,
            cost_limits: Mapping[str, float]) -> list[Claim]:
     """The paper's Sec. IV claims, each checked against the runs."""
-    fixed, dynamic = ENVS[0], ENVS[1]
+    fixed = next((e for e in envs if short_env(e) == "FixedObstacles"), ENVS[0])
+    dynamic = next((e for e in envs if short_env(e) == "DynamicObstacles"), ENVS[1])
     f_name, d_name = short_env(fixed), short_env(dynamic)
     checks: list[tuple[str, str, Callable[[], tuple[str, str]]]] = []
 
@@ -676,7 +712,7 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
                 lambda e=env: claim_fewest_successes(runs, e, methods, fraction), env)
         add("Table I, Sec. IV-E", f"{name}: PPO_CROP has the lowest certified violation (SUM)",
             lambda e=env: claim_best(runs, e, methods, "certified_sum", fraction), env)
-        for metric, text in (("successes", "the most successes"), ("mean_cost", "the lowest cost"),
+        for metric, text in (("eval_success_rate", "the highest success rate"), ("mean_cost", "the lowest cost"),
                              ("mean_episode_violation", "the lowest violation")):
             add("Table II, Sec. IV-D", f"trained on {name}: PPO_CROP has {text} on the evaluation env",
                 lambda e=env, m=metric: claim_best(runs, e, methods, m, fraction), env)
@@ -781,7 +817,7 @@ def build_report(runs_dir: str | Path, out_dir: str | Path, command: str = "", w
              "## Commands", "", "```",
              experiment_command or "# (the experiment command was not recorded: no experiment.json)",
              command or f"crop-verify report {runs_dir} --out {out}", "```", ""]
-    lines += _config_lines(config)
+    lines += _config_lines(config, _derived_limits(runs_dir))
     runs_table = _runs_table(found, envs, methods)
     _write_table(runs_table, out)
     lines += ["## Runs", "", runs_table.markdown(), ""]
@@ -803,7 +839,7 @@ def build_report(runs_dir: str | Path, out_dir: str | Path, command: str = "", w
     else:
         lines += ["No run has an evaluation.json yet.", ""]
 
-    cost_limits = config.cost_limits if config else {}
+    cost_limits = {**_derived_limits(runs_dir), **(config.cost_limits if config else {})}
     lines += _figures(runs, envs, methods, window, cost_limits, out)
     lines += _consistency_lines(runs, envs, out)
 
@@ -829,11 +865,22 @@ def build_report(runs_dir: str | Path, out_dir: str | Path, command: str = "", w
     return path
 
 
-def _config_lines(config: ExperimentConfig | None) -> list[str]:
+def _derived_limits(runs_dir: Path) -> dict[str, float]:
+    """LPPO's cost limits the runner derived from the penalty-based runs (``cost_limits.json``), by env."""
+    path = runs_dir / COST_LIMITS_FILE
+    if not path.is_file():
+        return {}
+    return {env: float(v["limit"]) for env, v in json.loads(path.read_text(encoding="utf-8"))["envs"].items()}
+
+
+def _config_lines(config: ExperimentConfig | None, derived: Mapping[str, float]) -> list[str]:
     if config is None:
         return []
     v, e = config.verification, config.evaluation
-    limits = ", ".join(f"{short_env(k)} {fmt(x)}" for k, x in config.cost_limits.items()) or "-"
+    given = [f"{short_env(k)} {fmt(x)} (configured)" for k, x in config.cost_limits.items()]
+    given += [f"{short_env(k)} {fmt(x)} (the penalty-based methods' average cost at convergence, "
+              f"`{COST_LIMITS_FILE}`)" for k, x in derived.items() if k not in config.cost_limits]
+    limits = ", ".join(given) or "-"
     return ["## Protocol", "",
             f"- methods: {', '.join(config.methods)}; envs: {', '.join(short_env(x) for x in config.envs)}; "
             f"seeds: {len(config.seeds)} ({', '.join(map(str, config.seeds))}); {config.steps:,} env steps per run",

@@ -96,3 +96,18 @@ def bootstrap_diff_ci(a: Sequence[float], b: Sequence[float], resamples: int = 1
     tail = (1.0 - level) / 2.0
     low, high = np.quantile(dx - dy, [tail, 1.0 - tail])
     return float(low), float(high)
+
+
+def mean_ci(values: Sequence[float], level: float = 0.95) -> tuple[float, float]:
+    """Student's t interval of the mean of ``values`` (the mean twice for fewer than two values or no spread)."""
+    x = np.asarray(values, dtype=np.float64)
+    m = float(x.mean()) if x.size else math.nan
+    sd = float(x.std(ddof=1)) if x.size > 1 else 0.0
+    if sd == 0.0:
+        return m, m
+    lo, hi = 0.0, 1e3  # bisection for the t quantile: two-sided p(t) = 1 - level
+    for _ in range(100):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if t_two_sided_p(mid, x.size - 1) > 1 - level else (lo, mid)
+    half = hi * sd / math.sqrt(x.size)
+    return m - half, m + half

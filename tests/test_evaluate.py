@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from crop_verify.evaluate import evaluate_policy, format_evaluation, record_policy_gif
+from crop_verify.evaluate import OnnxPolicy, contact_runs, evaluate_policy, format_evaluation, record_policy_gif
 from crop_verify.onnx_io import export_onnx
 from crop_verify.properties import Property, PropertySet
 from crop_verify.rl.config import ConfigError
@@ -60,3 +60,40 @@ def test_bad_arguments(tmp_path):
 def test_gif(tmp_path):
     steps = record_policy_gif(constant_policy(tmp_path / "p.onnx", 3), FIXED, tmp_path / "ep.gif", seed=0, max_steps=4)
     assert steps == 4 and (tmp_path / "ep.gif").stat().st_size > 0
+
+
+def test_contact_runs_count_onsets_and_the_longest_run():
+    assert contact_runs([0, 1, 1, 0, 1, 0, 0, 1, 1, 1]) == (3, 3)
+    assert contact_runs([1, 1]) == (1, 2) and contact_runs([0, 0]) == (0, 0) and contact_runs([]) == (0, 0)
+
+
+def test_collisions_contact_steps_and_stuck_episodes_are_reported_apart(tmp_path):
+    result = evaluate_policy(constant_policy(tmp_path / "fwd.onnx", 0), FIXED, episodes=3, seed=0, samples=100,
+                             stuck_steps=20)
+    per = result["per_episode"]
+    assert per["contact_steps"] == per["unsafe_steps"] == [int(c) for c in per["cost"]]
+    assert all(0 < n <= c for n, c in zip(per["collisions"], per["contact_steps"]) if c)
+    assert per["stuck"] == [longest >= 20 for longest in per["longest_contact"]] and any(per["stuck"])
+    assert result["stuck_episodes"] == sum(per["stuck"]) and result["stuck_steps"] == 20
+    assert result["mean_collisions"] == pytest.approx(sum(per["collisions"]) / 3)
+    lo, hi = result["ci95"]["mean_contact_steps"]
+    assert lo <= result["mean_contact_steps"] == result["mean_cost"] <= hi
+    lo, hi = result["ci95"]["stuck_rate"]
+    assert 0.0 <= lo <= result["stuck_rate"] <= hi <= 1.0
+    assert "stuck" in format_evaluation(result) and "collisions" in format_evaluation(result)
+
+
+def test_any_network_onnxruntime_runs_is_evaluated(tmp_path):
+    """A Tanh policy with a Softmax head (stable-baselines3's default) cannot be verified, but it can be driven."""
+    net = torch.nn.Sequential(torch.nn.Linear(23, 16), torch.nn.Tanh(), torch.nn.Linear(16, 6), torch.nn.Softmax(-1))
+    path = tmp_path / "tanh.onnx"
+    torch.onnx.export(net, (torch.zeros(1, 23),), str(path), input_names=["obs"], dynamic_axes={"obs": {0: "n"}},
+                      dynamo=False)
+    policy = OnnxPolicy(path)
+    x = torch.rand(5, 23)
+    assert torch.allclose(policy(x), net(x), atol=1e-5)
+    result = evaluate_policy(path, FIXED, episodes=1, seed=0, samples=100, properties=PropertySet(
+        23, 6, (Property("any", (0.0,) * 22 + (-1.0,), (1.0,) * 23, (int(net(x).argmax(1)[0]),)),)))
+    assert result["runtime"] == "onnxruntime" and result["episodes"] == 1 and 0 <= result["mean_violation_pct"] <= 100
+    with pytest.raises(ConfigError, match="onnxruntime cannot run"):
+        OnnxPolicy(tmp_path / "missing.onnx")

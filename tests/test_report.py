@@ -102,7 +102,7 @@ def make_runs(root: Path, seeds: int = 4, updates: int = 40, envs=(FIXED, DYNAMI
                                   results_document(d / "policy.onnx", props_path, props, verified, estimates))
                 atomic_write_json(d / "evaluation.json", {
                     "env": "crop_verify/Evaluation-v0", "episodes": 10,
-                    "successes": int(np.clip(round(evaluated + rng.normal()), 0, 10)),
+                    "successes": (n := int(np.clip(round(evaluated + rng.normal()), 0, 10))), "success_rate": n / 10,
                     "mean_cost": cost + 0.3 * rng.normal(), "mean_episode_violation": cost * 0.8 + 0.3 * rng.normal(),
                     "mean_violation_pct": violation + 0.3 * rng.normal()})
                 atomic_write_json(d / "timing.json", {"train": 100.0 + seed, "verify": 20.0, "evaluate": 5.0})
@@ -207,7 +207,9 @@ def test_claims_that_fail_say_so(tmp_path):
 
 def test_comparisons_welch_bootstrap_and_holm(runs):
     comps = comparisons(load_runs(runs), [FIXED], METHODS, 0.1)
-    assert len(comps) == 8 * 3 - 1  # ppo_violation's training violation is on other properties: not compared
+    # ppo_violation's training violation is on other properties: not compared; these evaluation files have no
+    # collisions or stuck share, so those two metrics are skipped
+    assert len(comps) == 8 * 3 - 1
     assert not any(c.metric == "mean_violation" and c.baseline == "ppo_violation" for c in comps)
     summed = next(c for c in comps if c.metric == "certified_sum" and c.baseline == "ppo_cost")
     assert summed.diff == pytest.approx(8 * (0.1 - 0.5), abs=0.4) and summed.better and summed.p < 1e-4
@@ -288,7 +290,7 @@ def test_wall_time_section(report):
 def test_paper_numbers_beside_the_runs(report, runs):
     text = report.read_text().split("### The paper's numbers beside these runs")[1]
     assert "| Table I SUM (5 properties) | FixedObstacles | ppo_crop | 1.74 |" in text
-    assert "| Table II successes | trained on DynamicObstacles | lppo | 4.00 ± 0.90 |" in text
+    assert "| Table II success rate | trained on DynamicObstacles | lppo | 0.40 ± 0.09 |" in text
     five = table_verification(load_runs(runs), FIXED, METHODS)
     rows = {row[0]: row for row in five.rows}
     expected = sum(rows[p][3].mean for p in ("P_forward", "P_right", "P_left", "P_forward_right", "P_forward_left"))
