@@ -109,7 +109,7 @@ def _amount(x: float, scale: bool) -> str:
         for div, suffix in ((1e9, "G"), (1e6, "M"), (1e3, "k")):
             if abs(x) >= div:
                 return f"{x / div:.3g}{suffix}"
-    return f"{x:g}" if isinstance(x, float) else str(x)
+    return f"{x:.4g}" if isinstance(x, float) else str(x)
 
 
 def _value(v: Any) -> str:

@@ -105,7 +105,9 @@ def test_shipped_configs_validate():
     paper = load_config(REPO / "experiments/paper.toml", check_files=False)
     assert set(paper.methods) == {"ppo_cost", "ppo_violation", "ppo_crop", "lppo"}
     assert len(paper.envs) == 2 and len(paper.seeds) == 10
-    assert paper.cost_limits == {"crop_verify/FixedObstacles-v0": 5, "crop_verify/DynamicObstacles-v0": 12}
+    assert paper.envs == ("crop_verify/FixedObstacles-v1", "crop_verify/DynamicObstacles-v1")
+    assert paper.cost_limits == {} and paper.evaluation.env == "crop_verify/Evaluation-v1"  # limits by the paper's rule
+    assert paper.evaluation.episodes >= 50 and paper.verification.time_limit == 15.0 and paper.seeds == tuple(range(10))
     assert len(plan_runs(paper, "runs")) == 80
     load_config(REPO / "experiments/smoke.toml", check_files=False)
 
@@ -478,3 +480,12 @@ def test_ray_backend_has_the_local_pools_semantics(tmp_path, fakes, monkeypatch)
         assert [call[-1] for call in logged()[-2:]] == ["--resume", "--resume"]  # the failed runs resumed
         summary = json.loads((tmp_path / "runs/summary.json").read_text())
         assert summary["backend"] == "ray" and len(summary["outcomes"]) == 4
+
+
+def test_progress_in_a_log_is_plain_lines(tmp_path, fakes, capsys):
+    trainer, post = tmp_path / "fake_train.py", tmp_path / "fake_post.py"
+    run_experiment(_config(), tmp_path / "runs", jobs=2, progress=True, train_command=[sys.executable, str(trainer)],
+                   post_command=[sys.executable, str(post)])
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    assert err.splitlines()[-1].startswith("t: 400/400 step (100 %), ") and "complete=4" in err.splitlines()[-1]

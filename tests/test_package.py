@@ -18,11 +18,11 @@ from crop_verify.rl.config import TrainConfig
 from crop_verify.shipped import PROPERTIES_DIR, property_set_path, property_sets, resolve_properties
 
 REPO = Path(__file__).resolve().parents[1]
-SHIPPED = ("contact", "crop_dynamic", "crop_fixed", "hardcoded")
+SHIPPED = ("contact", "crop_dynamic", "crop_fixed", "hardcoded")  # at least these
 
 
 def test_shipped_sets_are_package_data_and_resolve_by_bare_name(tmp_path, monkeypatch):
-    assert property_sets() == SHIPPED
+    assert set(SHIPPED) <= set(property_sets()) and list(property_sets()) == sorted(property_sets())
     assert PROPERTIES_DIR.is_relative_to(REPO / "crop_verify")
     monkeypatch.chdir(tmp_path)  # not the checkout: names resolve from the package
     assert resolve_properties("hardcoded") == PROPERTIES_DIR / "hardcoded.json"
@@ -46,13 +46,16 @@ def test_defaults_name_shipped_sets_and_work_outside_the_checkout(tmp_path, monk
 
 
 def test_checkout_properties_folder_links_to_the_package_files():
-    for name in SHIPPED:
+    linked = {p.stem for p in (REPO / "properties").glob("*.json")}
+    assert linked == set(property_sets())  # one source of truth: every file here is a link to a packaged set
+    for name in property_sets():
         link = REPO / "properties" / f"{name}.json"
         assert link.is_symlink() and link.samefile(PROPERTIES_DIR / f"{name}.json")
     listed = subprocess.run(["git", "ls-files", "-s", "properties"], cwd=REPO, capture_output=True, text=True)
     if listed.returncode == 0 and listed.stdout:
         modes = {line.split()[-1]: line.split()[0] for line in listed.stdout.splitlines()}
         assert all(modes[f"properties/{n}.json"] == "120000" for n in SHIPPED)  # git keeps them as links
+        assert all(mode == "120000" for path, mode in modes.items() if path.endswith(".json"))
 
 
 def test_properties_path_command():
@@ -60,7 +63,7 @@ def test_properties_path_command():
     result = runner.invoke(cli, ["properties", "path", "hardcoded"])
     assert result.exit_code == 0 and result.output.strip() == str(PROPERTIES_DIR / "hardcoded.json")
     listing = runner.invoke(cli, ["properties", "path"])
-    assert [line.split("\t")[0] for line in listing.output.splitlines()] == list(SHIPPED)
+    assert [line.split("\t")[0] for line in listing.output.splitlines()] == list(property_sets())
 
 
 def test_properties_path_unknown_name_is_one_line(capfd):
@@ -130,7 +133,7 @@ def test_wheel_carries_the_data_and_works_outside_the_checkout(tmp_path):
                    cwd=tmp_path, timeout=300)
     (wheel,) = wheels.glob("crop_verify-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
-    assert {f"crop_verify/data/properties/{n}.json" for n in SHIPPED} <= set(names)
+    assert {f"crop_verify/data/properties/{n}.json" for n in property_sets()} <= set(names)
     assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names)
     subprocess.run([*pip, "install", "--no-deps", "--target", str(target), str(wheel)], check=True, timeout=300)
     env = {**os.environ, "PYTHONPATH": str(target)}
