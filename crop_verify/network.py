@@ -23,6 +23,7 @@ _NUMPY: dict[str, Callable[[np.ndarray], np.ndarray]] = {
 }
 _TORCH: dict[str, type[torch.nn.Module]] = {"relu": torch.nn.ReLU, "tanh": torch.nn.Tanh, "sigmoid": torch.nn.Sigmoid}
 _PASSIVE = (torch.nn.Identity, torch.nn.Flatten, torch.nn.Dropout)  # identities on a batch of vectors (eval mode)
+FORWARD_ROWS = 32_768  # rows per pass of ``forward``: measured 2x faster than one pass over 670,000 rows
 
 
 @dataclass(frozen=True)
@@ -83,6 +84,8 @@ class Network:
     def forward(self, x: np.ndarray) -> np.ndarray:
         """Outputs for a batch ``x`` of shape (..., input_size), in float64."""
         h = np.asarray(x, dtype=np.float64)
+        if h.ndim == 2 and len(h) > FORWARD_ROWS:
+            return np.concatenate([self.forward(h[i:i + FORWARD_ROWS]) for i in range(0, len(h), FORWARD_ROWS)])
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             h = h @ w.T + b
             if i < len(self.activations):

@@ -98,3 +98,13 @@ def test_verifier_refuses_non_relu_networks_in_one_line():
     net = random_network(SIZES, activations=("tanh", "relu"))
     with pytest.raises(ValueError, match="^certified bounds need ReLU activations, this network has tanh:[^\n]*$"):
         verify_property(net, Property("p", (-1.0,) * 4, (1.0,) * 4, (0,)))
+
+
+def test_large_batches_are_computed_in_chunks_with_the_same_result(monkeypatch):
+    import crop_verify.network as network
+
+    net = random_network(SIZES, activations=("tanh", "relu"))
+    x = _x(23)
+    whole = net.forward(x)
+    monkeypatch.setattr(network, "FORWARD_ROWS", 5)
+    np.testing.assert_array_equal(net.forward(x), whole)
