@@ -124,12 +124,23 @@ def test_help_errors_and_properties_commands_import_no_torch(args):
     assert code == ("2" if args[0] == "nonexistent.onnx" else "0"), run.stderr
 
 
+def _setuptools_major() -> int:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return int(version("setuptools").split(".")[0])
+    except (PackageNotFoundError, ValueError):
+        return 0
+
+
 @pytest.mark.slow
 def test_wheel_carries_the_data_and_works_outside_the_checkout(tmp_path):
     wheels, target, elsewhere = tmp_path / "whl", tmp_path / "site", tmp_path / "cwd"
     elsewhere.mkdir()
     pip = [sys.executable, "-m", "pip", "--disable-pip-version-check", "-q"]
-    subprocess.run([*pip, "wheel", "--no-deps", "--no-build-isolation", "-w", str(wheels), str(REPO)], check=True,
+    # the venv's setuptools builds it when it is new enough for pyproject's license fields (77); else pip fetches one
+    isolation = ["--no-build-isolation"] if _setuptools_major() >= 77 else []
+    subprocess.run([*pip, "wheel", "--no-deps", *isolation, "-w", str(wheels), str(REPO)], check=True,
                    cwd=tmp_path, timeout=300)
     (wheel,) = wheels.glob("crop_verify-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
