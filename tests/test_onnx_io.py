@@ -345,6 +345,7 @@ def test_torch_exported_heads_are_dropped(tmp_path, head):
         assert ops[3:] == ["Constant", "ReduceLogSumExp", "Sub", "Softmax"]
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore")
 def test_torch_dynamo_export_softmax_identity(tmp_path):
     pytest.importorskip("onnxscript")
