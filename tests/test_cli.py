@@ -123,13 +123,15 @@ def test_model_and_properties_mismatch(files, input_size, num_actions, message):
 
 def test_unsupported_op_and_garbage_model(files):
     tmp, _, props = files
-    graph = helper.make_graph([helper.make_node("Tanh", ["x"], ["t"], name="squash"),
-                               helper.make_node("MatMul", ["t", "W"], ["y"])], "g",
-                              [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2])],
-                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 3])],
-                              [numpy_helper.from_array(np.ones((2, 3), np.float32), "W")])
-    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), str(tmp / "tanh.onnx"))
-    _assert_bad(_run(tmp / "tanh.onnx", props), "unsupported op Tanh in node 'squash'")
+    for op, message in (("Elu", "unsupported op Elu in node 'squash'"),
+                        ("Tanh", "certified bounds need ReLU activations, this network has tanh")):
+        graph = helper.make_graph([helper.make_node(op, ["x"], ["t"], name="squash"),
+                                   helper.make_node("MatMul", ["t", "W"], ["y"])], "g",
+                                  [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2])],
+                                  [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 3])],
+                                  [numpy_helper.from_array(np.ones((2, 3), np.float32), "W")])
+        onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)]), str(tmp / f"{op}.onnx"))
+        _assert_bad(_run(tmp / f"{op}.onnx", props), message)
     (tmp / "junk.onnx").write_bytes(b"\x00\x01junk")
     _assert_bad(_run(tmp / "junk.onnx", props), "not a readable ONNX model")
 
