@@ -403,7 +403,7 @@ def _add_seconds(run: Run, step: str, seconds: float) -> None:
         return
     try:
         timing = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         timing = {}  # none yet, or corrupt: the times of this attempt on
     timing = timing if isinstance(timing, dict) else {}
     timing[step] = timing.get(step, 0.0) + seconds
@@ -673,10 +673,11 @@ def read_experiment(path: str | Path) -> tuple[ExperimentConfig, str]:
     """The config and the command recorded in an ``experiment.json``."""
     path = Path(path)
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = parse_json(path.read_text(encoding="utf-8"), path, ConfigError)
         return config_from_dict(data["config"]), data.get("command", "")
-    except (OSError, json.JSONDecodeError, KeyError, TypeError, ConfigError) as exc:
-        raise ConfigError(f"{path}: not a readable experiment record ({exc})") from None
+    except (OSError, KeyError, TypeError, ConfigError) as exc:
+        raise ConfigError(f"{path}: not a readable experiment record ({exc}); move it away, or choose another "
+                          f"--out") from None
 
 
 def verify_run(run: Path, config: ExperimentConfig) -> None:

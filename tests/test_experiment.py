@@ -489,3 +489,11 @@ def test_progress_in_a_log_is_plain_lines(tmp_path, fakes, capsys):
     err = capsys.readouterr().err
     assert "\r" not in err
     assert err.splitlines()[-1].startswith("t: 400/400 step (100 %), ") and "complete=4" in err.splitlines()[-1]
+
+
+def test_a_corrupt_experiment_record_is_one_line(tmp_path, fakes):
+    run, _ = fakes
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs/experiment.json").write_text("[" * 100_000)
+    with pytest.raises(ConfigError, match="experiment.json: not a readable experiment record .*nested too deeply"):
+        run(_config(), tmp_path / "runs")

@@ -54,3 +54,25 @@ def test_train_in_a_pipe_prints_plain_progress_lines(tmp_path):
     lines = result.stderr.splitlines()
     assert lines and lines[-1].startswith("ppo FixedObstacles-v0: 1/1 update (100 %), ") and "success=" in lines[-1]
     assert "\r" not in result.stderr
+
+
+def test_verify_in_a_pipe_prints_a_plain_line_per_property(monkeypatch, capsys):
+    from crop_verify import cli as cli_module
+    from crop_verify import verify as verify_module
+    from crop_verify.properties import load_properties
+
+    props = load_properties("contact")
+    first = next(iter(props)).name
+
+    def fake(net, queue, options, progress):
+        done = []
+        for prop in queue:
+            progress(0.0, 50.0)
+            done.append(prop.name)
+        return done
+
+    monkeypatch.setattr(verify_module, "verify_properties", fake)
+    assert cli_module._verify_all(None, props, None) == [p.name for p in props]
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == len(props) and "\r" not in "".join(lines)
+    assert lines[0].startswith(f"{first} (1/{len(props)}): certified [0.0000, 50.0000] %: 50/100 % decided")
