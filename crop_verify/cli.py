@@ -228,7 +228,7 @@ def train(env: str, method: str, steps: int, seed: int, out: Path, resume: bool,
 @click.option("--episodes", type=click.IntRange(min=1), default=10, show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True, help="Reset seed of the first episode.")
 @click.option("--properties", "props_path", type=click.Path(dir_okay=False, path_type=Path),
-              help="Also report the sampled violation of these properties (e.g. properties/hardcoded.json).")
+              help="Also report the sampled violation of these properties (a file, or a shipped set: hardcoded).")
 @click.option("--samples", type=click.IntRange(min=1), default=10_000, show_default=True,
               help="Uniform points per property box.")
 @click.option("--json", "json_path", metavar="PATH", help="Write the evaluation here ('-': stdout only).")

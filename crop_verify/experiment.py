@@ -603,7 +603,7 @@ def _run_all(config: ExperimentConfig, runs: list[Run], runs_dir: Path, experime
                            dict(runner.cost_limits)).execute
 
     def failed(run: Run, exc: BaseException) -> Outcome:
-        return Outcome(run, "failed", "backend", f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]}")
+        return Outcome(run, "failed", "runner", f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]}")
 
     def record(outcome: Outcome) -> Outcome:
         on_steps(outcome.run, config.steps)
