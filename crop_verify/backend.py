@@ -11,9 +11,10 @@ command with a batch of independent jobs can use it too.
   the call and stopped after it. Files the jobs read and write must be on a file system every node sees, at the
   same path.
 
-Jobs start when the iteration does. A job that raises goes to ``on_error(item, exc)``, whose result is yielded in its place; without ``on_error`` the
-exception propagates. On Ctrl-C (``KeyboardInterrupt``), or when the caller stops iterating, ``on_stop()`` is
-called, queued jobs are dropped, running Ray tasks are cancelled, and the exception propagates.
+Jobs start when the iteration does. A job that raises goes to ``on_error(item, exc)``, whose result is yielded in
+its place; without ``on_error`` the exception propagates. On Ctrl-C (``KeyboardInterrupt``), or when the caller
+stops iterating, ``on_stop()`` is called, queued jobs are dropped, running Ray tasks are cancelled, and the
+exception propagates.
 """
 
 from __future__ import annotations
