@@ -485,3 +485,28 @@ def test_export_sb3_policy_with_continuous_actions_is_refused(tmp_path):
     policy = _sb3_policy(gym.spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32))
     with pytest.raises(OnnxError, match="DiagGaussianDistribution; only a discrete action space"):
         export_onnx(policy, tmp_path / "sb3.onnx", 23)
+
+
+@pytest.mark.filterwarnings("ignore")
+def test_sb3_probabilities_wrapper_exported_by_torch_loads(tmp_path):
+    import gymnasium as gym
+
+    policy = _sb3_policy(gym.spaces.Discrete(6))
+
+    class Probabilities(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.policy = policy
+
+        def forward(self, obs):
+            return self.policy.get_distribution(obs).distribution.probs
+
+    path = tmp_path / "probs.onnx"
+    torch.onnx.export(Probabilities().eval(), (torch.zeros(1, 23),), str(path), input_names=["obs"], dynamo=False,
+                      dynamic_axes={"obs": {0: "batch"}})
+    assert [n.op_type for n in onnx.load(str(path)).graph.node][-3:] == ["ReduceLogSumExp", "Sub", "Softmax"]
+    net = load_onnx(path)
+    assert net.activations == ("tanh", "tanh")
+    assert check_against_onnxruntime(path, net, -np.ones(23), np.ones(23), points=50) < 1e-4
+    obs = np.random.default_rng(1).uniform(-1, 1, size=(100, 23)).astype(np.float32)
+    assert np.array_equal(run_onnxruntime(onnx.load(str(path)), obs).argmax(1), net.forward(obs).argmax(1))
