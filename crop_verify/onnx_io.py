@@ -7,11 +7,11 @@ close it, shape arithmetic on constants (Shape, Gather, Concat, Cast) is evaluat
 BatchNormalization are an identity and an affine map.
 
 After the last affine layer any chain of nodes that keeps the order of each row's entries is dropped, since it
-leaves argmax and argmin unchanged: Softmax, LogSoftmax, Identity and shape-only nodes, adding or subtracting a
-per-row scalar (``logits - ReduceLogSumExp(logits)``, what torch exports for a categorical distribution's
-log-probabilities) or a scalar constant, and scaling by a positive scalar constant. (In float arithmetic such a
-tail can round two close scores to a tie; the extracted network gives the scores before it.) External tensor
-data is read only from regular files inside the model's folder.
+leaves argmax and argmin unchanged: Softmax, LogSoftmax, Identity, shape-only nodes, casts between float types,
+adding or subtracting a per-row scalar (``logits - ReduceLogSumExp(logits)``, what torch exports for a
+categorical distribution's log-probabilities) or a scalar constant, and scaling by a positive scalar constant.
+(In float arithmetic such a tail can round two close scores to a tie; the extracted network gives the scores
+before it.) External tensor data is read only from regular files inside the model's folder.
 """
 
 from __future__ import annotations
@@ -366,6 +366,8 @@ def _tail(node: onnx.NodeProto, args: list, opset: int, label: str) -> _Monotone
     def with_shape(m: _Monotone, shape: tuple[int, ...]) -> _Monotone:
         return _Monotone(_Affine(m.value.A, m.value.c, shape, m.value.base), m.source, label)
 
+    if op == "Cast" and attrs.get("to") in _FLOATS and isinstance(first, _Monotone | _RowScalar):
+        return first
     if op in _SHAPE_OPS and isinstance(first, _Monotone):
         return with_shape(first, _reshaped(op, first.value.shape, attrs, args, label))
     if op in _SHAPE_OPS and isinstance(first, _RowScalar):

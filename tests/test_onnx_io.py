@@ -368,7 +368,8 @@ def test_handwritten_tails_in_any_order_are_dropped(tmp_path):
             helper.make_node("ReduceMax", ["p1"], ["mx"], axes=[1], keepdims=1),
             helper.make_node("Sub", ["p1", "mx"], ["s"]), helper.make_node("Mul", ["s", "two"], ["s2"]),
             helper.make_node("Add", ["half", "s2"], ["s3"]), helper.make_node("Flatten", ["s3"], ["f"]),
-            helper.make_node("LogSoftmax", ["f"], ["ls"], axis=1), helper.make_node("Identity", ["ls"], ["y"])]
+            helper.make_node("LogSoftmax", ["f"], ["ls"], axis=1), helper.make_node("Identity", ["ls"], ["i"]),
+            helper.make_node("Cast", ["i"], ["y"], to=TensorProto.FLOAT)]
     ref, path = _tail_graph(tmp_path, tail, [_const("two", 2.0), _const("half", [[0.5]])])
     net = load_onnx(path)
     x = _points()
