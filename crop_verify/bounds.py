@@ -344,8 +344,13 @@ def _interval(net: BoundNet, k: int, lo: Tensor, hi: Tensor) -> tuple[Tensor, Te
     return _clip(net, k, center - rad, center + rad)
 
 
-def crown(net: BoundNet, lower: Tensor, upper: Tensor) -> LinearBounds:
-    """CROWN bounds on a batch of boxes, with every intermediate layer bounded by CROWN too (and by IBP)."""
+def crown(net: BoundNet, lower: Tensor, upper: Tensor,
+          known: tuple[tuple[Tensor, Tensor], ...] | None = None) -> LinearBounds:
+    """CROWN bounds on a batch of boxes, with every intermediate layer bounded by CROWN too (and by IBP).
+
+    ``known`` optionally gives sound pre-activation bounds (B, n_k) of each hidden layer on each box, e.g. those
+    of the box it was split from: they are intersected in first, so a neuron already stable there costs nothing.
+    """
     center, radius = (lower + upper) / 2, (upper - lower) / 2
     batch, d = lower.shape
     last = len(net.weights) - 1
@@ -357,11 +362,15 @@ def crown(net: BoundNet, lower: Tensor, upper: Tensor) -> LinearBounds:
         return LinearBounds(lo0, hi0, (), (), w0.expand(batch, -1, -1), c_lo.expand(batch, -1),
                             w0.expand(batch, -1, -1), c_hi.expand(batch, -1), (), (), ())
     lo0, hi0 = _clip(net, 0, zc0 - zr0, zc0 + zr0)
+    if known is not None:
+        lo0, hi0 = torch.maximum(lo0, known[0][0]), torch.minimum(hi0, known[0][1])
     pre_lower, pre_upper = [lo0], [hi0]
     spreads: list[Tensor | None] = [None]
     relax = [relaxation(lo0, hi0)]
     for k in range(1, last):
         lo, hi = _interval(net, k, pre_lower[-1], pre_upper[-1])
+        if known is not None:
+            lo, hi = torch.maximum(lo, known[k][0]), torch.minimum(hi, known[k][1])
         unstable = int(((lo < 0) & (hi > 0)).sum(-1).max())
         if k == 1 and 2 * unstable > lo.shape[1]:
             crown_lo, crown_hi, spread = _first_layer_rows(net, relax[0], zc0, radius)

@@ -29,7 +29,7 @@ VERSION = 1
 WITNESS_FORMAT = "crop-verify/witnesses"
 FORMATS = ("table", "markdown", "latex", "csv")
 STATUSES = ("exact", "bounded")
-STOPS = ("tolerance", "time", "interrupt", "decided", "exhausted")
+STOPS = ("tolerance", "time", "interrupt", "decided", "exhausted", "violation")
 BOUNDS = ("ibp", "crown")
 ROW_KEYS = ("name", "forbidden_actions", "decision", "violation_lower_pct", "violation_upper_pct", "violation_pct",
             "status", "stop", "sampled_violation_pct", "sampled_ci95_pct", "samples", "boxes", "seconds", "bounds")

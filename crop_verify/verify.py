@@ -42,6 +42,7 @@ CHUNK = {"ibp": 4096, "crown": 256}  # boxes per bound call inside a step: sized
 CLOSE_GAP = 1e-6  # an undecided box whose certified share is known to within this is not split further
 MIN_WIDTH = 2.0 ** -52  # narrower unit-coordinate sides are not split (keeps every midpoint exact)
 MAX_WITNESSES = 200_000
+KNOWN_BYTES = 6 << 30  # boxes keep their pre-activation bounds for their children if this many bytes suffice
 SHARE_KS = (1, 4, 8)  # half-space volumes: numbers of coefficients handled exactly (measured: k = 8 pays off)
 
 Progress = Callable[[float, float], None]
@@ -62,6 +63,7 @@ class VerifyOptions:
     batch_size: int = 4096
     max_boxes: int = 2_000_000
     witnesses: bool = False
+    stop_at_violation: bool = False  # stop as soon as one box is certified violating everywhere (a witness)
     threads: int | None = 1  # torch intra-op threads during the run, restored after; None leaves torch's setting
 
     def __post_init__(self) -> None:
@@ -82,8 +84,9 @@ class VerifyOptions:
         if self.max_boxes < self.batch_size:
             raise ValueError(f"verify options: 'max_boxes' ({self.max_boxes}) must be at least 'batch_size' "
                              f"({self.batch_size})")
-        if not isinstance(self.witnesses, bool):
-            raise ValueError(f"verify options: 'witnesses' must be true or false, got {self.witnesses!r}")
+        for key in ("witnesses", "stop_at_violation"):
+            if not isinstance(getattr(self, key), bool):
+                raise ValueError(f"verify options: {key!r} must be true or false, got {getattr(self, key)!r}")
         if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
                                          or self.threads < 1):
             raise ValueError(f"verify options: 'threads' must be a positive integer or None, got {self.threads!r}")
@@ -181,10 +184,13 @@ def _pct(q: Fraction, up: bool) -> float:
 
 
 class _Frontier:
-    """The open boxes, in a pool of slots reused as boxes leave; the most undecided are taken first."""
+    """The open boxes, in a pool of slots reused as boxes leave; the most undecided are taken first.
 
-    def __init__(self, d: int, capacity: int, limit: int) -> None:
-        self.d, self.limit = d, limit
+    With ``known > 0`` each box also keeps that many float32 numbers: its hidden layers' pre-activation bounds,
+    rounded outwards, which its children start from (``bounds.crown``'s ``known``)."""
+
+    def __init__(self, d: int, capacity: int, limit: int, known: int = 0) -> None:
+        self.d, self.limit, self.known = d, limit, known
         self.n = 0
         self.free = torch.empty(0, dtype=torch.int64)
         self._allocate(capacity)
@@ -202,6 +208,10 @@ class _Frontier:
             if old is not None:
                 new[: self.n] = getattr(self, name)[: self.n]
             setattr(self, name, new)
+        new = torch.zeros((capacity, self.known), dtype=torch.float32)
+        if old is not None:
+            new[: self.n] = self.pre[: self.n]
+        self.pre = new
         self.capacity = capacity
 
     @property
@@ -209,7 +219,7 @@ class _Frontier:
         return self.n - self.free.numel()
 
     def push(self, lo: Tensor, hi: Tensor, depth: Tensor, dim: Tensor, vlo: Tensor, vsafe: Tensor,
-             prio: Tensor) -> None:
+             prio: Tensor, pre: Tensor) -> None:
         k = lo.shape[0]
         reuse = min(k, self.free.numel())
         extra = k - reuse
@@ -220,14 +230,17 @@ class _Frontier:
         self.n += extra
         self.lo[slots], self.hi[slots], self.depth[slots], self.dim[slots] = lo, hi, depth, dim
         self.vlo[slots], self.vsafe[slots], self.prio[slots] = vlo, vsafe, prio
+        if self.known:
+            self.pre[slots] = pre
 
     def take(self, k: int, largest: bool = True) -> tuple[Tensor, ...]:
-        """Remove the k boxes of largest (or smallest) priority; returns lo, hi, depth, dim, vlo, vsafe."""
+        """Remove the k boxes of largest (or smallest) priority; returns lo, hi, depth, dim, vlo, vsafe, pre."""
         prio = self.prio[: self.n]
         if not largest:
             prio = torch.where(torch.isinf(prio), math.inf, prio)
         idx = torch.topk(prio, k, largest=largest, sorted=False).indices
-        out = (self.lo[idx], self.hi[idx], self.depth[idx], self.dim[idx], self.vlo[idx], self.vsafe[idx])
+        out = (self.lo[idx], self.hi[idx], self.depth[idx], self.dim[idx], self.vlo[idx], self.vsafe[idx],
+               self.pre[idx])
         self.vlo[idx] = 0.0
         self.vsafe[idx] = 0.0
         self.prio[idx] = -math.inf
@@ -248,6 +261,7 @@ class _Assessment:
     closable: Tensor
     dim: Tensor
     splittable: Tensor
+    known: Tensor  # (B, known) float32 pre-activation bounds rounded outwards, or (B, 0)
 
 
 class _Search:
@@ -257,7 +271,12 @@ class _Search:
         self.net, self.groups, self.rows, self.options = net, groups, rows, options
         self.d = net.input_size
         self.ledger = _Ledger()
-        self.frontier = _Frontier(self.d, min(options.max_boxes, 1 << 16), options.max_boxes)
+        hidden = [w.shape[0] for w in net.weights[:-1]]
+        self.known = 2 * sum(hidden) if options.bounds == "crown" and \
+            8 * sum(hidden) * options.max_boxes <= KNOWN_BYTES else 0
+        self.splits = np.cumsum([0, *hidden, *hidden])
+        self.frontier = _Frontier(self.d, min(options.max_boxes, (1 << 22) // max(self.known, 64)),
+                                  options.max_boxes, self.known)
         self.root_width = torch.from_numpy(net.width[net.free].copy())
         self.split_counts = torch.zeros(self.d, dtype=torch.int64)
         self.boxes = 0
@@ -269,7 +288,8 @@ class _Search:
 
     def start(self) -> None:
         zeros = torch.zeros(1, self.d, dtype=DTYPE)
-        self._process(zeros, torch.ones(1, self.d, dtype=DTYPE), torch.zeros(1, dtype=torch.int64))
+        self._process(zeros, torch.ones(1, self.d, dtype=DTYPE), torch.zeros(1, dtype=torch.int64),
+                      torch.zeros(1, 0, dtype=torch.float32))
 
     def step(self, most: int) -> None:
         """Split up to ``most`` of the most undecided open boxes (at most half a batch) and bound the halves."""
@@ -279,26 +299,29 @@ class _Search:
         if overflow > 0:
             self._evict(overflow)
             k = min(frontier.alive, k)
-        lo, hi, depth, dim, _, _ = frontier.take(k)
+        lo, hi, depth, dim, _, _, pre = frontier.take(k)
         rows = torch.arange(k)
         mid = (lo[rows, dim] + hi[rows, dim]) / 2
         left_hi, right_lo = hi.clone(), lo.clone()
         left_hi[rows, dim] = mid
         right_lo[rows, dim] = mid
         self.split_counts += torch.bincount(dim, minlength=self.d)
-        self._process(torch.cat([lo, right_lo]), torch.cat([left_hi, hi]), torch.cat([depth, depth]) + 1)
+        self._process(torch.cat([lo, right_lo]), torch.cat([left_hi, hi]), torch.cat([depth, depth]) + 1,
+                      torch.cat([pre, pre]))
 
     def _evict(self, count: int) -> None:
         """Close the least undecided open boxes at their partial credit (the frontier is at its cap)."""
-        _, _, _, _, vlo, vsafe = self.frontier.take(count, largest=False)
+        _, _, _, _, vlo, vsafe, _ = self.frontier.take(count, largest=False)
         self.ledger.add_credit("violating", vlo)
         self.ledger.add_credit("safe", vsafe)
         self.stats["evicted_boxes"] += count
         self.complete = False
 
-    def _process(self, lo: Tensor, hi: Tensor, depth: Tensor) -> None:
+    def _process(self, lo: Tensor, hi: Tensor, depth: Tensor, known: Tensor) -> None:
+        """Bound the boxes ``lo, hi`` (their parents' pre-activation bounds ``known``, or none) and file them."""
         chunk = CHUNK[self.options.bounds]
-        parts = [self._assess(lo[i:i + chunk], hi[i:i + chunk]) for i in range(0, lo.shape[0], chunk)]
+        parts = [self._assess(lo[i:i + chunk], hi[i:i + chunk], known[i:i + chunk])
+                 for i in range(0, lo.shape[0], chunk)]
         a = _Assessment(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(_Assessment)))
         self.boxes += lo.shape[0]
         self.stats["max_depth"] = max(self.stats["max_depth"], int(depth.max()))
@@ -324,7 +347,10 @@ class _Search:
         if keep.any():
             gap = (a.share_hi - a.share_lo)[keep]
             prio = torch.log2(gap) - depth[keep].to(DTYPE)
-            self.frontier.push(lo[keep], hi[keep], depth[keep], a.dim[keep], vlo[keep], vsafe[keep], prio)
+            if self.options.stop_at_violation:  # boxes known to hold violating points first: a witness is near
+                prio = torch.where(a.share_lo[keep] > 0, prio + 4096, prio)
+            self.frontier.push(lo[keep], hi[keep], depth[keep], a.dim[keep], vlo[keep], vsafe[keep], prio,
+                               a.known[keep])
         self._update()
 
     def _keep_witnesses(self, lo: Tensor, hi: Tensor) -> None:
@@ -342,10 +368,13 @@ class _Search:
         if self.lower > self.upper:
             raise RuntimeError(f"verifier: certified lower {float(self.lower)} exceeds upper {float(self.upper)}")
 
-    def _assess(self, lo: Tensor, hi: Tensor) -> _Assessment:
+    def _assess(self, lo: Tensor, hi: Tensor, known: Tensor) -> _Assessment:
         """Bound a chunk of boxes and classify them; shares, closability and split dimension for undecided ones."""
         net, options = self.net, self.options
-        b = crown(net, lo, hi) if options.bounds == "crown" else ibp(net, lo, hi)
+        if options.bounds == "crown":
+            b = crown(net, lo, hi, self._unpack(known) if known.shape[1] else None)
+        else:
+            b = ibp(net, lo, hi)
         batch, groups, rows = lo.shape[0], self.groups, self.rows
         row_true, row_false = b.lower >= 0, b.upper < 0  # sound bounds; ties (a row exactly 0) are unsafe
         t3, f3 = row_true.view(batch, groups, rows), row_false.view(batch, groups, rows)
@@ -379,7 +408,22 @@ class _Search:
         splittable = width >= MIN_WIDTH
         dim = self._split_dim(b, need, width, splittable)
         return _Assessment(torch.where(violating, 1, torch.where(safe, 2, 0)), share_lo, share_hi, closable, dim,
-                           splittable.any(-1))
+                           splittable.any(-1), self._pack(b) if self.known else torch.zeros(batch, 0))
+
+    def _pack(self, b) -> Tensor:
+        """Hidden pre-activation bounds as float32 (B, known), each rounded outwards so they stay sound."""
+        lo = torch.cat(b.pre_lower, 1)
+        hi = torch.cat(b.pre_upper, 1)
+        lo32, hi32 = lo.to(torch.float32), hi.to(torch.float32)
+        lo32 = torch.where(lo32.to(DTYPE) > lo, torch.nextafter(lo32, torch.tensor(-math.inf)), lo32)
+        hi32 = torch.where(hi32.to(DTYPE) < hi, torch.nextafter(hi32, torch.tensor(math.inf)), hi32)
+        return torch.cat([lo32, hi32], 1)
+
+    def _unpack(self, known: Tensor) -> tuple[tuple[Tensor, Tensor], ...]:
+        """Per hidden layer (lower, upper) float64 bounds from ``_pack``'s layout."""
+        values, cut, layers = known.to(DTYPE), self.splits, (len(self.splits) - 1) // 2
+        return tuple((values[:, cut[k]:cut[k + 1]], values[:, cut[layers + k]:cut[layers + k + 1]])
+                     for k in range(layers))
 
     def _split_dim(self, b, need: Tensor, width: Tensor, splittable: Tensor) -> Tensor:
         """The dimension to bisect each box on, by the branching rule; never an unsplittable one."""
@@ -524,6 +568,8 @@ def _search(net: Network, prop: Property, options: VerifyOptions, progress: Prog
                     last_report = now
                 if search.frontier.alive == 0:
                     stop = "decided" if search.complete else "exhausted"
+                elif options.stop_at_violation and search.stats["violating_boxes"]:
+                    stop = "violation"
                 elif lower_pct > 0 and upper_pct - lower_pct <= options.tolerance_pct:
                     stop = "tolerance"
                 elif now - start >= options.time_limit:
@@ -564,9 +610,10 @@ def _spec(net: Network, prop: Property) -> Spec | bool:
     A row whose coefficients on the last hidden layer are exactly zero is a constant, decided in exact rational
     arithmetic: one that holds drops out of its group, one that fails removes its group.
     """
-    matrix, offset, clause = prop.region(net.output_size).matrices()
+    region = prop.region(net.output_size)
+    matrix, offset, clause = region.matrices()
     matrix = matrix.reshape(-1, net.output_size)
-    groups: list[list[int]] = [[] for _ in range(int(clause.max(initial=-1)) + 1)]
+    groups: list[list[int]] = [[] for _ in region.clauses]
     for r, c in enumerate(clause):
         groups[c].append(r)
     candidates = np.flatnonzero(np.all(matrix @ net.weights[-1] == 0, axis=1))

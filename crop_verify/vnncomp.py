@@ -97,7 +97,7 @@ def _check_values(net: Network, confirmer: _Confirmer, prop: Property, path: Pat
                             f"tail?), and VNN-LIB constraints refer to the outputs' values")
 
 
-DEFAULT_SEARCH = SearchOptions()
+DEFAULT_SEARCH = SearchOptions(samples=8192, steps=60, starts=256)
 
 
 def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
@@ -120,19 +120,16 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
         left = timeout - (time.perf_counter() - start) - OVERHEAD
         if left <= 0:
             return Answer("timeout", time.perf_counter() - start, "time limit")
-        # tolerance 100: stop at the first certified violating box; otherwise run until decided or out of time
-        result = verify_property(net, prop, VerifyOptions(bounds=bounds, tolerance_pct=100.0, time_limit=left,
-                                                          witnesses=True))
-        if result.lower_pct > 0:
-            boxes = result.violating_boxes
-            centres = (boxes[:, 0] + boxes[:, 1]) / 2 if boxes is not None and len(boxes) else np.zeros((0, 0))
-            candidates = np.concatenate([centres[:64], find_counterexamples(
-                net, prop, SearchOptions(samples=search.samples, steps=search.steps, starts=search.starts,
-                                         seed=search.seed + 1))]) if len(centres) else np.zeros((0, net.input_size))
-            witness = confirmer.confirm(prop, candidates, net.output_size)
+        # runs until decided (upper exactly 0 proves the property) or the first box certified violating
+        options = VerifyOptions(bounds=bounds, tolerance_pct=0.0, time_limit=left, witnesses=True,
+                                stop_at_violation=True)
+        result = verify_property(net, prop, options)
+        boxes = result.violating_boxes
+        if boxes is not None and len(boxes):
+            witness = confirmer.confirm(prop, (boxes[:64, 0] + boxes[:64, 1]) / 2, net.output_size)
             if witness is not None:
                 return Answer("sat", time.perf_counter() - start, "certified violating box", *witness)
-            return Answer("timeout", time.perf_counter() - start, "violation certified, no float32 witness")
+            return Answer("timeout", time.perf_counter() - start, "violating box, no float32 witness")
         if not (result.upper_pct == 0.0 and result.status == "exact"):
             return Answer("timeout", time.perf_counter() - start, f"verification stopped ({result.stop})")
     return Answer("unsat", time.perf_counter() - start, "verified")
