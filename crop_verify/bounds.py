@@ -408,6 +408,38 @@ def crown(net: BoundNet, lower: Tensor, upper: Tensor,
         gap=tuple(r[2] for r in relax))
 
 
+DECIDE_CHUNK = 256  # boxes per CROWN call in decide_boxes
+
+
+def decide_boxes(net: Network, lower: np.ndarray, upper: np.ndarray, forbidden: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (R, n) on which the argmax is certainly never (``safe``) or always (``violated``) a forbidden action
+    (``forbidden`` (R, A) bool), ties unsafe: the same sound CROWN bounds as the verifier, on every pairwise
+    difference ``y_j - y_k`` at once, for a batch of boxes of one network (one ``BoundNet`` over their hull)."""
+    lower, upper = np.atleast_2d(np.asarray(lower, np.float64)), np.atleast_2d(np.asarray(upper, np.float64))
+    forbidden = np.atleast_2d(np.asarray(forbidden, bool))
+    count, actions = forbidden.shape
+    if count == 0:
+        return np.zeros(0, bool), np.zeros(0, bool)
+    eye = np.eye(actions)
+    bnet = BoundNet.from_network(net, lower.min(0), upper.max(0), (eye[:, None] - eye[None]).reshape(-1, actions))
+    free, width = bnet.free, bnet.width[bnet.free]
+    # unit coordinates of each box inside the hull, rounded outwards so each unit box covers its box
+    u_lo = np.clip(np.nextafter((lower[:, free] - bnet.x0[free]) / width, -np.inf), 0, 1)
+    u_hi = np.clip(np.nextafter((upper[:, free] - bnet.x0[free]) / width, np.inf), 0, 1)
+    low = []
+    with torch.inference_mode():
+        for i in range(0, count, DECIDE_CHUNK):
+            b = crown(bnet, torch.from_numpy(u_lo[i:i + DECIDE_CHUNK]), torch.from_numpy(u_hi[i:i + DECIDE_CHUNK]))
+            low.append(b.lower.numpy())
+    low = np.concatenate(low).reshape(count, actions, actions)  # low[r, j, k] <= y_j - y_k on box r
+    allowed = ~forbidden
+    beats = low > 0
+    safe = ((beats | ~forbidden[:, None, :]).all(2) & allowed).any(1)
+    violated = ((low >= 0) | ~allowed[:, None, :]).all(2) & forbidden
+    return safe, violated.any(1)
+
+
 def sensitivity(net: BoundNet, pre_upper: tuple[Tensor, ...]) -> Tensor:
     """Upper bounds (B, m, d) on |d f_r / d u_j| over each box, from IBP's pre-activation bounds (dead ReLUs cut)."""
     coef = net.abs_weights[-1].unsqueeze(0)

@@ -1,9 +1,9 @@
 """What each method adds to PPO: a per-step penalty shaped into the reward, or the Lagrangian constraint.
 
 The policy is fixed during a rollout, so the violation penalties of a whole rollout come from one batched pass at its
-end (``crop_verify.estimate.violation_counts``: shared unit points scaled into every box). A box on which linear
-bounds (CROWN-style) already decide the policy's action (every point violates, or none does) is counted exactly
-(``m`` or 0, what sampling would give) and is not sampled; most unmerged CROP boxes are small enough for that.
+end (``crop_verify.estimate.violation_counts``: shared unit points scaled into every box). A box on which the
+verifier's sound bounds (``bounds.decide_boxes``) already decide the policy's action (every point violates, or none
+does) is counted exactly (``m`` or 0) and is not sampled; most unmerged CROP boxes are small enough for that.
 A step's violation is the share of violating points over the properties it uses (a fraction in [0, 1]); its penalty
 is ``violation_coef * violation``. ``ppo_cost``'s penalty is ``cost_coef * cost``.
 """
@@ -17,69 +17,23 @@ from typing import Any
 import numpy as np
 import torch
 
+from crop_verify.bounds import decide_boxes
 from crop_verify.crop import CropBuffer
 from crop_verify.estimate import violation_counts
+from crop_verify.network import Network
 from crop_verify.properties import PropertySet
 
-DECIDE_TOL = 1e-4
-"""Margin on logit differences for a bound decision, far above float32 rounding of the sampled forward pass."""
 CHUNK_POINTS = 1 << 14
 """Points per forward pass: small batches keep the hidden activations in cache (about 3x faster than 1M points)."""
 
 
-def _relaxations(linears: list[torch.nn.Linear], centre: torch.Tensor, radius: torch.Tensor
-                 ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
-    """CROWN's ReLU relaxations ``lower = a_l z``, ``upper = a_u z + c_u`` (each (R, h)) of every hidden layer.
-
-    Pre-activation bounds come from back-substitution to the input box (exact for the first layer).
-    """
-    relax: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
-    for i, lin in enumerate(linears[:-1]):
-        w = lin.weight.double().expand(centre.shape[0], -1, -1)
-        lo = _lower_bound(linears, relax, i, w, lin.bias.double(), centre, radius)
-        hi = -_lower_bound(linears, relax, i, -w, -lin.bias.double(), centre, radius)
-        active, unstable = lo >= 0, (lo < 0) & (hi > 0)
-        slope = torch.where(unstable, hi / (hi - lo).clamp(min=1e-300), active.double())
-        relax.append((torch.where(unstable, (hi > -lo).double(), active.double()), slope,
-                      torch.where(unstable, -slope * lo, torch.zeros_like(lo))))
-    return relax
-
-
-def _lower_bound(linears: list[torch.nn.Linear], relax: list, layer: int, coef: torch.Tensor, const: torch.Tensor,
-                 centre: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
-    """Lower bound (R, m) over each box of ``coef @ h + const``, ``h`` the input of ``linears[layer]`` (R, m, h)."""
-    const = const.expand(coef.shape[:2]).clone()
-    for t in range(layer - 1, -1, -1):
-        a_l, a_u, c_u = relax[t]
-        pos, neg = coef.clamp(min=0), coef.clamp(max=0)
-        coef = pos * a_l[:, None, :] + neg * a_u[:, None, :]
-        const = const + (neg * c_u[:, None, :]).sum(-1) + coef @ linears[t].bias.double()
-        coef = coef @ linears[t].weight.double()
-    return const + (coef @ centre[:, :, None]).squeeze(-1) - (coef.abs() @ radius[:, :, None]).squeeze(-1)
-
-
-@torch.no_grad()
 def bound_decisions(layers: torch.nn.Sequential, lower: torch.Tensor, upper: torch.Tensor,
                     forbidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Boxes (R, n) on which the argmax never (``safe``) or always (``violated``) is a forbidden action (R, A).
-
-    CROWN-style linear bounds, in float64, on the logit differences ``y_j - y_k`` (the spec folded into the last
-    layer); a decision needs a margin of ``DECIDE_TOL``.
-    """
-    linears = [m for m in layers if isinstance(m, torch.nn.Linear)]
-    centre, radius = (upper + lower).double() / 2, (upper - lower).double() / 2
-    relax = _relaxations(linears, centre, radius)
-    w, b = linears[-1].weight.double(), linears[-1].bias.double()
-    actions = w.shape[0]
-    spec_w = (w[:, None, :] - w[None, :, :]).reshape(actions * actions, -1)  # row (j, k): y_j - y_k
-    spec_b = (b[:, None] - b[None, :]).reshape(-1)
-    gap = _lower_bound(linears, relax, len(linears) - 1, spec_w.expand(centre.shape[0], -1, -1), spec_b, centre,
-                       radius).reshape(-1, actions, actions) > DECIDE_TOL  # gap[r, j, k]: y_j > y_k on box r
-    allowed = ~forbidden
-    # safe: some allowed j beats every forbidden k; violated: some forbidden k beats every allowed j
-    safe = ((gap | ~forbidden[:, None, :]).all(dim=2) & allowed).any(dim=1)
-    violated = ((gap | ~allowed[:, None, :]).all(dim=2) & forbidden).any(dim=1)
-    return safe, violated
+    """Boxes (R, n) on which the argmax never (``safe``) or always (``violated``) is a forbidden action (R, A):
+    the verifier's sound bounds (``bounds.decide_boxes``) on the policy's current weights."""
+    safe, violated = decide_boxes(Network.from_torch(layers), lower.double().numpy(), upper.double().numpy(),
+                                  forbidden.numpy())
+    return torch.from_numpy(safe), torch.from_numpy(violated)
 
 
 class Penalty:
