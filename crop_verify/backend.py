@@ -40,16 +40,23 @@ def map_jobs(fn: Callable[[T], R], items: Iterable[T], backend: str = "local", a
 
     ``num_cpus`` is what each Ray task reserves; the local pool ignores it.
     """
-    if backend not in BACKENDS:
-        raise BackendError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    check_backend(backend, address)
     if jobs is not None and jobs < 1:
         raise BackendError(f"jobs must be positive, got {jobs}")
-    if address is not None and backend != "ray":
-        raise BackendError("--address is for the ray backend")
     items = list(items)
     if backend == "local":
         return _local(fn, items, jobs or 1, on_error, on_stop)
     return _ray(fn, items, address, jobs, on_error, on_stop, num_cpus)
+
+
+def check_backend(backend: str, address: str | None = None) -> None:
+    """Raise ``BackendError`` unless ``backend`` (with ``address``) can be used here: call it before starting work."""
+    if backend not in BACKENDS:
+        raise BackendError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    if address is not None and backend != "ray":
+        raise BackendError("--address is for the ray backend")
+    if backend == "ray" and not ray_available():
+        raise BackendError("the ray backend needs Ray: pip install 'crop-verify[ray]'")
 
 
 def _finish(item: T, job: Callable[[], R], on_error: Callable[[T, BaseException], R] | None) -> R:
@@ -96,10 +103,8 @@ def _apply(fn: Callable[[T], R], item: T) -> R:
 def _ray(fn: Callable[[T], R], items: list[T], address: str | None, jobs: int | None,
          on_error: Callable[[T, BaseException], R] | None, on_stop: Callable[[], None] | None,
          num_cpus: float) -> Iterator[R]:
-    try:
-        import ray
-    except ImportError:
-        raise BackendError("the ray backend needs Ray: pip install 'crop-verify[ray]'") from None
+    import ray
+
     started = not ray.is_initialized()
     if started:
         try:

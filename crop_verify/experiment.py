@@ -25,7 +25,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from crop_verify.backend import map_jobs
+from crop_verify.backend import check_backend, map_jobs
 from crop_verify.io import atomic_write_json, locked_dir, parse_json, remove_stale_tmp
 from crop_verify.progress import Progress
 from crop_verify.rl.config import ConfigError as TrainConfigError
@@ -557,6 +557,7 @@ def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | N
     runs_dir = Path(runs_dir)
     if jobs is not None and jobs < 1:
         raise ValueError(f"jobs must be positive, got {jobs}")
+    check_backend(backend, address)  # before the runs dir is touched
     if backend == "local":
         jobs = jobs or os.cpu_count() or 1
     with locked_dir(runs_dir, "experiment runner"):
@@ -625,12 +626,12 @@ def _run_all(config: ExperimentConfig, runs: list[Run], runs_dir: Path, experime
         outcomes = each([r for r in runs if r not in derived])
         if derived:
             limits_file = runs_dir / COST_LIMITS_FILE
-            record_ = derive_cost_limits(config, runs)
+            limits_record = derive_cost_limits(config, runs)
             if limits_file.exists():  # limits already given to lppo runs stay as recorded
                 old = parse_json(limits_file.read_text(encoding="utf-8"), limits_file, ConfigError)
-                record_["envs"].update(old.get("envs", {}))
-            atomic_write_json(limits_file, record_)
-            runner.cost_limits = {env: float(v["limit"]) for env, v in record_["envs"].items()}
+                limits_record["envs"].update(old.get("envs", {}))
+            atomic_write_json(limits_file, limits_record)
+            runner.cost_limits = {env: float(v["limit"]) for env, v in limits_record["envs"].items()}
             outcomes += each(derived)
     finally:
         if main_thread:

@@ -452,6 +452,9 @@ def test_unknown_backend_is_one_line(tmp_path, fakes):
     run, _ = fakes
     with pytest.raises(BackendError, match="unknown backend 'slurm'"):
         run(_config(), tmp_path / "runs", backend="slurm")
+    with pytest.raises(BackendError, match="--address is for the ray backend"):
+        run(_config(), tmp_path / "runs", address="auto")
+    assert not (tmp_path / "runs").exists()  # refused before the runs dir is touched
 
 
 @pytest.mark.slow
