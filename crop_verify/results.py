@@ -99,9 +99,10 @@ def _validate_row(row: Any, index: int) -> None:
     if not isinstance(row["name"], str) or not row["name"]:
         raise ResultsError(f"{where}: 'name' must be a non-empty string")
     actions = row["forbidden_actions"]
-    if not isinstance(actions, list) or not actions or not all(
-            isinstance(a, int) and not isinstance(a, bool) and a >= 0 for a in actions):
-        raise ResultsError(f"{where}: 'forbidden_actions' must be a non-empty list of action indices")
+    if not isinstance(actions, list) or not all(isinstance(a, int) and not isinstance(a, bool) and a >= 0
+                                                for a in actions):
+        # empty for a property with a general unsafe region (VNN-LIB), which its property file holds
+        raise ResultsError(f"{where}: 'forbidden_actions' must be a list of action indices")
     _choice(row, "decision", where, ("argmax", "argmin"))
     _choice(row, "status", where, STATUSES)
     _choice(row, "stop", where, STOPS)

@@ -264,3 +264,21 @@ def test_spec_matrix_and_rounding_helpers():
     assert np.array_equal(spec_matrix(3, (1,), "argmin"), -spec_matrix(3, (1,)))
     assert rounded_down_sum(np.zeros(10)) == 0
     assert 0 < rounded_down_sum(np.full(3, 0.1)) <= 0.3
+
+
+def test_general_region_with_constants_and_clauses_of_different_lengths():
+    """Outputs (x0, x1); unsafe: x0 >= 0.75, or (x1 >= 0.5 and x0 <= 0.25): 1/4 + 1/8 of the unit square."""
+    from crop_verify.properties import LinearConstraint, OutputRegion
+
+    net = Network((np.eye(2),), (np.zeros(2),))
+    region = OutputRegion(((LinearConstraint((1.0, 0.0), -0.75),),
+                           (LinearConstraint((0.0, 1.0), -0.5), LinearConstraint((-1.0, 0.0), 0.25))))
+    prop = Property("general", (0.0, 0.0), (1.0, 1.0), unsafe=region)
+    res = verify_property(net, prop, VerifyOptions(time_limit=20))
+    assert res.lower_pct <= 37.5 <= res.upper_pct and res.upper_pct - res.lower_pct < 1e-4
+    always = OutputRegion((*region.clauses, ()))  # a trailing empty clause always holds
+    res = verify_property(net, Property("always", (0.0, 0.0), (1.0, 1.0), unsafe=always), VerifyOptions())
+    assert res.lower_pct == res.upper_pct == 100.0
+    never = OutputRegion(((LinearConstraint((0.0, 0.0), -1.0),),))  # 0 >= 1 never holds
+    res = verify_property(net, Property("never", (0.0, 0.0), (1.0, 1.0), unsafe=never), VerifyOptions())
+    assert res.lower_pct == res.upper_pct == 0.0 and res.status == "exact"
