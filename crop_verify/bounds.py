@@ -28,6 +28,14 @@ def gamma(n: int) -> float:
     return n * UNIT / (1 - n * UNIT)
 
 
+def require_relu(net: Network) -> None:
+    """Raise a one-line ``ValueError`` unless every hidden activation is a ReLU (the only relaxation here)."""
+    if not net.is_relu:
+        other = ", ".join(sorted(set(net.activations) - {"relu"}))
+        raise ValueError(f"certified bounds need ReLU activations, this network has {other}: the verifier has no "
+                         "Tanh/Sigmoid relaxations yet (the sampled estimate still works)")
+
+
 @dataclass(frozen=True)
 class BoundNet:
     """A network over unit coordinates ``u`` in [0, 1]^d: ``x = x0 + P u`` folded into the first layer.
@@ -64,6 +72,7 @@ class BoundNet:
     def from_network(cls, net: Network, lower: np.ndarray, upper: np.ndarray,
                      spec: np.ndarray | None = None, offset: np.ndarray | None = None) -> BoundNet:
         """Fold the box ``[lower, upper]`` (input space) and the spec rows ``spec @ y + offset`` into ``net``."""
+        require_relu(net)
         lower = np.asarray(lower, dtype=np.float64).reshape(-1)
         upper = np.asarray(upper, dtype=np.float64).reshape(-1)
         if lower.shape != upper.shape or lower.shape[0] != net.input_size or np.any(lower > upper):

@@ -31,6 +31,7 @@ from crop_verify.bounds import (
     gamma,
     halfspace_share,
     ibp,
+    require_relu,
     sensitivity,
 )
 from crop_verify.network import Network
@@ -527,10 +528,7 @@ def verify_properties(net: Network, props: Iterable[Property], options: VerifyOp
 def _verify(net: Network, prop: Property, options: VerifyOptions, progress: Progress | None,
             first_pass_only: bool) -> VerificationResult:
     start = time.perf_counter()
-    if not net.is_relu:
-        other = ", ".join(sorted(set(net.activations) - {"relu"}))
-        raise ValueError(f"certified bounds need ReLU activations, this network has {other}: the verifier has no "
-                         "Tanh/Sigmoid relaxations yet (the sampled estimate still works)")
+    require_relu(net)
     if prop.input_size != net.input_size:
         raise ValueError(f"property {prop.name!r} has {prop.input_size} inputs, the network {net.input_size}")
     spec = _spec(net, prop)
