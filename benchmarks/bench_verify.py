@@ -44,12 +44,24 @@ def throughput(rule, net: BoundNet, batch: int, seconds: float = 2.0) -> float:
     return boxes / (time.perf_counter() - start)
 
 
+def plain_interval(net: BoundNet, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+    """The reference: a textbook centre-radius interval pass, no rounding margins, no clipping, no bookkeeping."""
+    centre, radius = (lower + upper) / 2, (upper - lower) / 2
+    for i, (w, b) in enumerate(zip(net.weights, net.biases)):
+        centre, radius = centre @ w.T + b, radius @ w.abs().T
+        if i < len(net.weights) - 1:
+            lo, hi = (centre - radius).clamp(min=0), (centre + radius).clamp(min=0)
+            centre, radius = (lo + hi) / 2, (hi - lo) / 2
+    return centre - radius
+
+
 def bench_throughput() -> None:
     net = random_network([23, 64, 64, 6], seed=1)
     bnet = BoundNet.from_network(net, np.zeros(23), np.ones(23), spec_matrix(6, (0,)))
     print(f"1. bound throughput, 23-64-64-6, torch threads = {torch.get_num_threads()}")
     best = {}
-    for name, rule, batches in (("ibp", ibp, (1024, 4096, 16384, 65536)), ("crown", crown, (128, 256, 512, 2048))):
+    for name, rule, batches in (("plain", plain_interval, (4096, 16384, 65536)),
+                                ("ibp", ibp, (1024, 4096, 16384, 65536)), ("crown", crown, (128, 256, 512, 2048))):
         for batch in batches:
             rate = throughput(rule, bnet, batch)
             best[name] = max(best.get(name, 0.0), rate)
@@ -57,6 +69,8 @@ def bench_throughput() -> None:
     print(f"   best: IBP {best['ibp']:,.0f} boxes/s (target 1,000,000: {best['ibp'] / 1e6:.2f}x), "
           f"CROWN {best['crown']:,.0f} boxes/s (target 50,000: {best['crown'] / 5e4:.2f}x), "
           f"IBP/CROWN {best['ibp'] / best['crown']:.1f}x")
+    print(f"   against the plain centre-radius interval pass of this script ({best['plain']:,.0f} boxes/s): "
+          f"IBP {best['ibp'] / best['plain']:.2f}x, CROWN {best['crown'] / best['plain']:.3f}x")
 
 
 def sampled_pct(net: Network, prop: Property, count: int = 200_000) -> float:
