@@ -64,7 +64,8 @@ class TrainConfig:
     # containing s_{t-1}, Alg. 1 line 6 as written); docs/training.md says which the protocol uses and why
     crop_match: str = "action"
     monitor_violation: bool = False
-    # LPPO: lambda >= 0, projected gradient ascent on (mean episode cost - cost_limit) once per rollout
+    # LPPO: once per rollout, one Adam step (lr lagrange_lr) raising lambda while the mean episode cost exceeds
+    # cost_limit and lowering it below, then lambda clamped at 0 (rl/penalties.py, Lagrange)
     lagrange_init: float = 0.001
     lagrange_lr: float = 0.035
     cost_limit: float | None = None
