@@ -124,3 +124,30 @@ def test_state_encoding_round_trips_numpy_and_refuses_objects():
     assert isinstance(encode_state(np.float64(2.0)), float)
     with pytest.raises(TypeError, match="cannot checkpoint a object"):
         encode_state({"x": object()})
+
+
+@pytest.mark.slow
+def test_two_trainers_racing_on_one_out_leave_one_clean_run(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "crop_verify", *TRAIN, "--out", str(out), "--method", "ppo", "--steps", "64000"]
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    first = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    try:
+        deadline = time.monotonic() + 60
+        while len(_updates(out) if (out / "metrics.csv").exists() else []) < 2:
+            assert time.monotonic() < deadline and first.poll() is None
+            time.sleep(0.05)
+        second = subprocess.run([*args, "--resume"], capture_output=True, text=True, timeout=60, env=env)
+        assert first.poll() is None  # still training: the two overlapped
+        assert second.returncode == 2 and second.stderr.splitlines()[-1] == (  # gymnasium may warn before it
+            f"crop-verify: error: {out} is in use by another training run; wait for it to finish or stop it first")
+    finally:
+        first.send_signal(signal.SIGKILL)
+        first.wait(timeout=30)
+    updates = _updates(out)
+    assert updates == [str(u) for u in range(1, len(updates) + 1)]  # one writer: no row twice, none interleaved
