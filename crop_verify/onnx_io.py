@@ -400,8 +400,7 @@ def _tail_arith(op: str, args: list, scores: list, label: str) -> _Monotone | _R
         return isinstance(v, _RowScalar) or (isinstance(v, np.ndarray) and v.size == 1)
 
     def shifted(m: _Monotone, other: object) -> _Monotone | None:
-        other_shape = other.shape
-        shape = np.broadcast_shapes(m.value.shape, other_shape)
+        shape = _broadcast(label, m.value.shape, other.shape)
         if math.prod(shape) != len(m.value.c):
             return None
         return _Monotone(_Affine(m.value.A, m.value.c, shape, m.value.base), m.source, label)
@@ -415,7 +414,7 @@ def _tail_arith(op: str, args: list, scores: list, label: str) -> _Monotone | _R
     if op == "Mul" and sb is not None and isinstance(a, np.ndarray) and a.size == 1 and a.item() > 0:
         return shifted(sb, a)
     if op in ("Add", "Sub") and sa is None and sb is None and all(scalar(v) for v in args):
-        return _RowScalar(np.broadcast_shapes(a.shape, b.shape), label)
+        return _RowScalar(_broadcast(label, a.shape, b.shape), label)
     return None
 
 
@@ -442,9 +441,18 @@ def _reduced_shape(shape: tuple[int, ...], attrs: dict, args: list, opset: int, 
     return out
 
 
+def _broadcast(label: str, *shapes: tuple[int, ...]) -> tuple[int, ...]:
+    """The broadcast shape of ``shapes``, checked before any arithmetic: one line naming the node otherwise."""
+    try:
+        return tuple(np.broadcast_shapes(*shapes))
+    except ValueError:
+        raise OnnxError(f"{label}: shapes {' and '.join(map(str, shapes))} do not broadcast") from None
+
+
 def _arith(op: str, args: list, label: str) -> np.ndarray | _Affine:
     a, b = args
     if isinstance(a, np.ndarray) and isinstance(b, np.ndarray):
+        _broadcast(label, a.shape, b.shape)
         return {"Add": np.add, "Sub": np.subtract, "Mul": np.multiply, "Div": np.divide}[op](a, b)
     if isinstance(a, _Affine) and isinstance(b, _Affine):
         if op not in ("Add", "Sub") or a.base != b.base or a.shape != b.shape:
@@ -452,7 +460,7 @@ def _arith(op: str, args: list, label: str) -> np.ndarray | _Affine:
         sign = 1.0 if op == "Add" else -1.0
         return _Affine(a.A + sign * b.A, a.c + sign * b.c, a.shape, a.base)
     value, const, value_first = (a, b, True) if isinstance(a, _Affine) else (b, a, False)
-    shape = np.broadcast_shapes(value.shape, const.shape)
+    shape = _broadcast(label, value.shape, const.shape)
     if math.prod(shape) != len(value.c):
         raise OnnxError(f"{label}: constant of shape {const.shape} broadcasts {value.shape} to {shape}")
     k = np.broadcast_to(const.astype(np.float64), shape).reshape(-1)

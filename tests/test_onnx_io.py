@@ -179,6 +179,17 @@ def test_input_dependent_weights_and_nonlinear_arithmetic_are_refused(tmp_path):
         load_onnx(path)
 
 
+def test_arithmetic_checks_shapes_before_it_computes(tmp_path):
+    path = _save(tmp_path, [helper.make_node("Sub", ["x", "k"], ["y"], name="shift")], [_const("k", np.ones(3))],
+                 [1, N_IN])
+    with pytest.raises(OnnxError, match=r"node 'shift' \(Sub\): shapes \(1, 5\) and \(3,\) do not broadcast"):
+        load_onnx(path)
+    nodes = [helper.make_node("Sub", ["a", "k"], ["c"], name="consts"), helper.make_node("Add", ["x", "c"], ["y"])]
+    path = _save(tmp_path, nodes, [_const("a", np.ones(2)), _const("k", np.ones(3))], [1, N_IN])
+    with pytest.raises(OnnxError, match=r"node 'consts' \(Sub\): shapes \(2,\) and \(3,\) do not broadcast"):
+        load_onnx(path)
+
+
 def _external_model(tmp_path, location):
     w = _const("W", np.ones((N_IN, N_OUT)))
     w.data_location = TensorProto.EXTERNAL
