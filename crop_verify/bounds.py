@@ -10,6 +10,7 @@ the argument), so callers compare them with 0 directly. The branch-and-bound dri
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -415,6 +416,30 @@ def crown(net: BoundNet, lower: Tensor, upper: Tensor,
         upper_A=-coef[m:].transpose(0, 1), upper_c=-offset[m:].T,
         pre_spread=tuple(spreads), relu_coef=tuple(c.transpose(0, 1) for c in relu_coef[::-1]),
         gap=tuple(r[2] for r in relax))
+
+
+@dataclass(frozen=True)
+class BoundRule:
+    """A bound rule as the branch-and-bound driver sees it: what it returns and how it wants to be called.
+
+    ``bound(net, lower, upper, known)`` bounds a batch of boxes; ``linear`` says it returns ``LinearBounds``
+    (linear functions for half-space credit and influence branching, ReLU coefficients and gaps for smart
+    branching); ``uses_known`` that it can start from the parent boxes' pre-activation bounds; ``chunk`` is the
+    number of boxes per call that suits the CPU caches.
+    """
+
+    name: str
+    bound: Callable[[BoundNet, Tensor, Tensor, tuple[tuple[Tensor, Tensor], ...] | None], IntervalBounds]
+    linear: bool
+    uses_known: bool
+    chunk: int
+
+
+RULES = {
+    "ibp": BoundRule("ibp", lambda net, lower, upper, known: ibp(net, lower, upper), linear=False,
+                     uses_known=False, chunk=4096),
+    "crown": BoundRule("crown", crown, linear=True, uses_known=True, chunk=256),
+}
 
 
 DECIDE_CHUNK = 256  # boxes per CROWN call in decide_boxes

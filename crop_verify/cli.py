@@ -21,6 +21,7 @@ from crop_verify.export import FORMATS as EXPORT_FORMATS
 from crop_verify.export import describe, export_properties, find_property, load_source, summarise
 from crop_verify.io import atomic_write_json, atomic_write_text
 from crop_verify.properties import Property, PropertySet, load_property_file
+from crop_verify.registry import BOUNDS, BRANCHINGS
 from crop_verify.rl.config import METHODS, TrainConfig, config_from_options, option_kinds
 from crop_verify.shipped import property_set_path, property_sets
 
@@ -32,8 +33,6 @@ if TYPE_CHECKING:
 
 # torch, onnx and the verifier are imported by the commands that use them, so that --help, bad-input errors and
 # the properties commands start at once; the choices below restate the verifier's (tests check that they agree).
-BOUNDS = ("ibp", "crown")
-BRANCHINGS = ("smart", "influence", "widest")
 FORMATS = ("table", "markdown", "latex", "csv")
 BAD_INPUT = (ValueError, OSError)  # every error of the package (PropertyError, OnnxError, ...) is a ValueError
 EXIT_BAD_INPUT = 2

@@ -28,6 +28,7 @@ from typing import Any
 from crop_verify.backend import check_backend, map_jobs
 from crop_verify.io import atomic_write_json, locked_dir, parse_json, remove_stale_tmp
 from crop_verify.progress import Progress
+from crop_verify.registry import BOUNDS
 from crop_verify.rl.config import ConfigError as TrainConfigError
 from crop_verify.rl.config import config_from_options, option_kinds
 from crop_verify.shipped import resolve_properties
@@ -40,7 +41,6 @@ PENALTY_METHODS = ("ppo_cost", "ppo_violation", "ppo_crop")
 COST_LIMITS_FILE = "cost_limits.json"
 CONVERGENCE_FRACTION = 0.1
 """A run's cost at convergence: the mean of ``mean_episode_cost`` over the last 10 % of its updates."""
-BOUNDS = ("ibp", "crown")
 EXPERIMENT_FILE = "experiment.json"
 SUMMARY_FILE = "summary.json"
 TIMING_FILE = "timing.json"

@@ -22,6 +22,7 @@ import numpy as np
 from crop_verify.estimate import Estimate
 from crop_verify.io import atomic_write_json, check_header, parse_json, read_text
 from crop_verify.properties import PropertySet
+from crop_verify.registry import BOUNDS
 from crop_verify.verify import VerificationResult
 
 FORMAT = "crop-verify/results"
@@ -30,7 +31,6 @@ WITNESS_FORMAT = "crop-verify/witnesses"
 FORMATS = ("table", "markdown", "latex", "csv")
 STATUSES = ("exact", "bounded")
 STOPS = ("tolerance", "time", "interrupt", "decided", "exhausted", "violation")
-BOUNDS = ("ibp", "crown")
 ROW_KEYS = ("name", "forbidden_actions", "decision", "violation_lower_pct", "violation_upper_pct", "violation_pct",
             "status", "stop", "sampled_violation_pct", "sampled_ci95_pct", "samples", "boxes", "seconds", "bounds")
 DOC_KEYS = ("format", "version", "model", "model_sha256", "properties_file", "results")

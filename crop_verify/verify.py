@@ -24,22 +24,19 @@ from torch import Tensor
 
 from crop_verify.bounds import (
     DTYPE,
+    RULES,
     UNIT,
     BoundNet,
-    crown,
     exact_share_possible,
     gamma,
     halfspace_share,
-    ibp,
     require_relu,
-    sensitivity,
 )
+from crop_verify.branching import split_dims
 from crop_verify.network import Network
 from crop_verify.properties import Property
+from crop_verify.registry import BOUNDS, BRANCHINGS
 
-BOUNDS = ("ibp", "crown")
-BRANCHINGS = ("smart", "influence", "widest")
-CHUNK = {"ibp": 4096, "crown": 256}  # boxes per bound call inside a step: sized for the CPU caches
 CLOSE_GAP = 1e-6  # an undecided box whose certified share is known to within this is not split further
 MIN_WIDTH = 2.0 ** -52  # narrower unit-coordinate sides are not split (keeps every midpoint exact)
 MAX_WITNESSES = 200_000
@@ -273,7 +270,8 @@ class _Search:
         self.d = net.input_size
         self.ledger = _Ledger()
         hidden = [w.shape[0] for w in net.weights[:-1]]
-        self.known = 2 * sum(hidden) if options.bounds == "crown" and \
+        self.rule = RULES[options.bounds]
+        self.known = 2 * sum(hidden) if self.rule.uses_known and \
             8 * sum(hidden) * options.max_boxes <= KNOWN_BYTES else 0
         self.splits = np.cumsum([0, *hidden, *hidden])
         self.frontier = _Frontier(self.d, min(options.max_boxes, (1 << 22) // max(self.known, 64)),
@@ -320,7 +318,7 @@ class _Search:
 
     def _process(self, lo: Tensor, hi: Tensor, depth: Tensor, known: Tensor) -> None:
         """Bound the boxes ``lo, hi`` (their parents' pre-activation bounds ``known``, or none) and file them."""
-        chunk = CHUNK[self.options.bounds]
+        chunk = self.rule.chunk
         parts = [self._assess(lo[i:i + chunk], hi[i:i + chunk], known[i:i + chunk])
                  for i in range(0, lo.shape[0], chunk)]
         a = _Assessment(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(_Assessment)))
@@ -372,10 +370,7 @@ class _Search:
     def _assess(self, lo: Tensor, hi: Tensor, known: Tensor) -> _Assessment:
         """Bound a chunk of boxes and classify them; shares, closability and split dimension for undecided ones."""
         net, options = self.net, self.options
-        if options.bounds == "crown":
-            b = crown(net, lo, hi, self._unpack(known) if known.shape[1] else None)
-        else:
-            b = ibp(net, lo, hi)
+        b = self.rule.bound(net, lo, hi, self._unpack(known) if known.shape[1] else None)
         batch, groups, rows = lo.shape[0], self.groups, self.rows
         row_true, row_false = b.lower >= 0, b.upper < 0  # sound bounds; ties (a row exactly 0) are unsafe
         t3, f3 = row_true.view(batch, groups, rows), row_false.view(batch, groups, rows)
@@ -390,7 +385,7 @@ class _Search:
         for pl, pu in zip(b.pre_lower, b.pre_upper):
             stable &= ((pl >= 0) | (pu <= 0)).all(-1)
         exact = torch.zeros(batch, dtype=torch.bool)
-        if options.bounds == "crown" and bool(need.any()):
+        if self.rule.linear and bool(need.any()):
             i, r = need.nonzero(as_tuple=True)
             low_coef, high_coef = b.lower_A[i, r] * width[i], b.upper_A[i, r] * width[i]
             offsets = torch.cat([_rebase(b.lower_A[i, r], b.lower_c[i, r], lo[i], hi[i], -1.0),
@@ -407,7 +402,7 @@ class _Search:
         known = (share_hi - share_lo <= CLOSE_GAP) | (stable & single & exact)
         closable = known & ((share_lo > 0) | (self.lower > 0))
         splittable = width >= MIN_WIDTH
-        dim = self._split_dim(b, need, width, splittable)
+        dim = split_dims(options.branching, net, b, need, width, splittable, self.root_width)
         return _Assessment(torch.where(violating, 1, torch.where(safe, 2, 0)), share_lo, share_hi, closable, dim,
                            splittable.any(-1), self._pack(b) if self.known else torch.zeros(batch, 0))
 
@@ -425,42 +420,6 @@ class _Search:
         values, cut, layers = known.to(DTYPE), self.splits, (len(self.splits) - 1) // 2
         return tuple((values[:, cut[k]:cut[k + 1]], values[:, cut[layers + k]:cut[layers + k + 1]])
                      for k in range(layers))
-
-    def _split_dim(self, b, need: Tensor, width: Tensor, splittable: Tensor) -> Tensor:
-        """The dimension to bisect each box on, by the branching rule; never an unsplittable one."""
-        widest = torch.where(splittable, width * self.root_width, -1.0)
-        branching = self.options.branching
-        if self.d == 0:
-            return torch.zeros(width.shape[0], dtype=torch.int64)
-        if branching == "widest" or not bool(need.any()):
-            return widest.argmax(-1)
-        rows = need.to(DTYPE)
-        if self.options.bounds == "crown":
-            score = torch.einsum("bm,bmd->bd", rows, b.lower_A.abs() + b.upper_A.abs()) * width
-            if branching == "smart":
-                score = score + self._relu_credit(b, torch.cat([rows, rows], -1), width)
-        else:
-            score = torch.einsum("bm,bmd->bd", rows, sensitivity(self.net, b.pre_upper)) * width
-        score = torch.where(splittable, score, -1.0)
-        best = score.argmax(-1)
-        return torch.where(score.amax(-1) > 0, best, widest.argmax(-1))
-
-    def _relu_credit(self, b, rows: Tensor, width: Tensor) -> Tensor:
-        """Credit each unstable ReLU's relaxation gap, weighted by its coefficient in the undecided rows' bounds,
-        to the input dimensions in proportion to their share of the ReLU's pre-activation range."""
-        radius = width / 2
-        credit = torch.zeros_like(width)
-        abs_w0 = self.net.abs_weights[0]
-        for k, (gap, coef) in enumerate(zip(b.gap, b.relu_coef)):
-            score = gap * torch.einsum("br,brn->bn", rows, coef.abs())
-            if k == 0:
-                norm = radius @ abs_w0.T
-                credit += radius * (torch.where(norm > 0, score / norm, 0.0) @ abs_w0)
-            else:
-                spread = b.pre_spread[k]
-                norm = spread.sum(-1)
-                credit += torch.einsum("bn,bnd->bd", torch.where(norm > 0, score / norm, 0.0), spread)
-        return credit
 
     def witness_boxes(self) -> np.ndarray:
         """The certified violating boxes kept, in input space: (k, 2, n) rows of lower and upper bounds.

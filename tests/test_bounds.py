@@ -186,3 +186,16 @@ def test_bounds_contain_exact_rational_values_on_a_deep_wide_network_with_large_
         cr = crown(bnet, zero, zero + 1)
         for r, value in enumerate(exact):  # the linear bounds at u = 0, i.e. at x itself
             assert Fraction(float(cr.lower_c[0, r])) <= value <= Fraction(float(cr.upper_c[0, r]))
+
+
+def test_every_registered_bound_rule_is_implemented_and_declares_what_it_returns():
+    from crop_verify.bounds import RULES, LinearBounds
+    from crop_verify.registry import BOUNDS
+
+    assert tuple(RULES) == BOUNDS
+    net = random_network([3, 4, 2], seed=0)
+    bnet = BoundNet.from_network(net, np.zeros(3), np.ones(3))
+    lo = torch.zeros(2, 3, dtype=torch.float64)
+    for rule in RULES.values():
+        b = rule.bound(bnet, lo, lo + 0.5, None)
+        assert isinstance(b, LinearBounds) == rule.linear and rule.chunk > 0
