@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import zipfile
 from pathlib import Path
 
@@ -95,8 +96,8 @@ def test_cli_choices_agree_with_the_library():
 
 
 def _fresh(code: str, cwd: Path | None = None, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", code], cwd=cwd, env=env, capture_output=True, text=True,
-                          timeout=120)
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd or tempfile.gettempdir(), env=env,
+                          capture_output=True, text=True, timeout=120)
 
 
 HEAVY = ("torch", "pymunk", "onnx", "onnxruntime", "matplotlib")
@@ -112,16 +113,19 @@ def test_import_registers_the_env_ids_without_torch_or_pymunk():
     assert run.stdout.strip() == "[]"
 
 
-@pytest.mark.parametrize("args", [["--help"], ["properties", "path", "hardcoded"], ["properties", "show", "contact"],
-                                  ["nonexistent.onnx", "hardcoded"], ["train", "--help"], ["verify", "--help"]])
-def test_help_errors_and_properties_commands_import_no_torch(args):
+@pytest.mark.parametrize("args, status", [
+    (["--help"], "0"), (["properties", "path", "hardcoded"], "0"), (["properties", "show", "contact"], "0"),
+    (["train", "--help"], "0"), (["verify", "--help"], "0"), (["nonexistent.onnx", "hardcoded"], "2"),
+    (["train", "--env", "crop_verify/Nope-v0", "--out", "never-written"], "2"),
+    (["experiment", "missing.toml"], "2")])
+def test_help_errors_and_properties_commands_import_no_torch(args, status):
     code = ("import sys\nfrom crop_verify.cli import main\n"
             f"try:\n    main({args!r})\nexcept SystemExit as exc:\n    code = exc.code\n"
             f"print(code, sorted(m for m in {HEAVY!r} if m in sys.modules), file=sys.stderr)")
     run = _fresh(code)
     code, heavy = run.stderr.strip().splitlines()[-1].split(" ", 1)
     assert heavy == "[]", run.stderr
-    assert code == ("2" if args[0] == "nonexistent.onnx" else "0"), run.stderr
+    assert code == status, run.stderr
 
 
 def _setuptools_major() -> int:

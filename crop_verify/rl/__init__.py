@@ -10,7 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from crop_verify.rl.config import METHODS, ConfigError, TrainConfig
+from crop_verify.rl.config import METHODS, ConfigError, TrainConfig, require_env
 
 __all__ = ["METHODS", "ConfigError", "RunError", "TrainConfig", "train"]
 
@@ -31,6 +31,7 @@ def train(config: TrainConfig, out: str | Path, resume: bool = False, progress: 
     ``resume`` continues an unfinished run of the same config from its last checkpoint. ``on_update`` sees every
     metrics row after it is written (and may raise to stop the run, as a kill would).
     """
+    require_env(config.env)  # before torch is imported: a typo is reported at once
     import torch
 
     from crop_verify.progress import Progress

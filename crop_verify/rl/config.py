@@ -135,6 +135,17 @@ class TrainConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
+def require_env(env_id: str) -> None:
+    """Raise ``ConfigError`` unless gymnasium knows ``env_id`` (``import crop_verify`` registers the package's ids);
+    cheap, so a typo is reported before torch is imported."""
+    import gymnasium as gym
+
+    try:
+        gym.spec(env_id)
+    except gym.error.Error:
+        raise ConfigError(f"unknown environment {env_id!r}") from None
+
+
 def _finite(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 

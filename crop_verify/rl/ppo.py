@@ -20,7 +20,7 @@ from torch import nn
 
 from crop_verify.crop import CropCollector, CropRule
 from crop_verify.properties import PropertySet, load_properties
-from crop_verify.rl.config import ConfigError, TrainConfig
+from crop_verify.rl.config import ConfigError, TrainConfig, require_env
 from crop_verify.rl.penalties import CostPenalty, CropViolation, HardcodedViolation, Lagrange, Penalty, PenaltySum
 
 METRIC_COLUMNS = ("update", "env_steps", "episodes", "success_rate", "mean_episode_cost", "mean_violation",
@@ -86,12 +86,7 @@ def step_info(infos: dict[str, Any], key: str, ended: np.ndarray) -> np.ndarray:
 
 def make_envs(env_id: str, num_envs: int) -> gym.vector.SyncVectorEnv:
     """``num_envs`` copies of ``env_id`` with SAME_STEP autoreset; an unknown id raises ``ConfigError``."""
-    import crop_verify.envs  # noqa: F401  (registers the navigation environments)
-
-    try:
-        gym.spec(env_id)
-    except gym.error.Error:
-        raise ConfigError(f"unknown environment {env_id!r}") from None
+    require_env(env_id)
     return gym.vector.SyncVectorEnv([lambda: gym.make(env_id) for _ in range(num_envs)],
                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
