@@ -23,13 +23,15 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from typing import Any, TypeVar
 
+from crop_verify.errors import InputError
+
 T = TypeVar("T")
 R = TypeVar("R")
 
 BACKENDS = ("local", "ray")
 
 
-class BackendError(ValueError):
+class BackendError(InputError):
     """A backend cannot be used (unknown name, Ray missing or unreachable); one line says why."""
 
 

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from crop_verify.backend import check_backend, map_jobs
+from crop_verify.errors import InputError
 from crop_verify.io import atomic_write_json, locked_dir, parse_json, remove_stale_tmp
 from crop_verify.progress import Progress
 from crop_verify.registry import BOUNDS
@@ -51,7 +52,7 @@ POST_STEPS = {"verify": "verification.json", "evaluate": "evaluation.json"}
 Scalar = str | int | float | bool
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """An experiment config is malformed; the message is one line naming the file and the field."""
 
 

@@ -12,6 +12,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from crop_verify.errors import InputError
+
 TMP_SUFFIX = ".tmp"
 
 
@@ -77,7 +79,7 @@ def check_header(doc: Any, fmt: str, version: int, label: str, error: type[Excep
         raise error(f"{label}: unsupported 'version' {doc.get('version')!r} (expected {version})")
 
 
-class InUseError(ValueError):
+class InUseError(InputError):
     """A folder is locked by another process (a second writer would corrupt it)."""
 
 

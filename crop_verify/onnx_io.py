@@ -28,6 +28,7 @@ import onnxruntime as ort
 import torch
 from onnx import TensorProto, helper, numpy_helper
 
+from crop_verify.errors import InputError
 from crop_verify.io import atomic_write_bytes
 from crop_verify.network import Network
 
@@ -36,7 +37,7 @@ MAX_INPUTS = 4096  # values per input point: input splitting is for low-dimensio
 MAX_ELEMENTS = 100_000_000  # elements of one tensor (800 MB as float64): larger ones are refused before loading
 
 
-class OnnxError(ValueError):
+class OnnxError(InputError):
     """The ONNX file cannot be read as a feed-forward network, or disagrees with onnxruntime."""
 
 

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from crop_verify.errors import InputError
 from crop_verify.io import atomic_write_text, check_header, parse_json, read_text
 from crop_verify.shipped import resolve_properties
 
@@ -25,7 +26,7 @@ DECISIONS = ("argmax", "argmin")
 SOURCES = ("hardcoded", "crop")
 
 
-class PropertyError(ValueError):
+class PropertyError(InputError):
     """A property or property set is malformed; the message names the property and the field."""
 
 

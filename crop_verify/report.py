@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from crop_verify import plots
+from crop_verify.errors import InputError
 from crop_verify.experiment import (
     COST_LIMITS_FILE,
     ENVS,
@@ -727,7 +728,7 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
 # ---------------------------------------------------------------- the report
 
 
-class ReportError(ValueError):
+class ReportError(InputError):
     """The runs dir holds nothing to report on."""
 
 

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from crop_verify.errors import InputError
 from crop_verify.estimate import Estimate
 from crop_verify.io import atomic_write_json, check_header, parse_json, read_text
 from crop_verify.properties import PropertySet
@@ -36,7 +37,7 @@ ROW_KEYS = ("name", "forbidden_actions", "decision", "violation_lower_pct", "vio
 DOC_KEYS = ("format", "version", "model", "model_sha256", "properties_file", "results")
 
 
-class ResultsError(ValueError):
+class ResultsError(InputError):
     """A results document is malformed; the message names the row and the field."""
 
 

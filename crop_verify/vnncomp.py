@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crop_verify.errors import InputError
 from crop_verify.falsify import SearchOptions, find_counterexamples
 from crop_verify.io import atomic_write_text
 from crop_verify.network import Network
@@ -28,7 +29,7 @@ RESULTS = ("sat", "unsat", "timeout")
 OVERHEAD = 0.5  # seconds of the timeout kept back for loading and writing
 
 
-class InstanceError(ValueError):
+class InstanceError(InputError):
     """An instance list, reference file or instance that cannot be answered; one line naming the file."""
 
 

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from crop_verify.envs.navigation import ACTION_NAMES, OBSERVATION_NAMES
+from crop_verify.errors import InputError
 from crop_verify.io import (
     atomic_write_bytes,
     atomic_write_json,
@@ -39,7 +40,7 @@ DONE = "done"
 _ARRAY_TAG = "__ndarray__"
 
 
-class RunError(ValueError):
+class RunError(InputError):
     """The output directory cannot hold this run; the message says why in one line."""
 
 

@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from crop_verify.errors import InputError
+
 METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")
 CROP_MATCHES = ("action", "contains")
 """``crop_match`` values, as ``crop.MATCHES`` (not imported: this module stays free of numpy)."""
@@ -20,7 +22,7 @@ COST_LIMITS = {"crop_verify/FixedObstacles-v0": 5.0, "crop_verify/DynamicObstacl
 DEFAULT_COST_LIMIT = 5.0
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A hyper-parameter is out of range; the message names it."""
 
 
