@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from crop_verify.errors import InputError
 from crop_verify.network import Network
 
 UNIT = 2.0 ** -53  # unit roundoff of float64
@@ -30,10 +31,10 @@ def gamma(n: int) -> float:
 
 
 def require_relu(net: Network) -> None:
-    """Raise a one-line ``ValueError`` unless every hidden activation is a ReLU (the only relaxation here)."""
+    """Raise a one-line ``InputError`` unless every hidden activation is a ReLU (the only relaxation here)."""
     if not net.is_relu:
         other = ", ".join(sorted(set(net.activations) - {"relu"}))
-        raise ValueError(f"certified bounds need ReLU activations, this network has {other}: the verifier has no "
+        raise InputError(f"certified bounds need ReLU activations, this network has {other}: the verifier has no "
                          "Tanh/Sigmoid relaxations yet (the sampled estimate still works)")
 
 

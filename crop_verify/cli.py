@@ -2,7 +2,8 @@
 
 ``crop-verify MODEL PROPS`` is shorthand for ``crop-verify verify MODEL PROPS``. Bad input of any command
 (missing file, malformed JSON, model/properties mismatch, unsupported ONNX op, bad option value) is reported as
-one line on stderr with exit status 2, never a traceback.
+one line on stderr with exit status 2, never a traceback: those errors are ``crop_verify.errors.InputError``s.
+Any other exception is a bug and shows its traceback.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import click
 
 from crop_verify import __version__
+from crop_verify.errors import InputError
 from crop_verify.export import FORMATS as EXPORT_FORMATS
 from crop_verify.export import describe, export_properties, find_property, load_source, summarise
 from crop_verify.io import atomic_write_json, atomic_write_text
@@ -34,7 +36,8 @@ if TYPE_CHECKING:
 # torch, onnx and the verifier are imported by the commands that use them, so that --help, bad-input errors and
 # the properties commands start at once; the choices below restate the verifier's (tests check that they agree).
 FORMATS = ("table", "markdown", "latex", "csv")
-BAD_INPUT = (ValueError, OSError)  # every error of the package (PropertyError, OnnxError, ...) is a ValueError
+BAD_INPUT = (InputError, OSError)  # every bad-input error of the package (PropertyError, OnnxError, ...) is an
+# InputError; any other exception (a plain ValueError included) is a bug and shows its traceback
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 
@@ -80,11 +83,11 @@ def cli() -> None:
 
 
 def check_model_matches(net: Network, props: PropertySet, model: str | Path, props_path: str | Path) -> None:
-    """Raise ``ValueError`` unless the network's input and output sizes are those of the property set."""
+    """Raise ``InputError`` unless the network's input and output sizes are those of the property set."""
     if net.input_size != props.input_size:
-        raise ValueError(f"{model} takes {net.input_size} inputs but {props_path} has input_size {props.input_size}")
+        raise InputError(f"{model} takes {net.input_size} inputs but {props_path} has input_size {props.input_size}")
     if net.output_size != props.num_actions:
-        raise ValueError(f"{model} gives {net.output_size} outputs but {props_path} has num_actions "
+        raise InputError(f"{model} gives {net.output_size} outputs but {props_path} has num_actions "
                          f"{props.num_actions}")
 
 
@@ -148,7 +151,7 @@ def verify(model: Path, props_path: Path, time_limit: float, tolerance: float, b
     'hardcoded') for the ONNX policy MODEL."""
     props = load_property_file(props_path)
     if not model.is_file():  # before torch and onnx are imported: a typo is reported at once
-        raise ValueError(f"{model}: no such file")
+        raise InputError(f"{model}: no such file")
     import torch
 
     from crop_verify.estimate import counterexamples, estimate_properties, property_tensors
@@ -348,7 +351,7 @@ def vnncomp_run(model: Path, spec: Path, timeout: float, result_path: Path | Non
     """Answer one instance: the answer word on the first line of stdout, then a confirmed counterexample."""
     for path in (model, spec):
         if not path.is_file():
-            raise ValueError(f"{path}: no such file")
+            raise InputError(f"{path}: no such file")
     from crop_verify.vnncomp import solve
 
     answer = solve(model, spec, timeout)

@@ -697,7 +697,7 @@ def verify_run(run: Path, config: ExperimentConfig) -> None:
     v, model = config.verification, run / "policy.onnx"
     props, net = load_properties(v.properties), load_onnx(model)
     if (net.input_size, net.output_size) != (props.input_size, props.num_actions):
-        raise ValueError(f"{model} maps {net.input_size} inputs to {net.output_size} outputs, but {v.properties} "
+        raise InputError(f"{model} maps {net.input_size} inputs to {net.output_size} outputs, but {v.properties} "
                          f"has {props.input_size} inputs and {props.num_actions} actions")
     if len(props):
         check_against_onnxruntime(model, net, *props.boxes(), seed=v.seed)

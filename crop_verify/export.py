@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crop_verify.errors import InputError
 from crop_verify.io import atomic_write_text
 from crop_verify.properties import (
     LinearConstraint,
@@ -114,10 +115,10 @@ def last_episodes(props: PropertySet, episodes: int) -> PropertySet:
     A run's archive holds every per-episode buffer; its tail is what the converged policy still ran into.
     """
     if episodes < 1:
-        raise ValueError(f"the number of episodes must be at least 1, got {episodes}")
+        raise InputError(f"the number of episodes must be at least 1, got {episodes}")
     numbered = [p for p in props if isinstance(p.provenance.get("episode"), int)]
     if len(numbered) != len(props):
-        raise ValueError("selecting by episode needs a CROP archive: some properties have no provenance episode")
+        raise InputError("selecting by episode needs a CROP archive: some properties have no provenance episode")
     last = max((p.provenance["episode"] for p in numbered), default=0)
     return props.with_properties(p for p in numbered if p.provenance["episode"] > last - episodes)
 
@@ -128,7 +129,7 @@ def export_properties(source: str | Path, fmt: str, out_dir: str | Path, episode
     ``episodes``: keep only the properties of the last that many episodes of a CROP archive.
     """
     if fmt not in _EXPORTERS:
-        raise ValueError(f"unknown format {fmt!r}, expected one of {list(FORMATS)}")
+        raise InputError(f"unknown format {fmt!r}, expected one of {list(FORMATS)}")
     props = load_source(source)
     if episodes is not None:
         props = last_episodes(props, episodes)

@@ -17,6 +17,7 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
 
+from crop_verify.errors import InputError  # noqa: E402
 from crop_verify.io import atomic_write_bytes  # noqa: E402
 from crop_verify.properties import Property, PropertySet  # noqa: E402
 
@@ -64,7 +65,7 @@ def polar_property(prop: Property, props: PropertySet, rays: int = LIDAR_RAYS,
     the robot, heading up, with the unsafe state of its provenance (if any) as dots; the other inputs and the
     provenance are listed beside it."""
     if props.input_size < rays:
-        raise ValueError(f"a polar picture needs {rays} lidar inputs, the set has {props.input_size}")
+        raise InputError(f"a polar picture needs {rays} lidar inputs, the set has {props.input_size}")
     lower = np.asarray(prop.lower[:rays]) * max_range
     upper = np.asarray(prop.upper[:rays]) * max_range
     theta = np.deg2rad(ray_angles_deg(rays)) % (2 * np.pi)

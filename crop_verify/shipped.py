@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from crop_verify.errors import InputError
+
 PROPERTIES_DIR = Path(__file__).parent / "data" / "properties"
 
 
@@ -17,7 +19,7 @@ def property_sets() -> tuple[str, ...]:
     return tuple(sorted(p.stem for p in PROPERTIES_DIR.glob("*.json")))
 
 
-def property_set_path(name: str, error: type[Exception] = ValueError) -> Path:
+def property_set_path(name: str, error: type[Exception] = InputError) -> Path:
     """The file of the shipped set ``name``; an unknown name raises ``error`` listing the shipped ones."""
     path = PROPERTIES_DIR / f"{name}.json"
     if not is_bare_name(name) or not path.is_file():
@@ -31,7 +33,7 @@ def is_bare_name(ref: str | Path) -> bool:
     return bool(text) and "/" not in text and "\\" not in text and "." not in text
 
 
-def resolve_properties(ref: str | Path, error: type[Exception] = ValueError) -> Path:
+def resolve_properties(ref: str | Path, error: type[Exception] = InputError) -> Path:
     """The file ``ref`` names: an existing path as it is, else a bare name as the shipped set of that name.
 
     A bare name that is neither raises ``error``; any other path is returned as it is, for the reader to report.

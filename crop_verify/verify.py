@@ -33,6 +33,7 @@ from crop_verify.bounds import (
     require_relu,
 )
 from crop_verify.branching import split_dims
+from crop_verify.errors import InputError
 from crop_verify.network import Network
 from crop_verify.properties import Property
 from crop_verify.registry import BOUNDS, BRANCHINGS
@@ -66,28 +67,28 @@ class VerifyOptions:
 
     def __post_init__(self) -> None:
         if self.bounds not in BOUNDS:
-            raise ValueError(f"verify options: 'bounds' must be one of {list(BOUNDS)}, got {self.bounds!r}")
+            raise InputError(f"verify options: 'bounds' must be one of {list(BOUNDS)}, got {self.bounds!r}")
         if self.branching not in BRANCHINGS:
-            raise ValueError(f"verify options: 'branching' must be one of {list(BRANCHINGS)}, got {self.branching!r}")
+            raise InputError(f"verify options: 'branching' must be one of {list(BRANCHINGS)}, got {self.branching!r}")
         if not _real(self.tolerance_pct) or not 0 <= self.tolerance_pct <= 100:
-            raise ValueError(f"verify options: 'tolerance_pct' must be in [0, 100] percentage points, "
+            raise InputError(f"verify options: 'tolerance_pct' must be in [0, 100] percentage points, "
                              f"got {self.tolerance_pct!r}")
         if not _real(self.time_limit) or math.isnan(self.time_limit) or self.time_limit <= 0:
-            raise ValueError(f"verify options: 'time_limit' must be a positive number of seconds, "
+            raise InputError(f"verify options: 'time_limit' must be a positive number of seconds, "
                              f"got {self.time_limit!r}")
         for key, low in (("batch_size", 2), ("max_boxes", 1)):
             value = getattr(self, key)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"verify options: {key!r} must be an integer >= {low}, got {value!r}")
+                raise InputError(f"verify options: {key!r} must be an integer >= {low}, got {value!r}")
         if self.max_boxes < self.batch_size:
-            raise ValueError(f"verify options: 'max_boxes' ({self.max_boxes}) must be at least 'batch_size' "
+            raise InputError(f"verify options: 'max_boxes' ({self.max_boxes}) must be at least 'batch_size' "
                              f"({self.batch_size})")
         for key in ("witnesses", "stop_at_violation"):
             if not isinstance(getattr(self, key), bool):
-                raise ValueError(f"verify options: {key!r} must be true or false, got {getattr(self, key)!r}")
+                raise InputError(f"verify options: {key!r} must be true or false, got {getattr(self, key)!r}")
         if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
                                          or self.threads < 1):
-            raise ValueError(f"verify options: 'threads' must be a positive integer or None, got {self.threads!r}")
+            raise InputError(f"verify options: 'threads' must be a positive integer or None, got {self.threads!r}")
 
 
 def _real(value: object) -> bool:
@@ -489,7 +490,7 @@ def _verify(net: Network, prop: Property, options: VerifyOptions, progress: Prog
     start = time.perf_counter()
     require_relu(net)
     if prop.input_size != net.input_size:
-        raise ValueError(f"property {prop.name!r} has {prop.input_size} inputs, the network {net.input_size}")
+        raise InputError(f"property {prop.name!r} has {prop.input_size} inputs, the network {net.input_size}")
     spec = _spec(net, prop)
     if not isinstance(spec, Spec):
         pct, boxes = (100.0 if spec else 0.0), None

@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from onnx import TensorProto, helper, numpy_helper
 
 import crop_verify.verify as verify_module
-from crop_verify.cli import cli
+from crop_verify.cli import cli, main
 from crop_verify.network import Network, random_network
 from crop_verify.onnx_io import export_onnx
 from crop_verify.properties import Property, PropertySet, save_properties
@@ -168,6 +168,21 @@ def test_interrupted_run_still_reports_and_exits_130(files, monkeypatch):
     assert result.exit_code == 130
     rows = validate_results(json.loads(result.stdout))["results"]
     assert [(r["violation_upper_pct"], r["stop"]) for r in rows] == [(100.0, "interrupt")] * 2
+
+
+@pytest.mark.parametrize("error", [ValueError, RuntimeError])
+def test_an_internal_error_shows_its_traceback_not_a_bad_input_line(files, monkeypatch, error):
+    _, model, props = files
+
+    def broken(*args, **kwargs):
+        raise error("internal bug")
+
+    monkeypatch.setattr(verify_module, "verify_properties", broken)
+    result = _run(model, props, *FAST)
+    assert isinstance(result.exception, error) and result.exit_code == 1
+    assert "crop-verify: error:" not in result.output
+    with pytest.raises(error, match="internal bug"):  # out of main, so Python prints the traceback
+        main([model, props, *FAST])
 
 
 def test_hardcoded_properties_on_a_navigation_sized_policy(tmp_path):
