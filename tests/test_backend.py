@@ -1,12 +1,13 @@
 """map_jobs: the local pool and Ray behind one interface."""
 
+import importlib.util
 import math
 import threading
 import time
 
 import pytest
 
-from crop_verify.backend import BackendError, map_jobs, ray_available
+from crop_verify.backend import BackendError, map_jobs
 
 
 def _square(x):
@@ -24,25 +25,27 @@ def test_local_pool_yields_every_result_and_routes_errors():
 
 
 def test_local_pool_runs_jobs_at_once_and_stops_on_interrupt():
-    running, peak, stop = [0], [0], threading.Event()
+    running, peak, woken = [0], [0], []
+    stop, three = threading.Event(), threading.Event()
     lock = threading.Lock()
 
     def job(x):
         with lock:
             running[0] += 1
             peak[0] = max(peak[0], running[0])
+            if running[0] == 3:
+                three.set()
         if x:
-            stop.wait(5)
+            woken.append(stop.wait(60))  # True: released by on_stop, not by the timeout
         with lock:
             running[0] -= 1
         return x
 
     results = map_jobs(job, range(8), jobs=3, on_stop=stop.set)
-    began = time.monotonic()
-    assert next(results) == 0
-    time.sleep(0.1)
+    assert next(results) == 0 and three.wait(60)
     results.close()  # what a KeyboardInterrupt in the consumer does: on_stop, queued jobs dropped
-    assert stop.is_set() and peak[0] == 3 and running[0] == 0 and time.monotonic() - began < 4
+    assert stop.is_set() and peak[0] == 3 and running[0] == 0
+    assert len(woken) >= 2 and all(woken)  # the waiting jobs were released by on_stop, none timed out
 
 
 @pytest.mark.parametrize("kwargs, message", [({"backend": "slurm"}, "unknown backend 'slurm'"),
@@ -53,7 +56,7 @@ def test_bad_arguments_are_one_line(kwargs, message):
         map_jobs(_square, [1], **kwargs)
 
 
-@pytest.mark.skipif(ray_available(), reason="Ray is installed")
+@pytest.mark.skipif(importlib.util.find_spec("ray") is not None, reason="Ray is installed")
 def test_ray_missing_is_one_line():
     with pytest.raises(BackendError, match=r"pip install 'crop-verify\[ray\]'"):
         list(map_jobs(_square, [1], backend="ray"))

@@ -17,7 +17,6 @@ from crop_verify.envs.layouts import ARENA_SIZE, geodesic_distances
 from crop_verify.envs.navigation import (
     GOAL_BONUS,
     LIDAR_RANGE,
-    MAX_GOAL_DISTANCE,
     PROGRESS_SCALE,
     RAY_ANGLES,
     ROBOT_RADIUS,
@@ -86,11 +85,10 @@ def test_lidar_clips_at_range_and_agrees_with_pymunk_queries():
 )
 def test_goal_distance_and_bearing(goal, bearing):
     _, obs = placed((2.0, 2.0, 0.0), goal=goal)
-    assert obs[21] == pytest.approx(math.dist((2.0, 2.0), goal) / MAX_GOAL_DISTANCE, abs=1e-6)
+    assert obs[21] == pytest.approx(math.dist((2.0, 2.0), goal) / (4.0 * math.sqrt(2.0)), abs=1e-6)  # 4 m diagonal
     assert obs[22] == pytest.approx(bearing, abs=1e-6)
     _, behind = placed((2.0, 2.0, math.pi / 2), goal=(2.0, 1.0))
     assert abs(behind[22]) == pytest.approx(1.0, abs=1e-6)
-    assert math.isclose(MAX_GOAL_DISTANCE, ARENA_SIZE * math.sqrt(2))
 
 
 def test_collision_costs_without_ending_the_episode_or_changing_the_reward():

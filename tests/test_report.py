@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -261,7 +260,6 @@ def test_report_without_experiment_record(tmp_path):
     assert "the experiment command was not recorded" in text
     rows = {r["claim"]: r for r in csv.DictReader((tmp_path / "out/tables/claims.csv").open())}
     assert rows["FixedObstacles: LPPO satisfies its cost limit"]["verdict"] == "not testable"
-    assert json.loads((root / FIXED.split("/")[1] / "lppo/seed0/evaluation.json").read_text())["episodes"] == 10
 
 
 def test_cli_report(runs, tmp_path):

@@ -1,11 +1,13 @@
 """The branch-and-bound driver: closed-form answers, Monte Carlo soundness, stop rules, options, witnesses."""
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
+import crop_verify.verify as verify_module
 from crop_verify.estimate import violates
 from crop_verify.network import Network, random_network
 from crop_verify.properties import Property
@@ -193,11 +195,20 @@ def _hard() -> tuple[Network, Property]:
     return net, Property("hard", (-1.0,) * 6, (1.0,) * 6, (3,))
 
 
-def test_time_limit_is_respected():
+def test_time_limit_is_respected(monkeypatch):
+    """On a clock that advances 0.1 s per reading, a 0.5 s limit stops the search at its first reading past it."""
+    readings = []
+
+    def clock() -> float:
+        readings.append(None)
+        return 0.1 * len(readings)
+
+    monkeypatch.setattr(verify_module, "time", SimpleNamespace(perf_counter=clock))
     net, prop = _hard()
     res = verify_property(net, prop, VerifyOptions(time_limit=0.5))
-    assert res.stop == "time" and res.status == "bounded" and res.seconds < 2.0
-    assert res.upper_pct - res.lower_pct > 0.0
+    assert res.stop == "time" and res.status == "bounded" and res.upper_pct - res.lower_pct > 0.0
+    # today: start, rate, (now, rate) at 0.2 and 0.4 s elapsed, stop at 0.6 s, the result's reading: 8 in all
+    assert 0.5 <= res.seconds <= 0.8 and len(readings) <= 10 and res.boxes > 1
 
 
 def test_tolerance_stop():
@@ -243,12 +254,17 @@ def test_options_are_validated(key, value):
 
 
 def test_threads_are_set_for_the_run_and_restored():
-    seen = []
-    before = torch.get_num_threads()
     net, prop = _hard()
-    verify_property(net, prop, VerifyOptions(time_limit=0.3, threads=1), lambda lo, hi: seen.append(
-        torch.get_num_threads()))
-    assert set(seen) == {1} and torch.get_num_threads() == before
+    original = torch.get_num_threads()
+    try:
+        for before, during in ((2, 1), (1, 2)):  # whatever torch ran with before, the run gets its own count
+            torch.set_num_threads(before)
+            seen = []
+            verify_property(net, prop, VerifyOptions(time_limit=0.05, threads=during),
+                            lambda lo, hi, seen=seen: seen.append(torch.get_num_threads()))
+            assert seen and set(seen) == {during} and torch.get_num_threads() == before
+    finally:
+        torch.set_num_threads(original)
 
 
 def test_mismatched_inputs_are_rejected():
