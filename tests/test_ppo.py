@@ -111,13 +111,22 @@ def test_truncation_bootstraps_in_the_returns():
 
 
 def test_crop_penalty_is_shaped_into_the_reward():
-    trainer = Trainer(tiny_config(method="ppo_crop", violation_coef=3.0))
+    trainer = Trainer(tiny_config(method="ppo_crop", violation_coef=3.0, gae_lambda=1.0))
+    with torch.no_grad():  # a value of 0 everywhere, and a policy that mostly takes action 0 (cost 1 in Tiny)
+        trainer.agent.critic[-1].weight.zero_()
+        trainer.agent.critic[-1].bias.zero_()
+        trainer.agent.actor[-1].bias[0] = 5.0
     batch = trainer.rollout()
-    unsafe = batch["costs"] > 0
-    assert (batch["penalties"][~unsafe] == 0).all() and (batch["penalties"][unsafe] >= 0).all()
-    assert (batch["penalties"] <= 3.0).all()
-    assert batch["stats"]["properties_used"] >= 1
-    assert len(trainer.collector.archive) > 0
+    unsafe, penalties = batch["costs"] > 0, batch["penalties"]
+    assert (penalties[~unsafe] == 0).all() and (penalties[unsafe] >= 0).all() and (penalties <= 3.0).all()
+    assert (penalties > 0).any() and batch["stats"]["properties_used"] >= 1 and len(trainer.collector.archive) > 0
+    # with values 0 and lambda 1, the returns are the discounted sums of reward - penalty to each episode's end
+    shaped, g = (batch["rewards"] - penalties).float(), trainer.config.gamma
+    expected, after = torch.zeros_like(shaped), torch.zeros_like(shaped[0])
+    for t in reversed(range(shaped.shape[0])):
+        after = shaped[t] + g * after * ~batch["ended"][t]
+        expected[t] = after
+    torch.testing.assert_close(batch["returns"], expected, rtol=1e-5, atol=1e-5)
     trainer.close()
 
 
