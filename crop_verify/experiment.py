@@ -78,7 +78,9 @@ def _check_options(options: Any, where: str) -> dict[str, Scalar]:
 
 @dataclass(frozen=True)
 class VerificationOptions:
-    """How each final policy is verified: certified bounds per property, plus the sampled estimate beside them."""
+    """How each final policy is verified: certified bounds per property, plus the sampled estimate beside them.
+    ``also``: further property sets verified the same way, each into ``verification_<name>.json`` (its own Table I),
+    e.g. the prior-work set beside the hard-coded one."""
 
     properties: str = "hardcoded"
     time_limit: float = 60.0
@@ -86,10 +88,15 @@ class VerificationOptions:
     bounds: str = "crown"
     samples: int = 100_000
     seed: int = 0
+    also: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         _require(isinstance(self.properties, str) and bool(self.properties),
                  "'verification.properties' must be a file path or a shipped set's name")
+        _require(isinstance(self.also, (list, tuple)) and all(isinstance(a, str) and a for a in self.also)
+                 and len({set_key(a) for a in self.also} | {set_key(self.properties)}) == len(self.also) + 1,
+                 "'verification.also' must be a list of further property sets with distinct names")
+        object.__setattr__(self, "also", tuple(self.also))
         _require(_is_number(self.time_limit) and self.time_limit > 0,
                  f"'verification.time_limit' must be a positive number of seconds, got {self.time_limit!r}")
         _require(_is_number(self.tolerance) and self.tolerance >= 0,
@@ -257,8 +264,9 @@ def load_config(path: str | Path, check_files: bool = True) -> ExperimentConfig:
         if check_files:
             hardcoded = [(f"options of {m}: hardcoded", config.options_of(m)["hardcoded"]) for m in config.methods
                          if "hardcoded" in config.options_of(m)]
+            also = [("verification.also", file) for file in config.verification.also]
             for where, file in (("verification.properties", config.verification.properties),
-                                ("evaluation.properties", config.evaluation.properties), *hardcoded):
+                                ("evaluation.properties", config.evaluation.properties), *also, *hardcoded):
                 _require(resolve_properties(file, ConfigError).is_file(), f"'{where}': no such file {file!r}")
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None
@@ -682,12 +690,25 @@ def read_experiment(path: str | Path) -> tuple[ExperimentConfig, str]:
                           f"--out") from None
 
 
+def set_key(ref: str) -> str:
+    """The name of a property set in file names: ``prior_work`` for ``prior_work`` or ``path/prior_work.json``."""
+    return Path(ref).stem
+
+
 def verify_run(run: Path, config: ExperimentConfig) -> None:
     """Certified bounds, with the sampled estimate beside them, of the verification properties on the run's policy.
 
-    Written as ``run/verification.json`` (the results document) unless interrupted. The verifier is imported here,
-    in the step's own process, so the runner itself stays light.
+    Each set of ``verification.also`` is written first, as ``run/verification_<name>.json``, then the main set as
+    ``run/verification.json`` (the results document), unless interrupted; so a ``verification.json`` means the step
+    is complete. The verifier is imported here, in the step's own process, so the runner itself stays light.
     """
+    for ref in config.verification.also:
+        _verify_set(run, config, ref, run / f"verification_{set_key(ref)}.json")
+    _verify_set(run, config, config.verification.properties, run / POST_STEPS["verify"])
+
+
+def _verify_set(run: Path, config: ExperimentConfig, ref: str, out: Path) -> None:
+    """``verify_run`` for one property set ``ref``, written to ``out``."""
     from crop_verify.estimate import estimate_properties
     from crop_verify.onnx_io import check_against_onnxruntime, load_onnx
     from crop_verify.properties import load_properties
@@ -695,9 +716,9 @@ def verify_run(run: Path, config: ExperimentConfig) -> None:
     from crop_verify.verify import VerifyOptions, verify_properties
 
     v, model = config.verification, run / "policy.onnx"
-    props, net = load_properties(v.properties), load_onnx(model)
+    props, net = load_properties(ref), load_onnx(model)
     if (net.input_size, net.output_size) != (props.input_size, props.num_actions):
-        raise InputError(f"{model} maps {net.input_size} inputs to {net.output_size} outputs, but {v.properties} "
+        raise InputError(f"{model} maps {net.input_size} inputs to {net.output_size} outputs, but {ref} "
                          f"has {props.input_size} inputs and {props.num_actions} actions")
     if len(props):
         check_against_onnxruntime(model, net, *props.boxes(), seed=v.seed)
@@ -706,7 +727,7 @@ def verify_run(run: Path, config: ExperimentConfig) -> None:
                                                            time_limit=v.time_limit))
     if any(r.stop == "interrupt" for r in verified):
         raise KeyboardInterrupt
-    save_results(results_document(model, v.properties, props, verified, estimates), run / POST_STEPS["verify"])
+    save_results(results_document(model, ref, props, verified, estimates), out)
 
 
 def evaluate_run(run: Path, config: ExperimentConfig) -> None:

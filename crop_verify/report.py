@@ -13,7 +13,7 @@ import io
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +74,8 @@ class RunRecord:
     verification: Mapping[str, Any] | None = None
     evaluation: Mapping[str, Any] | None = None
     timing: Mapping[str, float] = field(default_factory=dict)
+    also_verification: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    """Results documents of further property sets (``verification_<name>.json``), by set name."""
 
 
 def _env_id(key: str) -> str:
@@ -112,8 +114,9 @@ def load_runs(runs_dir: str | Path) -> list[RunRecord]:
         evaluation = (json.loads((path / "evaluation.json").read_text(encoding="utf-8"))
                       if (path / "evaluation.json").is_file() else None)
         timing = json.loads((path / TIMING_FILE).read_text(encoding="utf-8")) if (path / TIMING_FILE).is_file() else {}
+        also = {f.stem.removeprefix("verification_"): load_results(f) for f in sorted(path.glob("verification_*.json"))}
         runs.append(RunRecord(method, env, seed, path, (path / "done").exists(), metrics, verification, evaluation,
-                              timing))
+                              timing, also))
     methods, envs = {m: i for i, m in enumerate(METHODS)}, {e: i for i, e in enumerate(ENVS)}
     return sorted(runs, key=lambda r: (methods.get(r.method, len(methods)), r.method, envs.get(r.env, len(envs)),
                                        r.env, r.seed))
@@ -301,8 +304,11 @@ def property_names(runs: Sequence[RunRecord]) -> list[str]:
     return names
 
 
-def table_verification(runs: Sequence[RunRecord], env: str, methods: Sequence[str]) -> Table:
-    """Table I for ``env``: certified violation per property and method, and the SUM row."""
+def table_verification(runs: Sequence[RunRecord], env: str, methods: Sequence[str], set_name: str = "") -> Table:
+    """Table I for ``env``: certified violation per property and method, and the SUM row; with ``set_name``, of
+    that further property set (``verification_<set_name>.json``) instead of the main one."""
+    if set_name:
+        runs = [replace(r, verification=r.also_verification.get(set_name)) for r in runs]
     groups = {m: select(runs, env, m) for m in methods}
     rows: list[tuple[Cell, ...]] = []
     for prop in [*property_names(runs), None]:
@@ -310,8 +316,10 @@ def table_verification(runs: Sequence[RunRecord], env: str, methods: Sequence[st
                  (verification_values(groups[m], prop) for m in methods)]
         rows.append(("SUM" if prop is None else prop, *(_bold_best(cells, False) if prop is None else cells)))
     n = {m: sum(r.verification is not None for r in groups[m]) for m in methods}
-    return Table(f"table1_{short_env(env)}", f"Table I ({short_env(env)})",
-                 "Certified violation (%) of each hard-coded property at convergence: midpoint of the certified "
+    which = f"property of `{set_name}`" if set_name else "hard-coded property"
+    return Table(f"table1_{short_env(env)}" + (f"_{set_name}" if set_name else ""),
+                 f"Table I ({short_env(env)}" + (f", {set_name})" if set_name else ")"),
+                 f"Certified violation (%) of each {which} at convergence: midpoint of the certified "
                  "interval, mean ± std over seeds; in brackets the mean width (upper - lower) of the certified "
                  "interval, so each run's true value lies within ± width/2 of its midpoint. SUM: per-seed sum over "
                  "the properties; lowest in bold.",
@@ -829,6 +837,11 @@ def build_report(runs_dir: str | Path, out_dir: str | Path, command: str = "", w
             table = table_verification(runs, env, methods)
             _write_table(table, out)
             lines += _section(table)
+        for set_name in sorted({k for r in runs for k in r.also_verification}):
+            for env in envs:
+                table = table_verification(runs, env, methods, set_name)
+                _write_table(table, out)
+                lines += _section(table)
     else:
         lines += ["No run has a verification.json yet.", ""]
 
@@ -886,7 +899,8 @@ def _config_lines(config: ExperimentConfig | None, derived: Mapping[str, float])
             f"- methods: {', '.join(config.methods)}; envs: {', '.join(short_env(x) for x in config.envs)}; "
             f"seeds: {len(config.seeds)} ({', '.join(map(str, config.seeds))}); {config.steps:,} env steps per run",
             f"- LPPO cost limits: {limits}",
-            f"- verification: `{v.properties}`, {v.bounds} bounds, {fmt(v.time_limit)} s per property, tolerance "
+            f"- verification: `{v.properties}`" + "".join(f" and `{a}`" for a in v.also)
+            + f", {v.bounds} bounds, {fmt(v.time_limit)} s per property, tolerance "
             f"{fmt(v.tolerance)} pp; sampled estimate with {v.samples:,} points per property (seed {v.seed})",
             f"- evaluation: {e.episodes} episodes on {e.env} (seed {e.seed}), violation on `{e.properties}`", ""]
 

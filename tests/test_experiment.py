@@ -120,6 +120,7 @@ def test_shipped_configs_validate():
     ({"methods": ["ppo", "lppo"], "cost_limits": {}}, "lppo needs a cost limit per env, or one of"),
     ({"verification": {"time_limit": 0}}, "'verification.time_limit' must be a positive number"),
     ({"verification": {"bounds": "magic"}}, "'verification.bounds' must be one of"),
+    ({"verification": {"also": ["hardcoded"]}}, "'verification.also' must be a list of further property sets"),
     ({"evaluation": {"episodes": 1.5}}, "'evaluation.episodes' must be a positive integer"),
     ({"evaluation": {"speed": 1}}, "'evaluation': unknown keys ['speed']"),
     ({"stepz": 1}, "unknown keys ['stepz']"),
@@ -300,13 +301,19 @@ def test_post_steps_verify_and_evaluate_a_real_policy(tmp_path):
     run = tmp_path / "run"
     export_onnx(actor, run / "policy.onnx", 23)
     hardcoded = load_properties(REPO / "properties/hardcoded.json")
-    props = str(tmp_path / "two.json")
+    props, prior = str(tmp_path / "two.json"), str(tmp_path / "prior.json")
     save_properties(hardcoded.with_properties(hardcoded.properties[:2]), props)
-    config = _config(verification={"properties": props, "time_limit": 0.3, "tolerance": 1.0, "samples": 2000},
+    prior_work = load_properties("prior_work")
+    save_properties(prior_work.with_properties(prior_work.properties[5:]), prior)
+    config = _config(verification={"properties": props, "time_limit": 0.3, "tolerance": 1.0, "samples": 2000,
+                                   "also": [prior]},
                      evaluation={"episodes": 1, "properties": props})
     verify_run(run, config)
     doc = load_results(run / "verification.json")
     assert doc["properties_file"] == props and [r["name"] for r in doc["results"]] == ["P_forward", "P_right"]
+    also = load_results(run / "verification_prior.json")  # the further set, Table I of its own
+    assert also["properties_file"] == prior and [r["name"] for r in also["results"]] == [
+        "P_back", "P_back_right", "P_back_left"]
     assert all(r["violation_lower_pct"] <= r["violation_upper_pct"] and r["samples"] == 2000 for r in doc["results"])
     evaluate_run(run, config)
     evaluation = json.loads((run / "evaluation.json").read_text())

@@ -294,3 +294,13 @@ def test_paper_numbers_beside_the_runs(report, runs):
     expected = sum(rows[p][3].mean for p in ("P_forward", "P_right", "P_left", "P_forward_right", "P_forward_left"))
     [line] = [x for x in text.splitlines() if x.startswith("| Table I SUM (5 properties) | FixedObstacles | ppo_crop")]
     assert line.split(" | ")[4].split(" ± ")[0] == f"{expected:.2f}"
+
+
+def test_a_further_property_set_gets_its_own_table_one(tmp_path):
+    root = make_runs(tmp_path / "r", seeds=2, envs=(FIXED,), methods=("ppo_crop", "lppo"))
+    for doc in root.glob("*/*/seed*/verification.json"):
+        (doc.parent / "verification_prior_work.json").write_text(doc.read_text())
+    text = build_report(root, tmp_path / "out").read_text()
+    assert "### Table I (FixedObstacles)" in text and "### Table I (FixedObstacles, prior_work)" in text
+    assert "Certified violation (%) of each property of `prior_work`" in text
+    assert (tmp_path / "out/tables/table1_FixedObstacles_prior_work.csv").is_file()
