@@ -98,12 +98,16 @@ def _check_values(net: Network, confirmer: _Confirmer, prop: Property, path: Pat
                             f"tail?), and VNN-LIB constraints refer to the outputs' values")
 
 
-DEFAULT_SEARCH = SearchOptions(samples=8192, steps=60, starts=256)
+QUICK_SEARCH = SearchOptions(samples=8192, steps=40, starts=32)
+DEEP_SEARCH = SearchOptions(samples=200_000, steps=200, starts=256, seed=1)
+DEEP_SHARE = 0.2  # of the timeout (at most DEEP_SECONDS) kept for the deep search when verification runs out
+DEEP_SECONDS = 25.0
 
 
 def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
-          search: SearchOptions = DEFAULT_SEARCH, bounds: str = "crown") -> Answer:
-    """Answer one instance within ``timeout`` seconds (wall time from the call)."""
+          quick: SearchOptions = QUICK_SEARCH, deep: SearchOptions = DEEP_SEARCH, bounds: str = "crown") -> Answer:
+    """Answer one instance within ``timeout`` seconds (wall time from the call): a quick counterexample search,
+    then verification, and if that runs out of time a deeper search in the time kept back for it."""
     start = time.perf_counter()
     onnx_path, vnnlib_path = Path(onnx_path), Path(vnnlib_path)
     net = load_onnx(onnx_path)
@@ -114,11 +118,11 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
     confirmer = _Confirmer(onnx_path)
     _check_values(net, confirmer, spec.properties[0], onnx_path)
     for prop in spec.properties:
-        witness = confirmer.confirm(prop, find_counterexamples(net, prop, search), net.output_size)
+        witness = confirmer.confirm(prop, find_counterexamples(net, prop, quick), net.output_size)
         if witness is not None:
             return Answer("sat", time.perf_counter() - start, "counterexample search", *witness)
     for prop in spec.properties:
-        left = timeout - (time.perf_counter() - start) - OVERHEAD
+        left = timeout - (time.perf_counter() - start) - OVERHEAD - min(DEEP_SHARE * timeout, DEEP_SECONDS)
         if left <= 0:
             return Answer("timeout", time.perf_counter() - start, "time limit")
         # runs until decided (upper exactly 0 proves the property) or the first box certified violating
@@ -132,6 +136,10 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
                 return Answer("sat", time.perf_counter() - start, "certified violating box", *witness)
             return Answer("timeout", time.perf_counter() - start, "violating box, no float32 witness")
         if not (result.upper_pct == 0.0 and result.status == "exact"):
+            left = timeout - (time.perf_counter() - start) - OVERHEAD
+            witness = confirmer.confirm(prop, find_counterexamples(net, prop, deep, time_limit=left), net.output_size)
+            if witness is not None:
+                return Answer("sat", time.perf_counter() - start, "deep counterexample search", *witness)
             return Answer("timeout", time.perf_counter() - start, f"verification stopped ({result.stop})")
     return Answer("unsat", time.perf_counter() - start, "verified")
 

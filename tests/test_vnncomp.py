@@ -99,3 +99,16 @@ def test_instance_lists_are_checked(tmp_path):
 def test_acasxu_instances_match_the_published_answers(network, prop, expected):
     answer = vnncomp.solve(ACAS / f"ACASXU_run2a_{network}_batch_2000.onnx", ACAS / f"prop_{prop}.vnnlib", 60)
     assert answer.result == expected
+
+
+def test_counterexample_search_finds_a_rare_region_and_nothing_where_there_is_none():
+    from crop_verify.falsify import SearchOptions, find_counterexamples
+    from crop_verify.properties import LinearConstraint, OutputRegion, Property
+
+    net = Network((np.array([[1.0, 1.0, 1.0]]), np.array([[1.0]])), (np.zeros(1), np.zeros(1)))
+    rare = OutputRegion(((LinearConstraint((1.0,), -2.97),),))  # x0 + x1 + x2 >= 2.97: 4.5e-6 of the cube
+    prop = Property("rare", (0.0,) * 3, (1.0,) * 3, unsafe=rare)
+    found = find_counterexamples(net, prop, SearchOptions(samples=1000, steps=100, starts=8, lr=0.01))
+    assert len(found) and np.all(found.sum(1) >= 2.97) and np.all((found >= 0) & (found <= 1))
+    none = Property("none", (0.0,) * 3, (1.0,) * 3, unsafe=OutputRegion(((LinearConstraint((1.0,), -3.5),),)))
+    assert len(find_counterexamples(net, none, SearchOptions(samples=1000, steps=20, starts=8))) == 0
