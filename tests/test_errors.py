@@ -1,15 +1,13 @@
 """One base class for bad input: every error the package raises about its input is an InputError (the CLI's one
-line, exit status 2); a plain ValueError is a bug (tests/test_cli.py checks that it shows its traceback)."""
+line, exit status 2); a plain ValueError is a bug (tests/test_cli.py checks that it shows its traceback;
+test_network.py that the verifier's refusal of a non-ReLU network is one)."""
 
-import numpy as np
 import pytest
 
 from crop_verify.backend import BackendError
-from crop_verify.bounds import require_relu
 from crop_verify.errors import InputError
 from crop_verify.experiment import ConfigError
 from crop_verify.io import InUseError
-from crop_verify.network import Network
 from crop_verify.onnx_io import OnnxError
 from crop_verify.properties import PropertyError
 from crop_verify.report import ReportError
@@ -31,8 +29,6 @@ def test_every_bad_input_error_is_an_input_error(error):
 def test_bad_input_reaching_the_cli_raises_input_errors():
     with pytest.raises(InputError, match="max_boxes"):
         VerifyOptions(batch_size=64, max_boxes=8)
-    with pytest.raises(InputError, match="need ReLU activations, this network has tanh"):
-        require_relu(Network((np.ones((2, 2)), np.ones((1, 2))), (np.zeros(2), np.zeros(1)), ("tanh",)))
     with pytest.raises(InputError, match="not a shipped property set"):
         property_set_path("nonesuch")
     with pytest.raises(InputError, match="nonesuch: no such file"):

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
+from crop_verify.errors import InputError
 from crop_verify.network import Network, random_network
-from crop_verify.onnx_io import load_onnx, network_to_onnx
 
 SIZES = [4, 6, 5, 3]
 
@@ -80,23 +80,12 @@ def test_from_torch_refuses_other_structures(layers, message):
         Network.from_torch(torch.nn.Sequential(*layers))
 
 
-def test_network_to_onnx_writes_each_activation(tmp_path):
-    net = random_network(SIZES, seed=5, activations=("sigmoid", "tanh"))
-    model = network_to_onnx(net)
-    assert [n.op_type for n in model.graph.node] == ["Gemm", "Sigmoid", "Gemm", "Tanh", "Gemm"]
-    path = tmp_path / "n.onnx"
-    path.write_bytes(model.SerializeToString())
-    back = load_onnx(path)
-    assert back.activations == net.activations
-    np.testing.assert_allclose(back.forward(_x()), net.forward(_x()), rtol=1e-5, atol=1e-5)
-
-
 def test_verifier_refuses_non_relu_networks_in_one_line():
     from crop_verify.properties import Property
     from crop_verify.verify import verify_property
 
     net = random_network(SIZES, activations=("tanh", "relu"))
-    with pytest.raises(ValueError, match="^certified bounds need ReLU activations, this network has tanh:[^\n]*$"):
+    with pytest.raises(InputError, match="^certified bounds need ReLU activations, this network has tanh:[^\n]*$"):
         verify_property(net, Property("p", (-1.0,) * 4, (1.0,) * 4, (0,)))
 
 

@@ -89,9 +89,9 @@ def test_verify_takes_a_bare_name(tmp_path):
 
 
 def test_cli_choices_agree_with_the_library():
-    from crop_verify import results, verify
+    from crop_verify import results
 
-    assert cli_module.BOUNDS == verify.BOUNDS and cli_module.BRANCHINGS == verify.BRANCHINGS
+    # the CLI restates the renderings so that it starts without torch (bounds and branchings come from registry.py)
     assert cli_module.FORMATS == results.FORMATS
 
 

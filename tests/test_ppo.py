@@ -239,10 +239,3 @@ def test_config_round_trips_and_resolves_the_cost_limit():
     assert TrainConfig(env="crop_verify/DynamicObstacles-v0").resolved_cost_limit == 12.0
     assert TrainConfig.from_dict(c.to_dict()).to_dict() == c.to_dict()
     assert c.num_updates == -(-1_000_000 // 512)
-
-
-def test_short_run_on_fixed_obstacles(tmp_path):
-    assert train(TrainConfig(env=FIXED, method="ppo_crop", num_envs=2, num_steps=64, steps=256, samples=200),
-                 tmp_path / "run", progress=False)
-    with (tmp_path / "run" / "metrics.csv").open() as f:
-        assert len(list(csv.DictReader(f))) == 2

@@ -166,7 +166,7 @@ def test_prior_work_set():
 
 
 def test_contact_set_frees_exactly_the_far_rays_of_the_prior_work_set():
-    hard, contact = load_properties(PRIOR_WORK), load_properties("properties/contact.json")
+    hard, contact = load_properties(PRIOR_WORK), load_properties(HARDCODED.with_name("contact.json"))
     assert [p.name for p in hard] == [p.name for p in contact]
     for h, c in zip(hard, contact):
         assert h.forbidden_actions == c.forbidden_actions

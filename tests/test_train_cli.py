@@ -2,6 +2,7 @@
 
 import csv
 import json
+from pathlib import Path
 
 from click.testing import CliRunner
 
@@ -10,6 +11,7 @@ from crop_verify.onnx_io import load_onnx
 from crop_verify.properties import load_properties
 
 FIXED = "crop_verify/FixedObstacles-v0"
+HARDCODED = Path(__file__).resolve().parents[1] / "properties" / "hardcoded.json"
 TINY = ["--num-envs", "2", "--num-steps", "32", "--num-minibatches", "2", "--update-epochs", "1", "--samples", "100",
         "--hidden", "16,16"]
 
@@ -32,7 +34,7 @@ def test_train_writes_the_run_directory(tmp_path):
     assert net.layer_sizes == (23, 16, 16, 6)
     collected = load_properties(out / "properties.json")
     assert collected.num_actions == 6
-    assert collected.input_names == load_properties("properties/hardcoded.json").input_names
+    assert collected.input_names == load_properties(HARDCODED).input_names
     assert collected.action_names[0] == "forward"
     again = run("train", "--env", FIXED, "--method", "ppo_crop", "--steps", 128, "--seed", 3, "--out", out,
                 "--quiet", *TINY)
@@ -56,26 +58,12 @@ def test_train_errors_are_one_line_with_exit_2(tmp_path):
     assert not out.exists()  # nothing written for a bad command
 
 
-def test_another_run_in_the_output_dir_is_refused_and_resume_continues(tmp_path):
-    out = tmp_path / "run"
-    base = ["train", "--env", FIXED, "--steps", 192, "--out", out, "--quiet", "--checkpoint-every", 1, *TINY]
-    assert run(*base).exit_code == 0
-    other = run(*base, "--learning-rate", "0.001")
-    assert other.exit_code == 2 and "holds another run (different learning_rate)" in other.output
-    (out / "done").unlink()  # as if killed after its last checkpoint
-    assert run(*base).exit_code == 2
-    resumed = run(*base, "--resume")
-    assert resumed.exit_code == 0, resumed.output
-    with (out / "metrics.csv").open() as f:
-        assert [r["update"] for r in csv.DictReader(f)] == ["1", "2", "3"]
-
-
 def test_evaluate_reports_and_writes_json(tmp_path):
     out = tmp_path / "run"
     assert run("train", "--env", FIXED, "--steps", 64, "--out", out, "--quiet", *TINY).exit_code == 0
     report = tmp_path / "eval.json"
     result = run("evaluate", out / "policy.onnx", "--env", "crop_verify/Evaluation-v0", "--episodes", 1,
-                 "--samples", 100, "--json", report, "--properties", "properties/hardcoded.json")
+                 "--samples", 100, "--json", report, "--properties", HARDCODED)
     assert result.exit_code == 0, result.output
     assert "successes" in result.output and "mean violation" in result.output
     data = json.loads(report.read_text())

@@ -73,8 +73,10 @@ def test_influence_alone_misses_symmetric_relaxations_that_smart_credits():
     lower, upper = _box(x3=(-1.0, 1.0), x7=(-1.0, 1.0))
     prop = Property("diamond", lower, upper, (0,))
     influence = verify_property(_diamond(0.6), prop, VerifyOptions(branching="influence", time_limit=0.5))
-    smart = verify_property(_diamond(0.6), prop, VerifyOptions(branching="smart", time_limit=0.5))
+    smart = verify_property(_diamond(0.6), prop, VerifyOptions(branching="smart", time_limit=20))
+    # influence never splits x7, however long it runs; smart decides every box (not a race against the clock)
     assert smart.status == "exact" and influence.upper_pct - influence.lower_pct > 10
+    assert influence.split_counts[7] == 0 < smart.split_counts[7]
 
 
 @pytest.mark.parametrize(("threshold", "truth"), [(2.5, 100 / 48), (1.5, 50.0), (0.5, 100 - 100 / 48)])
