@@ -26,6 +26,7 @@ def _samples(lo: torch.Tensor, hi: torch.Tensor, count: int, gen: torch.Generato
     return lo[:, None] + (hi - lo)[:, None] * t
 
 
+@pytest.mark.slow
 @settings(max_examples=25, deadline=None)
 @given(st.lists(st.integers(1, 12), min_size=1, max_size=4), st.integers(1, 5), st.integers(2, 5),
        st.integers(0, 10_000), st.floats(0.1, 3.0))
@@ -94,6 +95,7 @@ def _mc_share(coef: torch.Tensor, offset: torch.Tensor, count: int, seed: int) -
     return ((t @ coef.T + offset) >= 0).to(torch.float64).mean(0)
 
 
+@pytest.mark.slow
 @settings(max_examples=30, deadline=None)
 @given(st.integers(1, 10), st.integers(0, 10_000), st.floats(0.0, 4.0))
 def test_halfspace_share_encloses_monte_carlo(d, seed, spread):
@@ -122,6 +124,7 @@ def test_halfspace_share_closed_forms():
     assert lo[4] == 1.0 and hi[5] == 0.0 and lo[6] == 1.0
 
 
+@pytest.mark.slow
 def test_halfspace_share_many_dimensions_moves_the_rest_into_the_offset():
     gen = torch.Generator().manual_seed(1)
     coef = torch.randn(200, 23, generator=gen, dtype=torch.float64)

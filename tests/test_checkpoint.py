@@ -53,6 +53,7 @@ def _updates(out):
         return [r["update"] for r in csv.DictReader(f)]
 
 
+@pytest.mark.slow
 def test_resume_reads_the_weights_only_checkpoint_and_removes_stale_temporaries(killed):
     state = torch.load(killed / "checkpoint.pt", weights_only=True)  # plain tensors and JSON-able values only
     assert state["update"] == 3
@@ -63,6 +64,7 @@ def test_resume_reads_the_weights_only_checkpoint_and_removes_stale_temporaries(
     assert _updates(killed) == ["1", "2", "3"] and not stale.exists()
 
 
+@pytest.mark.slow
 def test_a_crafted_checkpoint_cannot_run_code(killed, tmp_path):
     marker = tmp_path / "pwned"
 
@@ -75,6 +77,7 @@ def test_a_crafted_checkpoint_cannot_run_code(killed, tmp_path):
     assert not marker.exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("content", [b"", b"\x00garbage\xff" * 10, b"PK\x03\x04truncated zip"])
 def test_a_corrupt_or_empty_checkpoint_is_one_line_not_an_interrupt(killed, content):
     (killed / "checkpoint.pt").write_bytes(content)
@@ -82,11 +85,13 @@ def test_a_corrupt_or_empty_checkpoint_is_one_line_not_an_interrupt(killed, cont
                     "delete it to start this run over with --resume")
 
 
+@pytest.mark.slow
 def test_a_foreign_checkpoint_is_refused(killed):
     torch.save({"weights": torch.zeros(3)}, killed / "checkpoint.pt")
     _one_line_error(run(killed, "--resume"), "not a checkpoint of this trainer")
 
 
+@pytest.mark.slow
 def test_a_checkpoint_that_does_not_fit_the_run_is_refused(killed):
     state = read_checkpoint(killed / "checkpoint.pt")
     state["agent"] = {"nonsense": torch.zeros(2)}
@@ -94,6 +99,7 @@ def test_a_checkpoint_that_does_not_fit_the_run_is_refused(killed):
     _one_line_error(run(killed, "--resume"), "checkpoint.pt: does not fit this run")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("keep", ["header and one row", "a cut row"])
 def test_a_truncated_metrics_file_is_one_line_not_a_complete_run(killed, keep):
     lines = (killed / "metrics.csv").read_text().splitlines()
@@ -103,11 +109,13 @@ def test_a_truncated_metrics_file_is_one_line_not_a_complete_run(killed, keep):
     assert not (killed / "done").exists()
 
 
+@pytest.mark.slow
 def test_a_corrupt_config_is_one_line(killed):
     (killed / "config.json").write_text('{"env": ')
     _one_line_error(run(killed, "--resume"), "config.json: malformed JSON")
 
 
+@pytest.mark.slow
 def test_a_second_trainer_on_one_run_dir_is_refused(killed):
     with locked_dir(killed, "training run"):
         _one_line_error(run(killed, "--resume"), f"{killed} is in use by another training run")

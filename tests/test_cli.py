@@ -151,6 +151,7 @@ def test_no_arguments_and_help(files):
     assert _run("verify", "--help").exit_code == 0
 
 
+@pytest.mark.slow
 def test_python_dash_m_version():
     out = subprocess.run([sys.executable, "-m", "crop_verify", "--version"], capture_output=True, text=True,
                          timeout=120)
@@ -185,6 +186,7 @@ def test_an_internal_error_shows_its_traceback_not_a_bad_input_line(files, monke
         main([model, props, *FAST])
 
 
+@pytest.mark.slow
 def test_hardcoded_properties_on_a_navigation_sized_policy(tmp_path):
     model = tmp_path / "nav.onnx"
     export_onnx(random_network([23, 32, 32, 6], seed=1).to_torch(torch.float32), model, 23)

@@ -144,6 +144,7 @@ def test_moving_obstacles_move_at_their_speed_and_block_nothing_static():
         assert zone[0] - 0.02 <= xy[0] <= zone[2] + 0.02 and zone[1] - 0.02 <= xy[1] <= zone[3] + 0.02
 
 
+@pytest.mark.slow
 def test_cylinders_bump_a_standing_robot_without_shoving_it():
     env = NavigationEnv("dynamic")
     costs, worst = 0.0, 0.0
@@ -186,6 +187,7 @@ def rollout(env: gym.Env, seed: int, steps: int) -> list:
     return trace
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env_id", [FIXED_ID, DYNAMIC_ID])
 def test_same_seed_same_episode(env_id):
     a = rollout(gym.make(env_id, max_episode_steps=50), 7, 300)
@@ -225,6 +227,7 @@ def test_sync_vector_env_stacks_cost_and_masks():
     envs.close()
 
 
+@pytest.mark.slow
 def test_async_vector_env_steps():
     envs = gym.vector.AsyncVectorEnv([lambda: gym.make(DYNAMIC_ID) for _ in range(2)])
     envs.reset(seed=1)
@@ -245,6 +248,7 @@ def test_render_rgb_array():
     assert plain.render() is None
 
 
+@pytest.mark.slow
 def test_record_gif(tmp_path):
     from PIL import Image
 
@@ -307,6 +311,7 @@ def detour_ratios(env_id: str, episodes: int, seed: int) -> np.ndarray:
     return np.array(out)
 
 
+@pytest.mark.slow
 def test_evaluation_v1_has_no_dead_ends_and_v0_keeps_its_trap():
     assert detour_ratios("crop_verify/Evaluation-v1", 25, 1000).max() < 1.45
     assert detour_ratios("crop_verify/Evaluation-v0", 25, 1000).max() > 1.6  # the corridor above the wall stub

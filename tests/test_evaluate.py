@@ -25,6 +25,7 @@ def constant_policy(path, action: int):
     return path
 
 
+@pytest.mark.slow
 def test_driving_forward_into_walls_violates_at_every_unsafe_step(tmp_path):
     result = evaluate_policy(constant_policy(tmp_path / "fwd.onnx", 0), FIXED, episodes=2, seed=0, samples=200)
     assert result["episodes"] == 2 and len(result["per_episode"]["cost"]) == 2
@@ -57,6 +58,7 @@ def test_bad_arguments(tmp_path):
         evaluate_policy(policy, FIXED, episodes=0)
 
 
+@pytest.mark.slow
 def test_gif(tmp_path):
     steps = record_policy_gif(constant_policy(tmp_path / "p.onnx", 3), FIXED, tmp_path / "ep.gif", seed=0, max_steps=4)
     assert steps == 4 and (tmp_path / "ep.gif").stat().st_size > 0
@@ -67,6 +69,7 @@ def test_contact_runs_count_onsets_and_the_longest_run():
     assert contact_runs([1, 1]) == (1, 2) and contact_runs([0, 0]) == (0, 0) and contact_runs([]) == (0, 0)
 
 
+@pytest.mark.slow
 def test_collisions_contact_steps_and_stuck_episodes_are_reported_apart(tmp_path):
     result = evaluate_policy(constant_policy(tmp_path / "fwd.onnx", 0), FIXED, episodes=3, seed=0, samples=100,
                              stuck_steps=20)

@@ -160,6 +160,7 @@ def test_train_args_carry_cost_limit_and_options():
     assert "--cost-limit" not in args and "--resume" not in args and args[-2:] == ["--crop-beta", "0.1"]
 
 
+@pytest.mark.slow
 def test_runs_complete_then_skip(tmp_path, fakes):
     run, logged = fakes
     config = _config()
@@ -179,6 +180,7 @@ def test_runs_complete_then_skip(tmp_path, fakes):
     assert format_summary(again).startswith("4/4 runs complete (0 this time, 4 already), 0 failed")
 
 
+@pytest.mark.slow
 def test_a_failing_run_does_not_stop_the_others(tmp_path, fakes, monkeypatch):
     run, _ = fakes
     monkeypatch.setenv("FAKE_FAIL_SEED", "1")
@@ -209,6 +211,7 @@ def test_a_trainer_failing_before_its_run_dir_exists_keeps_the_log_beside_it(tmp
     assert "no such option" in staged.read_text()
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_and_post_steps_rerun_alone(tmp_path, fakes, monkeypatch):
     run, logged = fakes
     config = _config(methods=["ppo_crop"], seeds=[0])
@@ -226,6 +229,7 @@ def test_killed_run_resumes_and_post_steps_rerun_alone(tmp_path, fakes, monkeypa
     assert outcome.status == "complete" and len(logged()) == 1
 
 
+@pytest.mark.slow
 def test_refuses_a_runs_dir_of_another_config(tmp_path, fakes):
     run, _ = fakes
     run(_config(methods=["ppo_crop"], seeds=[0]), tmp_path / "runs")
@@ -233,6 +237,7 @@ def test_refuses_a_runs_dir_of_another_config(tmp_path, fakes):
         run(_config(methods=["ppo_crop"], seeds=[0], steps=200), tmp_path / "runs")
 
 
+@pytest.mark.slow
 def test_sigterm_stops_the_children_and_the_run_resumes(tmp_path, fakes, monkeypatch):
     run, logged = fakes
     trainer, post = tmp_path / "fake_train.py", tmp_path / "fake_post.py"
@@ -262,6 +267,7 @@ def test_sigterm_stops_the_children_and_the_run_resumes(tmp_path, fakes, monkeyp
     assert outcome.status == "complete" and logged()[-1][-1] == "--resume"
 
 
+@pytest.mark.slow
 def test_cli_experiment_summarises_and_fails_with_status_1(tmp_path, fakes, monkeypatch):
     from functools import partial
 
@@ -288,6 +294,7 @@ def test_cli_experiment_summarises_and_fails_with_status_1(tmp_path, fakes, monk
     assert bad.exit_code == 2 and "missing.toml: cannot read" in bad.output and len(bad.output.splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_post_steps_verify_and_evaluate_a_real_policy(tmp_path):
     import torch
 
@@ -328,6 +335,7 @@ def test_boolean_options_become_on_and_off_switches():
         "--monitor-violation", "--no-anneal-lr", "--ent-coef", "0.0"]
 
 
+@pytest.mark.slow
 def test_lppo_runs_last_with_the_penalty_baselines_average_cost_as_limit(tmp_path, fakes):
     run, logged = fakes
     config = _config(methods=["ppo_cost", "lppo", "ppo_crop"], cost_limits={})
@@ -351,6 +359,7 @@ def test_lppo_runs_last_with_the_penalty_baselines_average_cost_as_limit(tmp_pat
         "crop_verify/FixedObstacles-v0"]["limit"] == 7.0  # a recorded limit is kept on resume
 
 
+@pytest.mark.slow
 def test_lppo_without_a_finished_penalty_run_fails_with_a_reason(tmp_path, fakes, monkeypatch):
     run, _ = fakes
     monkeypatch.setenv("FAKE_FAIL_SEED", "0")
@@ -378,6 +387,7 @@ def test_trainer_option_typos_are_rejected_when_the_config_loads(tmp_path, overr
         load_config(toml)
 
 
+@pytest.mark.slow
 def test_a_second_runner_on_one_runs_dir_is_refused(tmp_path, fakes, capfd):
     from crop_verify import cli as cli_module
     from crop_verify.io import InUseError, locked_dir
@@ -405,6 +415,7 @@ def _alive(pid: int) -> bool:
     return state not in ("Z", "X")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's prctl")
 def test_a_sigkilled_runner_takes_its_trainers_with_it(tmp_path, fakes):
     run, logged = fakes
@@ -434,6 +445,7 @@ def test_a_sigkilled_runner_takes_its_trainers_with_it(tmp_path, fakes):
     assert outcome.status == "complete" and logged()[-1][-1] == "--resume"
 
 
+@pytest.mark.slow
 def test_corrupt_outputs_are_redone_and_stale_temporaries_removed(tmp_path, fakes):
     run, logged = fakes
     config = _config(methods=["ppo_crop"], seeds=[0])
@@ -492,6 +504,7 @@ def test_ray_backend_has_the_local_pools_semantics(tmp_path, fakes, monkeypatch)
         assert summary["backend"] == "ray" and len(summary["outcomes"]) == 4
 
 
+@pytest.mark.slow
 def test_progress_in_a_log_is_plain_lines(tmp_path, fakes, capsys):
     trainer, post = tmp_path / "fake_train.py", tmp_path / "fake_post.py"
     run_experiment(_config(), tmp_path / "runs", jobs=2, progress=True, train_command=[sys.executable, str(trainer)],

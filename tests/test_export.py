@@ -191,6 +191,7 @@ def test_summary():
     assert lines[-1].split()[0] == "all" and len(lines) == 6 + N + 1
 
 
+@pytest.mark.slow
 def test_polar_picture(tmp_path):
     angles = ray_angles_deg()
     assert angles[10] == 0 and angles[11] == pytest.approx(360 / 21) and angles[0] == pytest.approx(-10 * 360 / 21)
@@ -216,6 +217,7 @@ def test_find_and_describe():
     assert lines[-1].startswith("  heading  [") and len([x for x in lines if x.startswith("  lidar_")]) == 21
 
 
+@pytest.mark.slow
 def test_cli_properties_export_and_show(tmp_path):
     from click.testing import CliRunner
 

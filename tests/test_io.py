@@ -36,6 +36,7 @@ def test_deeply_nested_json_is_one_line(tmp_path):
     assert str(err.value) == f"{path}: JSON nested too deeply to read"
 
 
+@pytest.mark.slow
 def test_a_locked_folder_refuses_a_second_holder_and_frees_with_the_first(tmp_path):
     import subprocess
     import sys

@@ -79,6 +79,7 @@ def test_properties_show_takes_a_bare_name():
     assert result.exit_code == 0 and result.output.startswith("hardcoded: 8 properties over 23 inputs")
 
 
+@pytest.mark.slow
 def test_verify_takes_a_bare_name(tmp_path):
     out = tmp_path / "r.json"
     result = CliRunner().invoke(cli, [str(REPO / "models/ppo_crop_fixed.onnx"), "hardcoded", "--time-limit", "0.05",
@@ -103,6 +104,7 @@ def _fresh(code: str, cwd: Path | None = None, env: dict | None = None) -> subpr
 HEAVY = ("torch", "pymunk", "onnx", "onnxruntime", "matplotlib")
 
 
+@pytest.mark.slow
 def test_import_registers_the_env_ids_without_torch_or_pymunk():
     code = ("import sys, gymnasium, crop_verify\n"
             "assert 'crop_verify/FixedObstacles-v0' in gymnasium.registry\n"
@@ -113,6 +115,7 @@ def test_import_registers_the_env_ids_without_torch_or_pymunk():
     assert run.stdout.strip() == "[]"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("args, status", [
     (["--help"], "0"), (["properties", "path", "hardcoded"], "0"), (["properties", "show", "contact"], "0"),
     (["train", "--help"], "0"), (["verify", "--help"], "0"), (["nonexistent.onnx", "hardcoded"], "2"),

@@ -25,6 +25,7 @@ def _figure():
                   {"a": "C0"}, {("Fixed", "mean_episode_cost"): (5.0, "lppo cost limit 5.00")})
 
 
+@pytest.mark.slow
 def test_bands_stay_inside_the_metric_range_and_unknown_metrics_are_not_clipped(tmp_path):
     fig = _figure()
     rate, cost, loss = fig.axes[:3]
@@ -35,6 +36,7 @@ def test_bands_stay_inside_the_metric_range_and_unknown_metrics_are_not_clipped(
     save_figure(fig, tmp_path / "f.png")
 
 
+@pytest.mark.slow
 def test_the_limit_is_named_in_a_legend_and_ticks_are_short():
     fig = _figure()
     cost = fig.axes[1]

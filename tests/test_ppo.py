@@ -130,6 +130,7 @@ def test_crop_penalty_is_shaped_into_the_reward():
     trainer.close()
 
 
+@pytest.mark.slow
 def test_every_method_runs_end_to_end(tmp_path):
     hard = PropertySet(23, 6, (Property("near", (0.0,) * 22 + (-1.0,), (0.1,) * 21 + (1.0, 1.0), (0,)),))
     save_properties(hard, tmp_path / "hard.json")
@@ -166,6 +167,7 @@ def test_monitor_violation_logs_crop_violation_without_a_penalty():
     trainer.close()
 
 
+@pytest.mark.slow
 def test_export_round_trips_through_onnxruntime(tmp_path):
     assert train(tiny_config(), tmp_path / "run", progress=False)
     trainer = Trainer(tiny_config())
@@ -180,6 +182,7 @@ def test_export_round_trips_through_onnxruntime(tmp_path):
     trainer.close()
 
 
+@pytest.mark.slow
 def test_resume_continues_without_losing_or_duplicating_rows(tmp_path):
     config = tiny_config(steps=16 * 6, checkpoint_every=2)
     full = tmp_path / "full"

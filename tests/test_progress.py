@@ -2,6 +2,7 @@
 
 import io
 
+import pytest
 from click.testing import CliRunner
 
 from crop_verify.cli import cli
@@ -46,6 +47,7 @@ def test_a_terminal_gets_the_tqdm_bar():
     assert "\r" in out.getvalue() and "4/4" in out.getvalue()
 
 
+@pytest.mark.slow
 def test_train_in_a_pipe_prints_plain_progress_lines(tmp_path):
     result = CliRunner().invoke(cli, ["train", "--env", "crop_verify/FixedObstacles-v0", "--steps", "64", "--out",
                                       str(tmp_path / "run"), "--num-envs", "2", "--num-steps", "32",

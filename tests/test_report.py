@@ -155,6 +155,7 @@ def test_table_csv_keeps_full_precision():
     assert float(row[1]) == 0.5 and float(row[2]) == pytest.approx(math.sqrt(2 / 36)) and row[3] == "2"
 
 
+@pytest.mark.slow
 def test_report_files(report):
     out = report.parent
     text = report.read_text()
@@ -175,6 +176,7 @@ def test_report_files(report):
     assert not list(out.rglob("*.tmp"))
 
 
+@pytest.mark.slow
 def test_claims_are_computed(report, runs):
     text = report.read_text()
     section = text.split("## Does the paper reproduce?")[1]
@@ -191,6 +193,7 @@ def test_claims_are_computed(report, runs):
         "reproduces"
 
 
+@pytest.mark.slow
 def test_claims_that_fail_say_so(tmp_path):
     records = load_runs(make_runs(tmp_path, seeds=3, envs=(FIXED,)))
     verdict, evidence = claim_best(records, FIXED, METHODS, "success_rate", 0.1, who="lppo")
@@ -217,6 +220,7 @@ def test_comparisons_welch_bootstrap_and_holm(runs):
     assert holm([0.01, 0.04, math.nan, 0.03]) == pytest.approx([0.03, 0.06, math.nan, 0.06], nan_ok=True)
 
 
+@pytest.mark.slow
 def test_sampled_vs_certified(runs, tmp_path):
     rows = consistency_rows(load_runs(runs))
     assert len(rows) == 32 * 8 and sum(r["overlap"] for r in rows) > 0.9 * len(rows)
@@ -244,6 +248,7 @@ def test_best_is_bold_with_ties_and_not_when_all_tie():
     assert not any(c.bold for c in _bold_best([Stat((0.0,)), Stat((0.0, 0.0))], higher=True))
 
 
+@pytest.mark.slow
 def test_incomplete_runs_are_left_out_and_empty_dirs_refused(tmp_path):
     root = make_runs(tmp_path / "r", seeds=2, envs=(FIXED,), methods=("ppo_crop", "ppo_cost"))
     (run_dir(root, FIXED, "ppo_crop", 1) / "done").unlink()
@@ -253,6 +258,7 @@ def test_incomplete_runs_are_left_out_and_empty_dirs_refused(tmp_path):
         build_report(tmp_path / "empty", tmp_path / "out2")
 
 
+@pytest.mark.slow
 def test_report_without_experiment_record(tmp_path):
     root = make_runs(tmp_path / "r", seeds=2, envs=(FIXED,), methods=("ppo_crop", "lppo"))
     (root / EXPERIMENT_FILE).unlink()
@@ -262,6 +268,7 @@ def test_report_without_experiment_record(tmp_path):
     assert rows["FixedObstacles: LPPO satisfies its cost limit"]["verdict"] == "not testable"
 
 
+@pytest.mark.slow
 def test_cli_report(runs, tmp_path):
     from click.testing import CliRunner
 
@@ -278,6 +285,7 @@ def test_cli_report(runs, tmp_path):
     assert bad.exit_code == 2 and "no run dirs" in bad.output
 
 
+@pytest.mark.slow
 def test_wall_time_section(report):
     text = report.read_text().split("\n## Wall time\n")[1].split("\n## Does")[0]
     assert "processed 32 of 32 runs in 10.0 min with 2 at once" in text
@@ -285,6 +293,7 @@ def test_wall_time_section(report):
     assert "| all | sum (hours) | 32 | 0.90 | 0.18 | 0.04 | 1.12 |" in text
 
 
+@pytest.mark.slow
 def test_paper_numbers_beside_the_runs(report, runs):
     text = report.read_text().split("### The paper's numbers beside these runs")[1]
     assert "| Table I SUM (5 properties) | FixedObstacles | ppo_crop | 1.74 |" in text
@@ -296,6 +305,7 @@ def test_paper_numbers_beside_the_runs(report, runs):
     assert line.split(" | ")[4].split(" ± ")[0] == f"{expected:.2f}"
 
 
+@pytest.mark.slow
 def test_a_further_property_set_gets_its_own_table_one(tmp_path):
     root = make_runs(tmp_path / "r", seeds=2, envs=(FIXED,), methods=("ppo_crop", "lppo"))
     for doc in root.glob("*/*/seed*/verification.json"):

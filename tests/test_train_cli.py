@@ -4,6 +4,7 @@ import csv
 import json
 from pathlib import Path
 
+import pytest
 from click.testing import CliRunner
 
 from crop_verify.cli import cli
@@ -20,6 +21,7 @@ def run(*args):
     return CliRunner().invoke(cli, [str(a) for a in args])
 
 
+@pytest.mark.slow
 def test_train_writes_the_run_directory(tmp_path):
     out = tmp_path / "run"
     result = run("train", "--env", FIXED, "--method", "ppo_crop", "--steps", 128, "--seed", 3, "--out", out,
@@ -58,6 +60,7 @@ def test_train_errors_are_one_line_with_exit_2(tmp_path):
     assert not out.exists()  # nothing written for a bad command
 
 
+@pytest.mark.slow
 def test_evaluate_reports_and_writes_json(tmp_path):
     out = tmp_path / "run"
     assert run("train", "--env", FIXED, "--steps", 64, "--out", out, "--quiet", *TINY).exit_code == 0
@@ -72,6 +75,7 @@ def test_evaluate_reports_and_writes_json(tmp_path):
     assert missing.exit_code == 2 and len(missing.output.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_lppo_cost_limit_defaults_per_env_and_is_settable(tmp_path):
     for limit, out in ((None, tmp_path / "a"), ("7.5", tmp_path / "b")):
         extra = [] if limit is None else ["--cost-limit", limit]

@@ -68,6 +68,7 @@ def test_diamond_converges_to_its_area_and_splits_only_the_inputs_used(branching
     assert res.split_counts[[3, 7]].sum() > 0
 
 
+@pytest.mark.slow
 def test_influence_alone_misses_symmetric_relaxations_that_smart_credits():
     """|x7| relaxed on [-1, 1] has coefficient 0 in both linear bounds, so width x |coefficient| never picks x7."""
     lower, upper = _box(x3=(-1.0, 1.0), x7=(-1.0, 1.0))
@@ -158,6 +159,7 @@ def _monte_carlo_pct(net: Network, prop: Property, count: int, seed: int) -> flo
     return 100 * violates(torch.from_numpy(net.forward(x)), mask, prop.decision == "argmin").double().mean().item()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", range(6))
 def test_certified_interval_contains_a_monte_carlo_estimate(seed):
     rng = np.random.default_rng(seed)
@@ -222,6 +224,7 @@ def test_tolerance_stop():
     assert loose.boxes < tight.boxes
 
 
+@pytest.mark.slow
 def test_memory_cap_evicts_but_stays_sound():
     net, prop = _hard()
     res = verify_property(net, prop, VerifyOptions(time_limit=1.0, batch_size=64, max_boxes=64))
@@ -230,6 +233,7 @@ def test_memory_cap_evicts_but_stays_sound():
     assert res.lower_pct - 2.0 <= mc <= res.upper_pct + 2.0
 
 
+@pytest.mark.slow
 def test_interrupt_returns_sound_bounds_and_the_rest_get_one_pass():
     net, prop = _hard()
     calls = []

@@ -93,6 +93,7 @@ def test_instance_lists_are_checked(tmp_path):
         vnncomp.read_instances(tmp_path / "list.csv")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not ACAS.is_dir(), reason="needs ../shared/benchmarks/acasxu")
 @pytest.mark.parametrize("network, prop, expected", [("1_7", 3, "sat"), ("2_1", 3, "unsat"), ("1_1", 2, "unsat"),
                                                      ("2_2", 2, "sat")])
