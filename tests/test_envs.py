@@ -67,6 +67,7 @@ def test_obstacle_on_the_left_shows_on_rays_above_10():
     np.testing.assert_array_equal(obs[:11], free[:11])
 
 
+@pytest.mark.slow
 def test_lidar_clips_at_range_and_agrees_with_pymunk_queries():
     for name in ("fixed", "dynamic", "evaluation"):
         env = NavigationEnv(name)

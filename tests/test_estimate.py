@@ -141,6 +141,7 @@ def test_regions_hold_exactly_like_output_region():
     assert stacked.rows(slice(1, 3)).holds(torch.tensor(y[1:3])).tolist() == held[1:3].tolist()
 
 
+@pytest.mark.slow
 def test_general_regions_known_shares():
     """y0 = x0 on [0, 1]: y0 >= 0.75 is 25 %, (y0 <= 0.2) or (y0 >= 0.9) 30 %, 0.5 <= y0 <= 0.75 via y1 25 %."""
     props = PropertySet(2, 2, (

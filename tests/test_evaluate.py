@@ -86,6 +86,7 @@ def test_collisions_contact_steps_and_stuck_episodes_are_reported_apart(tmp_path
     assert "stuck" in format_evaluation(result) and "collisions" in format_evaluation(result)
 
 
+@pytest.mark.slow
 def test_any_network_onnxruntime_runs_is_evaluated(tmp_path):
     """A Tanh policy with a Softmax head (stable-baselines3's default) cannot be verified, but it can be driven."""
     net = torch.nn.Sequential(torch.nn.Linear(23, 16), torch.nn.Tanh(), torch.nn.Linear(16, 6), torch.nn.Softmax(-1))

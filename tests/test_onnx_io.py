@@ -474,6 +474,7 @@ def _sb3_policy(action_space, **kwargs):
     return ActorCriticPolicy(space, action_space, lambda _: 3e-4, **kwargs)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kwargs", [{}, {"share_features_extractor": False, "net_arch": [16]}])
 def test_export_sb3_actor_critic_policy_writes_the_logits(tmp_path, kwargs):
     import gymnasium as gym
@@ -491,6 +492,7 @@ def test_export_sb3_actor_critic_policy_writes_the_logits(tmp_path, kwargs):
     np.testing.assert_allclose(shift - shift[:, :1], 0.0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_export_sb3_policy_with_continuous_actions_is_refused(tmp_path):
     import gymnasium as gym
 
@@ -499,6 +501,7 @@ def test_export_sb3_policy_with_continuous_actions_is_refused(tmp_path):
         export_onnx(policy, tmp_path / "sb3.onnx", 23)
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore")
 def test_sb3_probabilities_wrapper_exported_by_torch_loads(tmp_path):
     import gymnasium as gym

@@ -122,6 +122,7 @@ def report(runs, tmp_path_factory):
     return build_report(runs, out, command="crop-verify report runs --out reports/synthetic")
 
 
+@pytest.mark.slow
 def test_load_runs_reads_the_layout(runs):
     records = load_runs(runs)
     assert len(records) == 2 * 4 * 4 and all(r.done for r in records)
@@ -130,6 +131,7 @@ def test_load_runs_reads_the_layout(runs):
     assert records[0].verification["results"][0]["name"] == "P_forward"
 
 
+@pytest.mark.slow
 def test_table_one_cells_sum_row_and_width(runs):
     table = table_verification(load_runs(runs), FIXED, METHODS)
     assert table.header == ("property", *(f"{m} (n=4)" for m in METHODS))
@@ -207,6 +209,7 @@ def test_claims_that_fail_say_so(tmp_path):
     assert verdict == "does not reproduce" and "significantly worse than" in evidence
 
 
+@pytest.mark.slow
 def test_comparisons_welch_bootstrap_and_holm(runs):
     comps = comparisons(load_runs(runs), [FIXED], METHODS, 0.1)
     # ppo_violation's training violation is on other properties: not compared; these evaluation files have no
@@ -231,6 +234,7 @@ def test_sampled_vs_certified(runs, tmp_path):
     assert "**16 disagree beyond sampling error**" in text
 
 
+@pytest.mark.slow
 def test_curve_mean_and_band(runs):
     records = [r for r in load_runs(runs) if r.env == FIXED and r.method == "ppo_crop"]
     x, mean, std = curve(records, "success_rate", window=1)
