@@ -18,7 +18,6 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from crop_verify.errors import InputError
 from crop_verify.network import Network
 
 UNIT = 2.0 ** -53  # unit roundoff of float64
@@ -28,14 +27,6 @@ DTYPE = torch.float64
 def gamma(n: int) -> float:
     """Higham's ``gamma_n = n u / (1 - n u)``: bounds the relative error of an n-term float64 inner product."""
     return n * UNIT / (1 - n * UNIT)
-
-
-def require_relu(net: Network) -> None:
-    """Raise a one-line ``InputError`` unless every hidden activation is a ReLU (the only relaxation here)."""
-    if not net.is_relu:
-        other = ", ".join(sorted(set(net.activations) - {"relu"}))
-        raise InputError(f"certified bounds need ReLU activations, this network has {other}: the verifier has no "
-                         "Tanh/Sigmoid relaxations yet (the sampled estimate still works)")
 
 
 @dataclass(frozen=True)
@@ -56,6 +47,7 @@ class BoundNet:
 
     weights: tuple[Tensor, ...]
     biases: tuple[Tensor, ...]
+    activations: tuple[str, ...]
     abs_weights: tuple[Tensor, ...]
     interval_weights: tuple[Tensor, ...]
     interval_biases: tuple[Tensor, ...]
@@ -74,7 +66,6 @@ class BoundNet:
     def from_network(cls, net: Network, lower: np.ndarray, upper: np.ndarray,
                      spec: np.ndarray | None = None, offset: np.ndarray | None = None) -> BoundNet:
         """Fold the box ``[lower, upper]`` (input space) and the spec rows ``spec @ y + offset`` into ``net``."""
-        require_relu(net)
         lower = np.asarray(lower, dtype=np.float64).reshape(-1)
         upper = np.asarray(upper, dtype=np.float64).reshape(-1)
         if lower.shape != upper.shape or lower.shape[0] != net.input_size or np.any(lower > upper):
@@ -105,11 +96,11 @@ class BoundNet:
         bs = tuple(torch.from_numpy(b) for b in biases)
         interval = tuple(torch.cat([torch.cat([w.clamp(min=0).T, w.clamp(max=0).T], 1),
                                     torch.cat([w.clamp(max=0).T, w.clamp(min=0).T], 1)]) for w in ws)
-        base = dict(weights=ws, biases=bs, abs_weights=tuple(w.abs() for w in ws), interval_weights=interval,
-                    free=free, x0=lower, width=width, gamma=g)
+        base = dict(weights=ws, biases=bs, activations=net.activations, abs_weights=tuple(w.abs() for w in ws),
+                    interval_weights=interval, free=free, x0=lower, width=width, gamma=g)
 
         def build(lo: list[Tensor], hi: list[Tensor]) -> BoundNet:
-            errors, scales, last_fold = _margins(ws, bs, lo, hi, folds, spec_abs, g)
+            errors, scales, last_fold = _margins(ws, bs, net.activations, lo, hi, folds, spec_abs, g)
             return cls(**base, interval_biases=tuple(torch.cat([b - e, b + e]) for b, e in zip(bs, errors)),
                        root_lower=tuple(lo), root_upper=tuple(hi), interval_error=errors, crown_scale=scales,
                        interval_clip=tuple((torch.cat([a, a]), torch.cat([b, b])) for a, b in zip(lo, hi)),
@@ -117,7 +108,7 @@ class BoundNet:
 
         # Margins from a sound interval pass on the root box; CROWN on the root tightens the root bounds, and the
         # margins are recomputed from the tighter magnitudes (every later bound is clipped to these root bounds).
-        bnet = build(*_root_interval(ws, bs, folds, spec_abs, g))
+        bnet = build(*_root_interval(ws, bs, net.activations, folds, spec_abs, g))
         if len(free):
             with torch.inference_mode():
                 ones = torch.ones(1, len(free), dtype=DTYPE)
@@ -141,13 +132,18 @@ class BoundNet:
         x[..., self.free] = self.x0[self.free] + self.width[self.free] * u
         return x
 
+    @property
+    def piecewise_linear(self) -> bool:
+        """Whether every activation is a ReLU, so the network is affine on a box where every neuron is stable."""
+        return all(a == "relu" for a in self.activations)
+
     def forward(self, u: Tensor) -> Tensor:
         """Spec rows at unit points ``u`` (N, d): the plain float64 forward pass, for tests."""
         h = u
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             h = h @ w.T + b
             if i < len(self.weights) - 1:
-                h = h.clamp(min=0)
+                h = ACTIVATION[self.activations[i]](h)
         return h
 
 
@@ -161,8 +157,9 @@ def _last_fold(spec_abs: tuple[np.ndarray, ...] | None, folds: list[np.ndarray],
     return 2 * g * (s @ (w @ a_prev + b) + o) + s @ fold
 
 
-def _root_interval(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], folds: list[np.ndarray],
-                   spec_abs: tuple[np.ndarray, ...] | None, g: float) -> tuple[list[Tensor], list[Tensor]]:
+def _root_interval(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], activations: tuple[str, ...],
+                   folds: list[np.ndarray], spec_abs: tuple[np.ndarray, ...] | None, g: float
+                   ) -> tuple[list[Tensor], list[Tensor]]:
     """Sound interval bounds of every layer on the whole unit cube, each layer widened by its rounding bound."""
     lo_in, hi_in = np.zeros(ws[0].shape[1]), np.ones(ws[0].shape[1])
     lows, highs = [], []
@@ -175,12 +172,13 @@ def _root_interval(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], folds: list[n
         lo, hi = centre - radius - err, centre + radius + err
         lows.append(torch.from_numpy(lo))
         highs.append(torch.from_numpy(hi))
-        lo_in, hi_in = np.maximum(lo, 0), np.maximum(hi, 0)
+        if k < len(ws) - 1:
+            lo_in, hi_in = (t.numpy() for t in _activate(activations[k], lows[-1], highs[-1]))
     return lows, highs
 
 
-def _margins(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], lo: list[Tensor], hi: list[Tensor],
-             folds: list[np.ndarray], spec_abs: tuple[np.ndarray, ...] | None, g: float
+def _margins(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], activations: tuple[str, ...], lo: list[Tensor],
+             hi: list[Tensor], folds: list[np.ndarray], spec_abs: tuple[np.ndarray, ...] | None, g: float
              ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...], Tensor]:
     """Per-layer rounding bounds from the root magnitudes (see ``BoundNet``): interval errors, CROWN scales and
     the spec-fold error of the last layer."""
@@ -191,9 +189,12 @@ def _margins(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], lo: list[Tensor], h
         terms = w.abs() @ a_prev + b.abs()
         fold = torch.from_numpy(_last_fold(spec_abs, folds, a_prev.numpy(), g) if k == last else folds[k])
         errors.append(4 * g * terms + fold)
+        if k < last:  # a smooth activation's lines also carry values up to 1 in their intercepts
+            smooth = 0.0 if activations[k] == "relu" else 2.0
+            scales.append(terms + 6 * torch.maximum(lo[k].abs(), hi[k].abs()) + fold + smooth)
         if k < last:
-            scales.append(terms + 6 * torch.maximum(lo[k].abs(), hi[k].abs()) + fold)
-        a_prev = hi[k].clamp(min=0) * (1 + 2 ** -40)
+            a_lo, a_hi = _activate(activations[k], lo[k], hi[k])
+            a_prev = torch.maximum(a_lo.abs(), a_hi.abs()) * (1 + 2 ** -40)
     return tuple(errors), tuple(scales), fold
 
 
@@ -244,17 +245,71 @@ def ibp(net: BoundNet, lower: Tensor, upper: Tensor) -> IntervalBounds:
             return IntervalBounds(z[:, :n], z[:, n:], tuple(pre_lower), tuple(pre_upper))
         pre_lower.append(z[:, :n])
         pre_upper.append(z[:, n:])
-        bounds = z.clamp(min=0)
+        kind = net.activations[i]
+        bounds = z.clamp(min=0) if kind == "relu" else torch.cat(_activate(kind, z[:, :n], z[:, n:]), 1)
     raise AssertionError("unreachable")
 
 
-def relaxation(lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """ReLU relaxation on [lo, hi]: ``alpha z <= relu(z) <= s z + t``; adaptive lower slope (1 iff hi >= -lo)."""
-    unstable = (lo < 0) & (hi > 0)
-    alpha = (hi + lo >= 0).to(lo.dtype)
-    s = torch.where(unstable, hi / torch.where(unstable, hi - lo, 1.0), (lo >= 0).to(lo.dtype))
-    t = torch.where(unstable, -s * lo, 0.0)
-    return alpha, s, t
+ACTIVATION = {"relu": lambda z: z.clamp(min=0), "tanh": torch.tanh, "sigmoid": torch.sigmoid}
+_SLOPE = {"tanh": lambda z: 1 - torch.tanh(z) ** 2, "sigmoid": lambda z: torch.sigmoid(z) * (1 - torch.sigmoid(z))}
+_MAX_SLOPE = {"relu": 1.0, "tanh": 1.0, "sigmoid": 0.25}
+
+
+def _smooth_error(lo: Tensor, hi: Tensor) -> Tensor:
+    """A bound on the float64 error of tanh/sigmoid values and of lines through them on [lo, hi] (values are at most
+    1 in magnitude, slopes at most 1): a few units of roundoff of ``1 + |lo| + |hi|``, with a wide safety factor."""
+    return 64 * UNIT * (1 + lo.abs() + hi.abs())
+
+
+def _activate(kind: str, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
+    """Sound bounds of ``act(z)`` for ``lo <= z <= hi`` (every activation here is monotone)."""
+    if kind == "relu":
+        return lo.clamp(min=0), hi.clamp(min=0)
+    f = ACTIVATION[kind]
+    return f(lo) - _smooth_error(lo, lo), f(hi) + _smooth_error(hi, hi)
+
+
+Relaxation = tuple[Tensor, Tensor, Tensor, Tensor | None]
+
+
+def relaxation(lo: Tensor, hi: Tensor, kind: str = "relu") -> Relaxation:
+    """Linear bounds ``a_l z + b_l <= act(z) <= a_u z + b_u`` on [lo, hi], returned as ``(a_l, a_u, b_u, b_l)``.
+
+    ReLU: adaptive lower slope (1 iff hi >= -lo) through 0 (``b_l`` is None), upper the chord. Tanh and sigmoid
+    (convex below 0, concave above): on a concave piece the chord below and the tangent at the midpoint above, on a
+    convex piece the reverse; across 0 two parallel lines of the smallest slope on the interval (an endpoint's),
+    through ``(lo, act(lo))`` and ``(hi, act(hi))``: valid since ``act(z) - m z`` is non-decreasing. The smooth
+    cases are widened by ``_smooth_error``, so they hold in float64 as computed.
+    """
+    if kind == "relu":
+        unstable = (lo < 0) & (hi > 0)
+        alpha = (hi + lo >= 0).to(lo.dtype)
+        s = torch.where(unstable, hi / torch.where(unstable, hi - lo, 1.0), (lo >= 0).to(lo.dtype))
+        return alpha, s, torch.where(unstable, -s * lo, 0.0), None
+    f, df = ACTIVATION[kind], _SLOPE[kind]
+    f_lo, f_hi = f(lo), f(hi)
+    span = hi - lo
+    chord = torch.where(span > 0, (f_hi - f_lo) / torch.where(span > 0, span, 1.0), df(lo))
+    mid = (lo + hi) / 2
+    tangent = df(mid)
+    tangent_b = f(mid) - tangent * mid
+    chord_b = f_lo - chord * lo
+    low_m = torch.minimum(df(lo), df(hi))
+    concave, convex = lo >= 0, hi <= 0
+    a_l = torch.where(concave, chord, torch.where(convex, tangent, low_m))
+    b_l = torch.where(concave, chord_b, torch.where(convex, tangent_b, f_lo - low_m * lo))
+    a_u = torch.where(concave, tangent, torch.where(convex, chord, low_m))
+    b_u = torch.where(concave, tangent_b, torch.where(convex, chord_b, f_hi - low_m * hi))
+    err = _smooth_error(lo, hi)
+    return a_l, a_u, b_u + err, b_l - err
+
+
+def relaxation_gap(relax: Relaxation, lo: Tensor, hi: Tensor) -> Tensor:
+    """The largest distance between the upper and lower lines on [lo, hi] (0 where the relaxation is exact)."""
+    a_l, a_u, b_u, b_l = relax
+    if b_l is None:
+        return b_u
+    return torch.maximum((a_u - a_l) * lo + b_u - b_l, (a_u - a_l) * hi + b_u - b_l)
 
 
 def _margin(net: BoundNet, magnitude: Tensor, bias: Tensor, fold: Tensor | float = 0.0) -> Tensor:
@@ -268,7 +323,7 @@ def _clip(net: BoundNet, k: int, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor
     return torch.maximum(lo, net.root_lower[k]), torch.minimum(hi, net.root_upper[k])
 
 
-def _first_layer_rows(net: BoundNet, relax: tuple[Tensor, Tensor, Tensor], zc0: Tensor, radius: Tensor
+def _first_layer_rows(net: BoundNet, relax: Relaxation, zc0: Tensor, radius: Tensor
                       ) -> tuple[Tensor, Tensor, Tensor]:
     """Lower and upper CROWN bounds (R, B) of the pre-activations of layer 1, and their spread (R, B, d).
 
@@ -276,7 +331,7 @@ def _first_layer_rows(net: BoundNet, relax: tuple[Tensor, Tensor, Tensor], zc0: 
     plain matrix products by row-scaled copies of the first layer give the lower and the upper coefficients
     (``P + Q`` and ``P - Q``), already multiplied by the box radius for concretisation.
     """
-    alpha, s, t = relax
+    alpha, s, t, _ = relax  # a ReLU layer: no lower intercept
     w, aw, b = net.weights[1], net.abs_weights[1], net.biases[1]
     p, q = (alpha + s) / 2, (alpha - s) / 2
     n0, batch, d = p.shape[1], p.shape[0], radius.shape[1]
@@ -294,20 +349,22 @@ def _first_layer_rows(net: BoundNet, relax: tuple[Tensor, Tensor, Tensor], zc0: 
     return lower, upper, spread
 
 
-def _substitute(net: BoundNet, coef: Tensor, offset: Tensor, magnitude: Tensor,
-                relax: list[tuple[Tensor, Tensor, Tensor]], top: int, relu_coefs: list[Tensor] | None = None
-                ) -> tuple[Tensor, Tensor, Tensor]:
+def _substitute(net: BoundNet, coef: Tensor, offset: Tensor, magnitude: Tensor, relax: list[Relaxation], top: int,
+                relu_coefs: list[Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Back-substitute linear lower bounds ``coef . a_top + offset`` ((R, B, n), (R, B)) through the relaxed
     ReLUs of layers ``top .. 0``; returns the coefficient on the pre-activations of layer 0, the offset (without
     layer 0's bias) and ``magnitude`` (R, B) plus each layer's ``|coef| . crown_scale`` (for the margin). Appends
     the coefficient met at each ReLU to ``relu_coefs`` (deepest first)."""
     for j in range(top, -1, -1):
-        alpha, s, t = relax[j]
+        alpha, s, t, t_low = relax[j]
         if relu_coefs is not None:
             relu_coefs.append(coef)
         magnitude = magnitude + coef.abs() @ net.crown_scale[j]
         neg = coef.clamp(max=0)
         offset = offset + torch.bmm(neg.transpose(0, 1), t.unsqueeze(-1)).squeeze(-1).T
+        if t_low is not None:
+            pos = coef.clamp(min=0)
+            offset = offset + torch.bmm(pos.transpose(0, 1), t_low.unsqueeze(-1)).squeeze(-1).T
         coef = torch.addcmul(coef * alpha, neg, s - alpha)
         if j:
             offset = offset + coef @ net.biases[j]
@@ -315,8 +372,15 @@ def _substitute(net: BoundNet, coef: Tensor, offset: Tensor, magnitude: Tensor,
     return coef, offset, magnitude
 
 
-def _unstable_rows(net: BoundNet, k: int, relax: list[tuple[Tensor, Tensor, Tensor]], lo: Tensor, hi: Tensor,
-                   zc0: Tensor, radius: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _inexact(kind: str, lo: Tensor, hi: Tensor) -> Tensor:
+    """Neurons whose relaxation on [lo, hi] is not exact: unstable ReLUs; every neuron of a smooth activation."""
+    if kind == "relu":
+        return (lo < 0) & (hi > 0)
+    return torch.ones_like(lo, dtype=torch.bool)
+
+
+def _unstable_rows(net: BoundNet, k: int, relax: list[Relaxation], lo: Tensor, hi: Tensor, zc0: Tensor,
+                   radius: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """CROWN bounds for the neurons of layer ``k`` that the interval bounds ``lo, hi`` (B, n) leave unstable.
 
     A stable neuron's relaxation is exact whatever its bounds, so only the unstable ones need the costly
@@ -324,7 +388,7 @@ def _unstable_rows(net: BoundNet, k: int, relax: list[tuple[Tensor, Tensor, Tens
     bounds and the per-dimension spread (B, n, d) of the neurons bounded (zero for the others).
     """
     batch, d = radius.shape
-    unstable = (lo < 0) & (hi > 0)
+    unstable = _inexact(net.activations[k], lo, hi)
     count = int(unstable.sum(-1).max())
     spread = torch.zeros(batch, lo.shape[1], d, dtype=lo.dtype)
     if count == 0:
@@ -349,7 +413,7 @@ def _unstable_rows(net: BoundNet, k: int, relax: list[tuple[Tensor, Tensor, Tens
 
 def _interval(net: BoundNet, k: int, lo: Tensor, hi: Tensor) -> tuple[Tensor, Tensor]:
     """Sound IBP bounds of layer ``k``'s pre-activations from those of layer ``k - 1``, clipped to the root."""
-    a_lo, a_hi = lo.clamp(min=0), hi.clamp(min=0)
+    a_lo, a_hi = _activate(net.activations[k - 1], lo, hi)
     center = torch.addmm(net.biases[k], (a_lo + a_hi) / 2, net.weights[k].T)
     rad = ((a_hi - a_lo) / 2) @ net.abs_weights[k].T + net.interval_error[k]
     return _clip(net, k, center - rad, center + rad)
@@ -377,13 +441,13 @@ def crown(net: BoundNet, lower: Tensor, upper: Tensor,
         lo0, hi0 = torch.maximum(lo0, known[0][0]), torch.minimum(hi0, known[0][1])
     pre_lower, pre_upper = [lo0], [hi0]
     spreads: list[Tensor | None] = [None]
-    relax = [relaxation(lo0, hi0)]
+    relax = [relaxation(lo0, hi0, net.activations[0])]
     for k in range(1, last):
         lo, hi = _interval(net, k, pre_lower[-1], pre_upper[-1])
         if known is not None:
             lo, hi = torch.maximum(lo, known[k][0]), torch.minimum(hi, known[k][1])
-        unstable = int(((lo < 0) & (hi > 0)).sum(-1).max())
-        if k == 1 and 2 * unstable > lo.shape[1]:
+        unstable = int(_inexact(net.activations[k], lo, hi).sum(-1).max())
+        if k == 1 and net.activations[0] == "relu" and 2 * unstable > lo.shape[1]:
             crown_lo, crown_hi, spread = _first_layer_rows(net, relax[0], zc0, radius)
             lo, hi, spread = torch.maximum(lo, crown_lo.T), torch.minimum(hi, crown_hi.T), spread.transpose(0, 1)
         else:
@@ -391,14 +455,16 @@ def crown(net: BoundNet, lower: Tensor, upper: Tensor,
         pre_lower.append(lo)
         pre_upper.append(hi)
         spreads.append(spread)
-        relax.append(relaxation(lo, hi))
+        relax.append(relaxation(lo, hi, net.activations[k]))
     w, b = net.weights[last], net.biases[last]
-    alpha, s, t = relax[last - 1]
+    alpha, s, t, t_low = relax[last - 1]
     rows = torch.cat([w, -w]).unsqueeze(1)
     relu_coef = [rows.expand(-1, batch, -1)]
     magnitude = (rows.squeeze(1).abs() @ net.crown_scale[last - 1]).unsqueeze(1).expand(-1, batch)
     coef = rows * torch.where(rows >= 0, alpha, s)
     offset = torch.cat([b, -b]).unsqueeze(1) + rows.squeeze(1).clamp(max=0) @ t.T
+    if t_low is not None:
+        offset = offset + rows.squeeze(1).clamp(min=0) @ t_low.T
     if last > 1:
         offset = offset + coef @ net.biases[last - 1]
         coef = coef @ net.weights[last - 1]
@@ -416,7 +482,7 @@ def crown(net: BoundNet, lower: Tensor, upper: Tensor,
         lower_A=coef[:m].transpose(0, 1), lower_c=offset[:m].T,
         upper_A=-coef[m:].transpose(0, 1), upper_c=-offset[m:].T,
         pre_spread=tuple(spreads), relu_coef=tuple(c.transpose(0, 1) for c in relu_coef[::-1]),
-        gap=tuple(r[2] for r in relax))
+        gap=tuple(relaxation_gap(r, lo, hi) for r, lo, hi in zip(relax, pre_lower, pre_upper)))
 
 
 @dataclass(frozen=True)
@@ -479,7 +545,9 @@ def sensitivity(net: BoundNet, pre_upper: tuple[Tensor, ...]) -> Tensor:
     """Upper bounds (B, m, d) on |d f_r / d u_j| over each box, from IBP's pre-activation bounds (dead ReLUs cut)."""
     coef = net.abs_weights[-1].unsqueeze(0)
     for j in range(len(pre_upper) - 1, -1, -1):
-        coef = (coef * (pre_upper[j] > 0).to(coef.dtype).unsqueeze(1)) @ net.abs_weights[j]
+        kind = net.activations[j]
+        slope = (pre_upper[j] > 0).to(coef.dtype) if kind == "relu" else torch.full_like(pre_upper[j], _MAX_SLOPE[kind])
+        coef = (coef * slope.unsqueeze(1)) @ net.abs_weights[j]
     return coef.expand(pre_upper[0].shape[0] if pre_upper else 1, -1, -1)
 
 

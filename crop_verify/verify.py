@@ -30,7 +30,6 @@ from crop_verify.bounds import (
     exact_share_possible,
     gamma,
     halfspace_share,
-    require_relu,
 )
 from crop_verify.branching import split_dims
 from crop_verify.errors import InputError
@@ -382,7 +381,7 @@ class _Search:
         need = need3.reshape(batch, -1)
         p_lo, p_hi = row_true.to(DTYPE), (~row_false).to(DTYPE)
         width = hi - lo
-        stable = torch.ones(batch, dtype=torch.bool)
+        stable = torch.full((batch,), net.piecewise_linear)  # affine on the box: only ReLUs, each one stable
         for pl, pu in zip(b.pre_lower, b.pre_upper):
             stable &= ((pl >= 0) | (pu <= 0)).all(-1)
         exact = torch.zeros(batch, dtype=torch.bool)
@@ -488,7 +487,6 @@ def verify_properties(net: Network, props: Iterable[Property], options: VerifyOp
 def _verify(net: Network, prop: Property, options: VerifyOptions, progress: Progress | None,
             first_pass_only: bool) -> VerificationResult:
     start = time.perf_counter()
-    require_relu(net)
     if prop.input_size != net.input_size:
         raise InputError(f"property {prop.name!r} has {prop.input_size} inputs, the network {net.input_size}")
     spec = _spec(net, prop)

@@ -42,8 +42,8 @@ def train(env_id: str, steps: int, seed: int, activation: str) -> Any:
     return model.learn(total_timesteps=steps)
 
 
-def verify(policy: Path, properties: str, time_limit: float, samples: int, seed: int) -> dict[str, Any] | None:
-    """The results document of ``policy`` on ``properties``, or ``None`` when only the sampled estimate exists.
+def verify(policy: Path, properties: str, time_limit: float, samples: int, seed: int) -> dict[str, Any]:
+    """The results document of ``policy`` on ``properties``: certified bounds and sampled estimates.
 
     The same steps as ``crop-verify verify``: extract the network, cross-check it with onnxruntime, sample, then
     certify each property within ``time_limit`` seconds.
@@ -59,16 +59,7 @@ def verify(policy: Path, properties: str, time_limit: float, samples: int, seed:
     net = load_onnx(policy)
     check_against_onnxruntime(policy, net, *props.boxes(), seed=seed)
     estimates = estimate_properties(net, props, samples=samples, seed=seed)
-    try:
-        verified = verify_properties(net, props, VerifyOptions(time_limit=time_limit))
-    except ValueError as exc:
-        if net.is_relu:
-            raise
-        print(f"certified verification refused: {exc}")
-        for prop, est in zip(props, estimates):
-            low, high = est.ci95_pct
-            print(f"{prop.name:24s} sampled {est.pct:6.2f} %  95% CI [{low:.2f}, {high:.2f}]")
-        return None
+    verified = verify_properties(net, props, VerifyOptions(time_limit=time_limit))
     doc = results_document(policy, resolve_properties(properties), props, verified, estimates)
     print(render(doc, "table"), end="")
     return doc
@@ -107,9 +98,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         policy = args.out / "policy.onnx"
         net = export_onnx(model.policy, policy, model.observation_space.shape[0])
         print(f"{policy}: {' -> '.join(map(str, net.layer_sizes))}, hidden activations {', '.join(net.activations)}")
-        doc = verify(policy, args.properties, args.time_limit, args.samples, args.seed)
-        if doc is not None:
-            save_results(doc, args.out / "results.json")
+        save_results(verify(policy, args.properties, args.time_limit, args.samples, args.seed),
+                     args.out / "results.json")
         evaluation = evaluate_policy(policy, args.env, episodes=args.episodes, seed=args.seed,
                                      properties=args.properties, samples=args.samples)
         atomic_write_json(args.out / "evaluation.json", evaluation)

@@ -67,10 +67,11 @@ def test_crown_is_much_tighter_than_ibp_on_a_wide_network():
     assert (ib.upper - ib.lower).mean() > 3 * (cr.upper - cr.lower).mean()
 
 
+@pytest.mark.slow
 @given(st.floats(-5, 5), st.floats(0, 5), st.integers(0, 1000))
 def test_relaxation_is_valid(lo, width, seed):
     lo_t, hi_t = torch.tensor([lo], dtype=torch.float64), torch.tensor([lo + width], dtype=torch.float64)
-    alpha, s, t = relaxation(lo_t, hi_t)
+    alpha, s, t, _ = relaxation(lo_t, hi_t)
     z = torch.linspace(lo, lo + width, 101, dtype=torch.float64)
     relu = z.clamp(min=0)
     assert 0 <= alpha.item() <= 1
@@ -202,3 +203,33 @@ def test_every_registered_bound_rule_is_implemented_and_declares_what_it_returns
     for rule in RULES.values():
         b = rule.bound(bnet, lo, lo + 0.5, None)
         assert isinstance(b, LinearBounds) == rule.linear and rule.chunk > 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.sampled_from(["tanh", "sigmoid"]), st.floats(-8, 8), st.floats(0, 8))
+def test_smooth_relaxations_are_valid(kind, lo, width):
+    lo_t, hi_t = torch.tensor([lo], dtype=torch.float64), torch.tensor([lo + width], dtype=torch.float64)
+    a_l, a_u, b_u, b_l = relaxation(lo_t, hi_t, kind)
+    z = torch.linspace(lo, lo + width, 2001, dtype=torch.float64)
+    f = torch.tanh(z) if kind == "tanh" else torch.sigmoid(z)
+    assert torch.all(a_l * z + b_l <= f) and torch.all(f <= a_u * z + b_u)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.lists(st.sampled_from(["relu", "tanh", "sigmoid"]), min_size=1, max_size=3), st.integers(0, 10_000))
+def test_bounds_enclose_networks_with_smooth_activations(activations, seed):
+    net = random_network([3, *[8] * len(activations), 4], seed=seed, scale=2.0, activations=tuple(activations))
+    rng = np.random.default_rng(seed)
+    bnet = BoundNet.from_network(net, -np.ones(3), np.ones(3), rng.normal(size=(2, 4)))
+    gen = torch.Generator().manual_seed(seed)
+    lo, hi = _boxes(3, 16, gen)
+    u = _samples(lo, hi, 300, gen)
+    f = bnet.forward(u.reshape(-1, 3)).reshape(16, 300, -1)
+    tol = 1e-12 * (1 + float(f.abs().max()))
+    ib, cr = ibp(bnet, lo, hi), crown(bnet, lo, hi)
+    for bound in (ib, cr):
+        assert torch.all(f >= bound.lower[:, None] - tol) and torch.all(f <= bound.upper[:, None] + tol)
+    lin_lo = torch.einsum("bmd,bsd->bsm", cr.lower_A, u) + cr.lower_c[:, None]
+    lin_hi = torch.einsum("bmd,bsd->bsm", cr.upper_A, u) + cr.upper_c[:, None]
+    assert torch.all(f >= lin_lo - tol) and torch.all(f <= lin_hi + tol)
+    assert (cr.upper - cr.lower).mean() <= (ib.upper - ib.lower).mean() + tol

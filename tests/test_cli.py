@@ -123,8 +123,7 @@ def test_model_and_properties_mismatch(files, input_size, num_actions, message):
 
 def test_unsupported_op_and_garbage_model(files):
     tmp, _, props = files
-    for op, message in (("Elu", "unsupported op Elu in node 'squash'"),
-                        ("Tanh", "certified bounds need ReLU activations, this network has tanh")):
+    for op, message in (("Elu", "unsupported op Elu in node 'squash'"),):
         graph = helper.make_graph([helper.make_node(op, ["x"], ["t"], name="squash"),
                                    helper.make_node("MatMul", ["t", "W"], ["y"])], "g",
                                   [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2])],

@@ -27,12 +27,8 @@ def test_sb3_script_trains_exports_verifies_and_evaluates(tmp_path, capsys, acti
     out = capsys.readouterr().out
     assert f"hidden activations {activation}, {activation}" in out
     assert (tmp_path / "policy.onnx").is_file() and (tmp_path / "evaluation.json").is_file()
-    if activation == "relu" or (tmp_path / "results.json").exists():
-        rows = load_results(tmp_path / "results.json")["results"]
-        assert [r["name"] for r in rows][:2] == ["P_forward", "P_right"] and len(rows) == 8
-    else:
-        assert "certified verification refused: certified bounds need ReLU activations" in out
-        assert "P_forward                sampled" in out
+    rows = load_results(tmp_path / "results.json")["results"]  # certified bounds for Tanh policies too
+    assert [r["name"] for r in rows][:2] == ["P_forward", "P_right"] and len(rows) == 8
 
 
 def test_sb3_script_refuses_bad_input_before_training(tmp_path, capsys):

@@ -2,7 +2,6 @@ import numpy as np
 import pytest
 import torch
 
-from crop_verify.errors import InputError
 from crop_verify.network import Network, random_network
 
 SIZES = [4, 6, 5, 3]
@@ -78,15 +77,6 @@ def test_from_torch_reads_tanh_sigmoid_and_skips_identities():
 def test_from_torch_refuses_other_structures(layers, message):
     with pytest.raises(ValueError, match=message):
         Network.from_torch(torch.nn.Sequential(*layers))
-
-
-def test_verifier_refuses_non_relu_networks_in_one_line():
-    from crop_verify.properties import Property
-    from crop_verify.verify import verify_property
-
-    net = random_network(SIZES, activations=("tanh", "relu"))
-    with pytest.raises(InputError, match="^certified bounds need ReLU activations, this network has tanh:[^\n]*$"):
-        verify_property(net, Property("p", (-1.0,) * 4, (1.0,) * 4, (0,)))
 
 
 def test_large_batches_are_computed_in_chunks_with_the_same_result(monkeypatch):

@@ -304,3 +304,20 @@ def test_general_region_with_constants_and_clauses_of_different_lengths():
     never = OutputRegion(((LinearConstraint((0.0, 0.0), -1.0),),))  # 0 >= 1 never holds
     res = verify_property(net, Property("never", (0.0, 0.0), (1.0, 1.0), unsafe=never), VerifyOptions())
     assert res.lower_pct == res.upper_pct == 0.0 and res.status == "exact"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("activation", ["tanh", "sigmoid"])
+def test_smooth_networks_certified_interval_contains_a_monte_carlo_estimate(activation):
+    """Tanh and sigmoid policies: never affine on a box, so 'exact' only where every box is decided, but the
+    interval narrows with splitting and half-space credit and contains 200,000-point Monte Carlo."""
+    net = random_network([3, 16, 16, 3], seed=2, scale=1.5, activations=(activation, activation))
+    prop = Property("smooth", (-1.0, -1.0, -1.0), (1.0, 1.0, 1.0), (0,))
+    count = 200_000
+    mc = _monte_carlo_pct(net, prop, count, 0)
+    margin = 100 * 5 * math.sqrt(0.25 / count)
+    first = verify_property(net, prop, VerifyOptions(time_limit=0.05, batch_size=64))
+    res = verify_property(net, prop, VerifyOptions(time_limit=3.0, tolerance_pct=0.0))
+    assert res.lower_pct - margin <= mc <= res.upper_pct + margin
+    assert res.upper_pct - res.lower_pct < first.upper_pct - first.lower_pct
+    assert 0.0 < mc < 100.0 and res.status == "bounded"
