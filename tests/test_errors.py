@@ -1,6 +1,5 @@
 """One base class for bad input: every error the package raises about its input is an InputError (the CLI's one
-line, exit status 2); a plain ValueError is a bug (tests/test_cli.py checks that it shows its traceback;
-test_network.py that the verifier's refusal of a non-ReLU network is one)."""
+line, exit status 2); a plain ValueError is a bug (tests/test_cli.py checks that it shows its traceback)."""
 
 import pytest
 
