@@ -336,8 +336,8 @@ def _first_layer_rows(net: BoundNet, relax: Relaxation, zc0: Tensor, radius: Ten
     p, q = (alpha + s) / 2, (alpha - s) / 2
     n0, batch, d = p.shape[1], p.shape[0], radius.shape[1]
     wr = net.weights[0].unsqueeze(1) * radius.unsqueeze(0)
-    big_p = (w @ (p.T.contiguous().unsqueeze(-1) * wr).view(n0, -1)).view(-1, batch, d)
-    big_q = (aw @ (q.T.contiguous().unsqueeze(-1) * wr).view(n0, -1)).view(-1, batch, d)
+    big_p = (w @ (p.T.contiguous().unsqueeze(-1) * wr).reshape(n0, -1)).view(-1, batch, d)
+    big_q = (aw @ (q.T.contiguous().unsqueeze(-1) * wr).reshape(n0, -1)).view(-1, batch, d)
     base = b.unsqueeze(1) + w @ (p * zc0).T
     qz = aw @ (q * zc0).T
     lower_coef = big_p.add_(big_q)
