@@ -153,3 +153,13 @@ def test_rule_validation():
         rule(psi_inputs=(30,))
     with pytest.raises(ValueError, match="eps"):
         rule(eps=-1.0)
+
+
+def test_train_config_names_the_same_crop_matches():
+    from crop_verify.crop import MATCHES
+    from crop_verify.rl.config import CROP_MATCHES, ConfigError, TrainConfig
+
+    assert CROP_MATCHES == MATCHES and TrainConfig("e").crop_match == "action"
+    assert TrainConfig("e", crop_match="contains").crop_match == "contains"
+    with pytest.raises(ConfigError, match="crop_match must be one of action, contains"):
+        TrainConfig("e", crop_match="nearest")
