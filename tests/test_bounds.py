@@ -215,6 +215,7 @@ def test_smooth_relaxations_are_valid(kind, lo, width):
     assert torch.all(a_l * z + b_l <= f) and torch.all(f <= a_u * z + b_u)
 
 
+@pytest.mark.slow
 @settings(max_examples=20, deadline=None)
 @given(st.lists(st.sampled_from(["relu", "tanh", "sigmoid"]), min_size=1, max_size=3), st.integers(0, 10_000))
 def test_bounds_enclose_networks_with_smooth_activations(activations, seed):
