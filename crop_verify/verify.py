@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from fractions import Fraction
 
 import numpy as np
@@ -27,6 +27,7 @@ from crop_verify.bounds import (
     RULES,
     UNIT,
     BoundNet,
+    decide_boxes,
     exact_share_possible,
     gamma,
     halfspace_share,
@@ -472,15 +473,97 @@ def verify_property(net: Network, prop: Property, options: VerifyOptions = Verif
     return _verify(net, prop, options, progress, first_pass_only=False)
 
 
+Finished = Callable[[int, VerificationResult], None]
+FIRST_SHARE = 1 / 3  # of a --total-time budget, spread evenly over the open properties before the widest get the rest
+
+
 def verify_properties(net: Network, props: Iterable[Property], options: VerifyOptions = VerifyOptions(),
-                      progress: Progress | None = None) -> list[VerificationResult]:
-    """``verify_property`` for each property; after a Ctrl-C the rest get only their first bounding pass."""
-    results: list[VerificationResult] = []
+                      progress: Progress | None = None, total_time: float | None = None,
+                      on_result: Finished | None = None) -> list[VerificationResult]:
+    """``verify_property`` for each property, reporting each result to ``on_result(index, result)`` as it is known
+    (again when a later run refines it); after a Ctrl-C the rest get only their first bounding pass.
+
+    Forbidden-action properties are first bounded together in one batched pass (``bounds.decide_boxes``): the
+    many small boxes of a collected set mostly end there, exactly 0 or 100 %. With ``total_time`` (seconds for
+    the whole set) the open properties share it: first an equal part of a third of it each, then the rest goes to
+    the widest intervals first (each run at most ``options.time_limit``; both runs' intervals are intersected).
+    """
+    props = list(props)
+    results: list[VerificationResult | None] = [None] * len(props)
+    deadline = None if total_time is None else time.perf_counter() + total_time
+
+    def finish(i: int, result: VerificationResult) -> None:
+        results[i] = result
+        if on_result is not None:
+            on_result(i, result)
+
+    for i, result in _decide_together(net, props, options):
+        finish(i, result)
+    todo = [i for i, r in enumerate(results) if r is None]
     interrupted = False
-    for prop in props:
-        result = _verify(net, prop, options, progress, first_pass_only=interrupted)
+    share = None if deadline is None else FIRST_SHARE * total_time / max(len(todo), 1)
+    for i in todo:
+        limit = options.time_limit if share is None else max(min(options.time_limit, share), 1e-3)
+        result = _verify(net, props[i], replace(options, time_limit=limit), progress, first_pass_only=interrupted)
         interrupted = interrupted or result.stop == "interrupt"
-        results.append(result)
+        finish(i, result)
+    if deadline is not None:
+        widest = sorted((i for i in todo if results[i].status != "exact"),
+                        key=lambda i: results[i].upper_pct - results[i].lower_pct, reverse=True)
+        for k, i in enumerate(widest):
+            left = deadline - time.perf_counter()
+            if interrupted or left <= 0.05:
+                break
+            limit = min(options.time_limit, left / (len(widest) - k) * 2, left)
+            again = _verify(net, props[i], replace(options, time_limit=limit), progress, first_pass_only=False)
+            interrupted = again.stop == "interrupt"
+            finish(i, _better(results[i], again))
+    return [r for r in results if r is not None]
+
+
+def _better(first: VerificationResult, second: VerificationResult) -> VerificationResult:
+    """Two sound runs of one property: the intersection of their intervals, with the later run's account."""
+    lower, upper = max(first.lower_pct, second.lower_pct), min(first.upper_pct, second.upper_pct)
+    return replace(second, lower_pct=lower, upper_pct=upper, seconds=first.seconds + second.seconds,
+                   boxes=first.boxes + second.boxes,
+                   status="exact" if "exact" in (first.status, second.status) else second.status)
+
+
+def _decide_together(net: Network, props: list[Property], options: VerifyOptions
+                     ) -> list[tuple[int, VerificationResult]]:
+    """Exact results for the forbidden-action properties that one batched CROWN pass over all their boxes decides
+    (never violating: 0 %, always violating: 100 %); worth it only for sets of several properties."""
+    index = [i for i, p in enumerate(props) if p.unsafe is None and p.input_size == net.input_size]
+    if len(index) < 2 or not RULES[options.bounds].linear:
+        return []
+    start = time.perf_counter()
+    lower = np.array([props[i].lower for i in index])
+    upper = np.array([props[i].upper for i in index])
+    forbidden = np.zeros((len(index), net.output_size), dtype=bool)
+    argmin = np.array([props[i].decision == "argmin" for i in index])
+    for row, i in enumerate(index):
+        if any(not 0 <= a < net.output_size for a in props[i].forbidden_actions):
+            return []
+        forbidden[row, list(props[i].forbidden_actions)] = True
+    out = []
+    for decision in (False, True):
+        rows = np.flatnonzero(argmin == decision)
+        if not len(rows):
+            continue
+        model = net if not decision else Network(net.weights[:-1] + (-net.weights[-1],),
+                                                 net.biases[:-1] + (-net.biases[-1],), net.activations)
+        safe, violated = decide_boxes(model, lower[rows], upper[rows], forbidden[rows])
+        out.extend((row, bool(bad)) for row, ok, bad in zip(rows, safe, violated) if ok or bad)
+    seconds = (time.perf_counter() - start) / max(len(out), 1)
+    results = []
+    for row, bad in out:
+        prop, pct = props[index[row]], 100.0 if bad else 0.0
+        boxes = None
+        if options.witnesses:
+            boxes = np.stack([prop.lower, prop.upper])[None] if bad else np.zeros((0, 2, net.input_size))
+        results.append((index[row], VerificationResult(prop.name, pct, pct, "exact", "decided", 1, seconds,
+                                                       options.bounds, boxes, np.zeros(net.input_size, np.int64),
+                                                       {"violating_boxes": int(bad), "safe_boxes": int(not bad)})))
     return results
 
 

@@ -234,3 +234,23 @@ def test_bounds_enclose_networks_with_smooth_activations(activations, seed):
     lin_hi = torch.einsum("bmd,bsd->bsm", cr.upper_A, u) + cr.upper_c[:, None]
     assert torch.all(f >= lin_lo - tol) and torch.all(f <= lin_hi + tol)
     assert (cr.upper - cr.lower).mean() <= (ib.upper - ib.lower).mean() + tol
+
+
+def test_decide_boxes_agrees_with_sampling_on_many_boxes_of_mixed_sizes():
+    """decide_boxes on 61 boxes of a 23-64-64-6 network (the shape of a CROP rollout; it once failed on a
+    non-contiguous view): a box called safe or violated has every sampled point so."""
+    from crop_verify.bounds import decide_boxes
+    from crop_verify.estimate import violates
+
+    net = random_network([23, 64, 64, 6], seed=0)
+    rng = np.random.default_rng(0)
+    centre, half = rng.random((61, 23)), rng.random((61, 23)) ** 3 * 0.5
+    forbidden = np.zeros((61, 6), bool)
+    forbidden[:, 0] = True
+    forbidden[::3, 2] = True
+    safe, violated = decide_boxes(net, centre - half, centre + half, forbidden)
+    assert safe.sum() > 0 and not np.any(safe & violated)
+    x = centre[:, None] - half[:, None] + 2 * half[:, None] * rng.random((61, 500, 23))
+    y = torch.from_numpy(net.forward(x.reshape(-1, 23))).reshape(61, 500, 6)
+    bad = violates(y, torch.from_numpy(forbidden)[:, None, :].expand(-1, 500, -1)).numpy()
+    assert not bad[safe].any() and bad[violated].all()
