@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Iterator, Sequence
-from contextlib import closing
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,7 +21,7 @@ from crop_verify.errors import InputError
 from crop_verify.export import FORMATS as EXPORT_FORMATS
 from crop_verify.export import describe, export_properties, find_property, load_source, summarise
 from crop_verify.io import atomic_write_json, atomic_write_text
-from crop_verify.properties import Property, PropertySet, load_property_file
+from crop_verify.properties import PropertySet, load_property_file
 from crop_verify.registry import BOUNDS, BRANCHINGS
 from crop_verify.rl.config import METHODS, TrainConfig, config_from_options, option_kinds
 from crop_verify.shipped import property_set_path, property_sets
@@ -30,8 +29,7 @@ from crop_verify.shipped import property_set_path, property_sets
 if TYPE_CHECKING:
     import numpy as np
 
-    from crop_verify.network import Network
-    from crop_verify.verify import VerificationResult, VerifyOptions
+    from crop_verify.verify import VerificationResult
 
 # torch, onnx and the verifier are imported by the commands that use them, so that --help, bad-input errors and
 # the properties commands start at once; the choices below restate the verifier's (tests check that they agree).
@@ -82,41 +80,25 @@ def cli() -> None:
     """Safe deep RL with formal verification: certified and sampled violation of safety properties."""
 
 
-def check_model_matches(net: Network, props: PropertySet, model: str | Path, props_path: str | Path) -> None:
-    """Raise ``InputError`` unless the network's input and output sizes are those of the property set."""
-    if net.input_size != props.input_size:
-        raise InputError(f"{model} takes {net.input_size} inputs but {props_path} has input_size {props.input_size}")
-    if net.output_size != props.num_actions:
-        raise InputError(f"{model} gives {net.output_size} outputs but {props_path} has num_actions "
-                         f"{props.num_actions}")
+class _SetProgress:
+    """Progress of a property set on stderr: a bar (terminal) or timed lines (pipe, log) over the properties,
+    the current property's certified interval as its description, and one line per finished property."""
 
+    def __init__(self, props: PropertySet) -> None:
+        from crop_verify.progress import Progress
 
-def _verify_all(net: Network, props: PropertySet, options: VerifyOptions) -> list[VerificationResult]:
-    """``verify_properties`` with progress on stderr per property, opened as each property is taken up: a bar on
-    a terminal, a plain line every few seconds in a pipe or log."""
-    from crop_verify.progress import Progress
-    from crop_verify.verify import verify_properties
+        self.bar = Progress(len(props), "verify", "properties")
+        self.done: set[int] = set()
 
-    bar: Progress | None = None
-    name = ""
+    def interval(self, lower: float, upper: float) -> None:
+        self.bar.set_description(f"certified [{lower:.4f}, {upper:.4f}] %")
 
-    def progress(lower: float, upper: float) -> None:
-        if bar is not None:
-            bar.set_description(f"{name}: certified [{lower:.4f}, {upper:.4f}] %")
-            bar.update(100.0 - (upper - lower) - bar.n)
-
-    def each() -> Iterator[Property]:
-        nonlocal bar, name
-        for k, prop in enumerate(props):
-            name = f"{prop.name} ({k + 1}/{len(props)})"
-            bar = Progress(100.0, name, "% decided", leave=False, bar_format="{desc} {bar} [{elapsed}]")
-            try:
-                yield prop
-            finally:
-                bar.close()
-
-    with closing(each()) as queue:
-        return verify_properties(net, queue, options, progress)
+    def finished(self, index: int, result: VerificationResult) -> None:
+        self.bar.write(f"{result.name}: [{result.lower_pct:.4f}, {result.upper_pct:.4f}] % {result.status} "
+                       f"({result.stop}, {result.seconds:.1f} s)")
+        if index not in self.done:
+            self.done.add(index)
+            self.bar.update(1)
 
 
 @cli.command()
@@ -124,6 +106,8 @@ def _verify_all(net: Network, props: PropertySet, options: VerifyOptions) -> lis
 @click.argument("props_path", metavar="PROPS", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--time-limit", type=click.FloatRange(min=0, min_open=True), default=60.0, show_default=True,
               help="Seconds per property.")
+@click.option("--total-time", type=click.FloatRange(min=0, min_open=True),
+              help="Seconds for the whole set: shared by the open properties, the widest intervals refined first.")
 @click.option("--tolerance", type=click.FloatRange(min=0), default=0.01, show_default=True,
               help="Stop when upper - lower is at most this many percentage points.")
 @click.option("--bounds", type=click.Choice(BOUNDS), default="crown", show_default=True,
@@ -144,8 +128,8 @@ def _verify_all(net: Network, props: PropertySet, options: VerifyOptions) -> lis
 @click.option("--json", "json_path", metavar="PATH", help="Write the results document here ('-': stdout only).")
 @click.option("--witnesses", "witness_path", type=click.Path(dir_okay=False, path_type=Path), metavar="PATH",
               help="Write certified violating boxes and sampled counterexample states here (JSON).")
-def verify(model: Path, props_path: Path, time_limit: float, tolerance: float, bounds: str, branching: str,
-           batch_size: int, max_boxes: int, samples: int, seed: int, check_points: int, fmt: str,
+def verify(model: Path, props_path: Path, time_limit: float, total_time: float | None, tolerance: float, bounds: str,
+           branching: str, batch_size: int, max_boxes: int, samples: int, seed: int, check_points: int, fmt: str,
            json_path: str | None, witness_path: Path | None) -> None:
     """Certified and sampled violation of every property of PROPS (a file, or a shipped set's name such as
     'hardcoded') for the ONNX policy MODEL."""
@@ -154,20 +138,25 @@ def verify(model: Path, props_path: Path, time_limit: float, tolerance: float, b
         raise InputError(f"{model}: no such file")
     import torch
 
-    from crop_verify.estimate import counterexamples, estimate_properties, property_tensors
-    from crop_verify.onnx_io import check_against_onnxruntime, load_onnx
-    from crop_verify.results import render, results_document, witnesses_document
+    from crop_verify.estimate import counterexamples, property_tensors
+    from crop_verify.pipeline import verify_model
+    from crop_verify.results import render, witnesses_document
     from crop_verify.verify import VerifyOptions
 
-    net = load_onnx(model)
-    check_model_matches(net, props, model, props_path)
-    if len(props):
-        check_against_onnxruntime(model, net, *props.boxes(), points=check_points, seed=seed)
     options = VerifyOptions(bounds=bounds, branching=branching, tolerance_pct=tolerance, time_limit=time_limit,
                             batch_size=batch_size, max_boxes=max_boxes, witnesses=witness_path is not None)
-    estimates = estimate_properties(net, props, samples=samples, seed=seed)
-    verified = _verify_all(net, props, options)
-    doc = results_document(model, props_path, props, verified, estimates)
+    shown = _SetProgress(props)
+
+    def partial(document: dict[str, Any]) -> None:
+        if json_path not in (None, "-"):
+            atomic_write_json(json_path, document)  # a killed run keeps what finished
+
+    try:
+        run = verify_model(model, props, props_path, options, samples, seed, check_points, total_time,
+                           shown.interval, partial, shown.finished)
+    finally:
+        shown.bar.close()
+    net, doc, verified = run.net, run.document, run.results
     if witness_path is not None:
         lower, upper, forbidden, argmin = property_tensors(props, torch.float64)
         points = counterexamples(net.to_torch(), lower, upper, forbidden, samples,

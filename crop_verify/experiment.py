@@ -709,25 +709,17 @@ def verify_run(run: Path, config: ExperimentConfig) -> None:
 
 def _verify_set(run: Path, config: ExperimentConfig, ref: str, out: Path) -> None:
     """``verify_run`` for one property set ``ref``, written to ``out``."""
-    from crop_verify.estimate import estimate_properties
-    from crop_verify.onnx_io import check_against_onnxruntime, load_onnx
+    from crop_verify.pipeline import verify_model
     from crop_verify.properties import load_properties
-    from crop_verify.results import results_document, save_results
-    from crop_verify.verify import VerifyOptions, verify_properties
+    from crop_verify.results import save_results
+    from crop_verify.verify import VerifyOptions
 
-    v, model = config.verification, run / "policy.onnx"
-    props, net = load_properties(ref), load_onnx(model)
-    if (net.input_size, net.output_size) != (props.input_size, props.num_actions):
-        raise InputError(f"{model} maps {net.input_size} inputs to {net.output_size} outputs, but {ref} "
-                         f"has {props.input_size} inputs and {props.num_actions} actions")
-    if len(props):
-        check_against_onnxruntime(model, net, *props.boxes(), seed=v.seed)
-    estimates = estimate_properties(net, props, samples=v.samples, seed=v.seed)
-    verified = verify_properties(net, props, VerifyOptions(bounds=v.bounds, tolerance_pct=v.tolerance,
-                                                           time_limit=v.time_limit))
-    if any(r.stop == "interrupt" for r in verified):
+    v = config.verification
+    options = VerifyOptions(bounds=v.bounds, tolerance_pct=v.tolerance, time_limit=v.time_limit)
+    result = verify_model(run / "policy.onnx", load_properties(ref), ref, options, samples=v.samples, seed=v.seed)
+    if result.interrupted:
         raise KeyboardInterrupt
-    save_results(results_document(model, ref, props, verified, estimates), out)
+    save_results(result.document, out)
 
 
 def evaluate_run(run: Path, config: ExperimentConfig) -> None:

@@ -12,7 +12,7 @@ import torch
 from click.testing import CliRunner
 from onnx import TensorProto, helper, numpy_helper
 
-import crop_verify.verify as verify_module
+import crop_verify.pipeline as pipeline_module
 from crop_verify.cli import cli, main
 from crop_verify.network import Network, random_network
 from crop_verify.onnx_io import export_onnx
@@ -160,10 +160,10 @@ def test_python_dash_m_version():
 def test_interrupted_run_still_reports_and_exits_130(files, monkeypatch):
     _, model, props = files
 
-    def interrupted(net, props, options, progress=None):
+    def interrupted(net, props, options, progress=None, total_time=None, on_result=None):
         return [VerificationResult(p.name, 0.0, 100.0, "bounded", "interrupt", 0, 0.0, options.bounds) for p in props]
 
-    monkeypatch.setattr(verify_module, "verify_properties", interrupted)  # the CLI imports it when verifying
+    monkeypatch.setattr(pipeline_module, "verify_properties", interrupted)
     result = _run(model, props, *FAST, "--json", "-")
     assert result.exit_code == 130
     rows = validate_results(json.loads(result.stdout))["results"]
@@ -177,7 +177,7 @@ def test_an_internal_error_shows_its_traceback_not_a_bad_input_line(files, monke
     def broken(*args, **kwargs):
         raise error("internal bug")
 
-    monkeypatch.setattr(verify_module, "verify_properties", broken)
+    monkeypatch.setattr(pipeline_module, "verify_properties", broken)
     result = _run(model, props, *FAST)
     assert isinstance(result.exception, error) and result.exit_code == 1
     assert "crop-verify: error:" not in result.output
@@ -195,3 +195,15 @@ def test_hardcoded_properties_on_a_navigation_sized_policy(tmp_path):
     assert [r["name"] for r in rows][:5] == ["P_forward", "P_right", "P_left", "P_forward_right", "P_forward_left"]
     for r in rows:
         assert 0.0 <= float(r["violation_lower_pct"]) <= float(r["violation_upper_pct"]) <= 100.0
+
+
+def test_total_time_and_incremental_json_on_a_collected_set(tmp_path):
+    """A set of many small boxes: bounded together first, the whole set within --total-time, and the --json file
+    written as properties finish (a killed run keeps them)."""
+    model = Path(__file__).resolve().parents[1] / "models" / "ppo_crop_fixed.onnx"
+    out = tmp_path / "r.json"
+    result = _run(model, "crop_fixed", "--total-time", "6", "--time-limit", "2", "--samples", "500", "--json", out)
+    assert result.exit_code == 0, result.output
+    rows = validate_results(json.loads(out.read_text()))["results"]
+    assert len(rows) == 61 and sum(r["status"] == "exact" for r in rows) >= 40
+    assert result.stderr.count("% exact (decided") >= 40

@@ -58,23 +58,20 @@ def test_train_in_a_pipe_prints_plain_progress_lines(tmp_path):
     assert "\r" not in result.stderr
 
 
-def test_verify_in_a_pipe_prints_a_plain_line_per_property(monkeypatch, capsys):
+def test_verify_in_a_pipe_prints_a_plain_line_per_finished_property(capsys):
     from crop_verify import cli as cli_module
-    from crop_verify import verify as verify_module
     from crop_verify.properties import load_properties
+    from crop_verify.verify import VerificationResult
 
     props = load_properties("contact")
-    first = next(iter(props)).name
-
-    def fake(net, queue, options, progress):
-        done = []
-        for prop in queue:
-            progress(0.0, 50.0)
-            done.append(prop.name)
-        return done
-
-    monkeypatch.setattr(verify_module, "verify_properties", fake)
-    assert cli_module._verify_all(None, props, None) == [p.name for p in props]
+    shown = cli_module._SetProgress(props)
+    for k, prop in enumerate(props):
+        shown.interval(0.0, 50.0)
+        shown.finished(k, VerificationResult(prop.name, 0.0, 50.0, "bounded", "time", 10, 1.0, "crown"))
+    shown.finished(0, VerificationResult(props.properties[0].name, 1.0, 2.0, "bounded", "time", 10, 1.0, "crown"))
+    shown.bar.close()
     lines = capsys.readouterr().err.splitlines()
-    assert len(lines) == len(props) and "\r" not in "".join(lines)
-    assert lines[0].startswith(f"{first} (1/{len(props)}): certified [0.0000, 50.0000] %: 50/100 % decided")
+    assert "\r" not in "".join(lines) and shown.bar.n == len(props)  # a refined property is not counted twice
+    names = [line.split(":")[0] for line in lines if "% bounded" in line]
+    assert names == [p.name for p in props] + [props.properties[0].name]
+    assert lines[0] == f"{props.properties[0].name}: [0.0000, 50.0000] % bounded (time, 1.0 s)"
