@@ -171,9 +171,14 @@ HEADERS = ("property", "lower %", "upper %", "status", "sampled %", "95% CI", "b
 
 
 def _cells(row: Mapping[str, Any]) -> list[str]:
+    """Table cells of one result: a bounded interval rounded outwards; an exact one (known to within 1e-4 points)
+    as its midpoint twice, so it never reads like [0.0000, 0.0001]."""
     status = row["status"] if row["status"] == "exact" else f"bounded ({row['stop']})"
     low, high = row["sampled_ci95_pct"]
-    return [row["name"], _down(row["violation_lower_pct"]), _up(row["violation_upper_pct"]), status,
+    lower, upper = _down(row["violation_lower_pct"]), _up(row["violation_upper_pct"])
+    if row["status"] == "exact":
+        lower = upper = f"{(row['violation_lower_pct'] + row['violation_upper_pct']) / 2:.4f}"
+    return [row["name"], lower, upper, status,
             f"{row['sampled_violation_pct']:.2f}", f"[{_down(low, 2)}, {_up(high, 2)}]", str(row["boxes"]),
             f"{row['seconds']:.2f}"]
 

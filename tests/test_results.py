@@ -138,3 +138,14 @@ def test_witnesses_document():
     assert first["violating_boxes"] == [{"lower": [0.0, 0.0], "upper": [0.5, 0.25]}]
     assert first["counterexamples"] == [[0.1, 0.2]] and second["violating_boxes"] is None
     json.dumps(doc)
+
+
+def test_an_exact_result_never_reads_like_an_interval_of_one_digit():
+    from crop_verify.results import _cells
+
+    row = {"name": "p", "status": "exact", "stop": "decided", "violation_lower_pct": 0.00001,
+           "violation_upper_pct": 0.00002, "sampled_ci95_pct": [0.0, 0.1], "sampled_violation_pct": 0.0,
+           "boxes": 3, "seconds": 0.1}
+    assert _cells(row)[1:3] == ["0.0000", "0.0000"]
+    bounded = {**row, "status": "bounded", "stop": "time"}
+    assert _cells(bounded)[1:4] == ["0.0000", "0.0001", "bounded (time)"]
