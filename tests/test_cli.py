@@ -197,6 +197,7 @@ def test_hardcoded_properties_on_a_navigation_sized_policy(tmp_path):
         assert 0.0 <= float(r["violation_lower_pct"]) <= float(r["violation_upper_pct"]) <= 100.0
 
 
+@pytest.mark.slow
 def test_total_time_and_incremental_json_on_a_collected_set(tmp_path):
     """A set of many small boxes: bounded together first, the whole set within --total-time, and the --json file
     written as properties finish (a killed run keeps them)."""
