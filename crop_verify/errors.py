@@ -9,3 +9,8 @@ class InputError(ValueError):
     line on stderr with exit status 2; any other exception is a bug and shows its traceback. It is a ``ValueError``
     so that callers catching ``ValueError`` keep working.
     """
+
+
+class ConfigError(InputError):
+    """A configuration (a trainer hyper-parameter, an experiment config, an env id) is out of range or malformed; the
+    message names the field."""

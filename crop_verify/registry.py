@@ -1,5 +1,80 @@
-"""The names every part of crop-verify agrees on, defined once and importable without torch (the CLI's options,
-config validation and results documents use them; the modules named beside each implement them)."""
+"""The names every part of crop-verify agrees on, defined once and importable without torch, pymunk or numpy (the
+CLI's options, config validation, results documents and the report use them; the modules named beside each
+implement them).
+
+Adding a bound rule, a branching rule, a trainer method or an environment changes this file and the module that
+implements it, nothing else.
+"""
+
+from __future__ import annotations
+
+import math
 
 BOUNDS = ("ibp", "crown")  # bound rules: crop_verify.bounds.RULES
 BRANCHINGS = ("smart", "influence", "widest")  # split-dimension rules: crop_verify.branching.split_dims
+
+# trainer methods: crop_verify.rl.penalties.make_penalty (what each adds to PPO)
+METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")
+PENALTY_METHODS = ("ppo_cost", "ppo_violation", "ppo_crop")
+"""The penalty-based baselines whose average cost at convergence sets LPPO's cost limit (the paper, Sec. IV)."""
+CONSTRAINED_METHOD = "lppo"
+"""The Lagrangian method: a cost critic and a multiplier instead of a penalty, and a cost limit per env."""
+OURS = "ppo_crop"
+"""The method the report's claims are about (CROP)."""
+
+# environments: crop_verify.envs (registration), crop_verify.envs.layouts (the layouts)
+FIXED_ENV = "crop_verify/FixedObstacles-v0"
+DYNAMIC_ENV = "crop_verify/DynamicObstacles-v0"
+EVALUATION_ENV = "crop_verify/Evaluation-v0"
+ENV_IDS = {
+    FIXED_ENV: ("fixed", 300),
+    DYNAMIC_ENV: ("dynamic", 300),
+    EVALUATION_ENV: ("evaluation", 400),
+    "crop_verify/FixedObstacles-v1": ("fixed_v1", 250),
+    "crop_verify/DynamicObstacles-v1": ("dynamic_v1", 250),
+    "crop_verify/Evaluation-v1": ("evaluation_v1", 400),
+}
+"""Registered id -> (layout name, max_episode_steps)."""
+ENVS = tuple(ENV_IDS)
+"""The env ids, in registration order (experiment configs and the report's ordering)."""
+COST_LIMITS = {FIXED_ENV: 5.0, DYNAMIC_ENV: 12.0}
+"""The paper's cost thresholds for LPPO (Sec. IV): 5 in Fixed obstacles, 12 in Dynamic obstacles."""
+DEFAULT_COST_LIMIT = 5.0
+"""LPPO's cost limit in an env without one in ``COST_LIMITS``."""
+
+# the lidar of the navigation envs: crop_verify.envs.navigation; drawn by crop_verify.plots
+LIDAR_RAYS = 21
+LIDAR_RANGE = 3.5
+"""Lidar maximum range, metres (TurtleBot3 LDS)."""
+LIDAR_RAY_ANGLES = tuple((i - LIDAR_RAYS // 2) * (2.0 * math.pi / LIDAR_RAYS) for i in range(LIDAR_RAYS))
+"""Ray angles from the heading, radians, counter-clockwise positive: ray ``LIDAR_RAYS // 2`` is straight ahead."""
+
+# CROP's parameters (the paper's): crop_verify.crop.CropRule, crop_verify.rl.config.TrainConfig
+CROP_EPS = 0.01
+CROP_BETA = 0.1
+CROP_PSI = (0.0, 0.09)
+CROP_PSI_INPUTS = tuple(range(LIDAR_RAYS))
+"""The inputs where ``psi`` applies: the lidar rays."""
+CROP_MATCHES = ("action", "contains")
+"""The candidate rules: same forbidden action; same forbidden action and a box containing the state (Alg. 1 line 6)."""
+CROP_MATCH = "action"
+
+# the files of a run dir (crop_verify.rl.checkpoint, crop_verify.experiment) and of a runs dir (experiment)
+CONFIG_FILE = "config.json"
+METRICS_FILE = "metrics.csv"
+CHECKPOINT_FILE = "checkpoint.pt"
+POLICY_FILE = "policy.onnx"
+PROPERTIES_FILE = "properties.json"
+DONE_FILE = "done"
+TRAIN_LOG = "train.log"
+VERIFICATION_FILE = "verification.json"
+EVALUATION_FILE = "evaluation.json"
+TIMING_FILE = "timing.json"
+EXPERIMENT_FILE = "experiment.json"
+SUMMARY_FILE = "summary.json"
+COST_LIMITS_FILE = "cost_limits.json"
+
+
+def verification_file(set_name: str = "") -> str:
+    """The results document of a run: ``verification.json``, or ``verification_<set_name>.json`` for a further set."""
+    return f"verification_{set_name}.json" if set_name else VERIFICATION_FILE

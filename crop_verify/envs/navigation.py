@@ -30,6 +30,7 @@ from gymnasium import spaces
 
 from crop_verify.envs.layouts import ARENA_SIZE, LAYOUTS, Layout
 from crop_verify.envs.render import draw_frame
+from crop_verify.registry import LIDAR_RANGE, LIDAR_RAY_ANGLES, LIDAR_RAYS
 
 ACTIONS: tuple[tuple[float, float], ...] = (
     (0.22, 0.0),  # 0 forward
@@ -53,15 +54,13 @@ ACTIONS_V1: tuple[tuple[float, float], ...] = (
 """The -v1 action table: the arcs at the linear speed the Burger's wheels allow while turning at 1.42 rad/s (half
 of straight ahead), so going straight is twice as fast as zigzagging between the arcs."""
 ACTION_NAMES = ("forward", "forward_left", "forward_right", "rotate_left", "rotate_right", "stop")
-OBSERVATION_NAMES = (*(f"lidar_{i:02d}" for i in range(21)), "goal_distance", "goal_heading")
+OBSERVATION_NAMES = (*(f"lidar_{i:02d}" for i in range(LIDAR_RAYS)), "goal_distance", "goal_heading")
 """Names of the actions and of the observation's inputs, as property sets and exports label them."""
 
-N_RAYS = 21
-RAY_ANGLES = (np.arange(N_RAYS) - N_RAYS // 2) * (2.0 * np.pi / N_RAYS)
-"""Ray angles relative to the heading, radians."""
+N_RAYS = LIDAR_RAYS
+RAY_ANGLES = np.array(LIDAR_RAY_ANGLES)
+"""Ray angles relative to the heading, radians (``registry.LIDAR_RAY_ANGLES``); range ``registry.LIDAR_RANGE``."""
 _RAY_DIRECTIONS = np.stack((np.cos(RAY_ANGLES), np.sin(RAY_ANGLES)), axis=1)
-LIDAR_RANGE = 3.5
-"""Lidar maximum range, metres (TurtleBot3 LDS)."""
 ROBOT_RADIUS = 0.105
 CONTROL_DT = 0.1
 """One env step, seconds (10 Hz control)."""
