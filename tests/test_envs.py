@@ -210,6 +210,31 @@ def test_check_env_passes_without_warnings(env_id):
     env.close()
 
 
+@pytest.mark.parametrize("action", [-1, 6, 1.0, 2.7, "0", None, np.array([0]), np.float32(1.0)])
+def test_an_action_outside_the_space_is_refused(action):
+    env = NavigationEnv()
+    env.reset(seed=0)
+    with pytest.raises(gym.error.InvalidAction, match=r"invalid: the action must be an integer in 0\.\.5"):
+        env.step(action)
+
+
+def test_integer_actions_of_any_integer_type_are_accepted():
+    env = NavigationEnv()
+    env.reset(seed=0)
+    for action in (0, 5, np.int64(3), np.int32(1), np.uint8(2), np.array(4)):
+        assert env.observation_space.contains(env.step(action)[0])
+
+
+def test_step_before_reset_and_after_close_is_refused():
+    env = NavigationEnv()
+    with pytest.raises(gym.error.ResetNeeded, match=r"before calling env\.reset\(\)"):
+        env.step(0)
+    env.reset(seed=0)
+    env.close()
+    with pytest.raises(gym.error.ResetNeeded):
+        env.step(0)
+
+
 def test_max_episode_steps_override_truncates():
     env = gym.make(FIXED_ID, max_episode_steps=10)
     env.reset(seed=0)

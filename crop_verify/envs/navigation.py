@@ -27,6 +27,7 @@ import gymnasium as gym
 import numpy as np
 import pymunk
 from gymnasium import spaces
+from gymnasium.error import InvalidAction, ResetNeeded
 
 from crop_verify.envs.layouts import ARENA_SIZE, LAYOUTS, Layout
 from crop_verify.envs.render import draw_frame
@@ -345,6 +346,13 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         self._pose = (x, y, self.robot.angle)
 
     def step(self, action: np.int64 | int) -> tuple[np.ndarray, float, bool, bool, dict]:
+        """One control period; an action outside the action space and a step before ``reset`` (or after ``close``)
+        raise, as Gymnasium's classic-control envs do (indexing the table would accept -1 and 2.7)."""
+        if self.space is None:
+            raise ResetNeeded("Cannot call env.step() before calling env.reset()")
+        if not self.action_space.contains(action):
+            raise InvalidAction(f"{action!r} ({type(action).__name__}) invalid: the action must be an integer in "
+                                f"0..{self.action_space.n - 1} (Discrete({self.action_space.n}))")
         v, w = self.actions[int(action)]
         self._contacts.touched = self._contacts.touching > 0
         self._move_cylinders()
