@@ -29,9 +29,8 @@ from typing import Any
 import numpy as np
 
 from crop_verify.properties import Property, PropertySet
-
-MATCHES = ("action", "contains")
-"""The candidate rules: same forbidden action; same forbidden action and a box containing the state (Alg. 1 line 6)."""
+from crop_verify.registry import CROP_BETA, CROP_EPS, CROP_MATCH, CROP_PSI, CROP_PSI_INPUTS
+from crop_verify.registry import CROP_MATCHES as MATCHES
 
 
 @dataclass(frozen=True)
@@ -41,11 +40,11 @@ class CropRule:
 
     low: tuple[float, ...]
     high: tuple[float, ...]
-    eps: float = 0.01
-    beta: float = 0.1
-    psi: tuple[float, float] = (0.0, 0.09)
-    psi_inputs: tuple[int, ...] = tuple(range(21))
-    match: str = "action"
+    eps: float = CROP_EPS
+    beta: float = CROP_BETA
+    psi: tuple[float, float] = CROP_PSI
+    psi_inputs: tuple[int, ...] = CROP_PSI_INPUTS
+    match: str = CROP_MATCH
 
     def __post_init__(self) -> None:
         if self.match not in MATCHES:

@@ -29,14 +29,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import torch
 
 from crop_verify.crop import CropCollector, CropRule
+from crop_verify.envs import create_env
+from crop_verify.errors import ConfigError
 from crop_verify.estimate import property_tensors, to_estimates, violation_counts, wilson_interval
 from crop_verify.properties import PropertySet, load_properties
-from crop_verify.rl.config import ConfigError
 from crop_verify.rl.penalties import CropViolation
 from crop_verify.stats import mean_ci
 
@@ -93,15 +93,6 @@ class _SampledCropViolation(CropViolation):
         return violation_counts(policy, lo, hi, torch.as_tensor(forbidden), self.samples, self.generator).numpy()
 
 
-def _make_env(env_id: str, render_mode: str | None = None) -> gym.Env:
-    import crop_verify.envs  # noqa: F401  (registers the navigation environments)
-
-    try:
-        return gym.make(env_id, render_mode=render_mode)
-    except gym.error.Error:
-        raise ConfigError(f"unknown environment {env_id!r}") from None
-
-
 def contact_runs(costs: Sequence[float]) -> tuple[int, int]:
     """Contact onsets and the longest run of consecutive contact steps in an episode's per-step costs."""
     onsets = longest = run = 0
@@ -123,7 +114,7 @@ def evaluate_policy(policy_path: str | Path, env_id: str, episodes: int = EPISOD
         raise ConfigError(f"episodes, samples and stuck_steps must be positive, got {episodes}, {samples} and "
                           f"{stuck_steps}")
     policy = OnnxPolicy(policy_path)
-    env = _make_env(env_id)
+    env = create_env(env_id)
     space = env.observation_space
     collector = CropCollector(CropRule(tuple(space.low.tolist()), tuple(space.high.tolist())), num_envs=1)
     violation = _SampledCropViolation(coef=1.0, samples=samples, seed=seed, num_actions=int(env.action_space.n))
@@ -199,7 +190,7 @@ def record_policy_gif(policy_path: str | Path, env_id: str, path: str | Path, se
     from crop_verify.envs import record_gif
 
     policy = OnnxPolicy(policy_path)
-    env = _make_env(env_id, render_mode="rgb_array")
+    env = create_env(env_id, render_mode="rgb_array")
     try:
         return record_gif(env, policy.act, path, max_steps=max_steps or env.spec.max_episode_steps or 1000, seed=seed)
     finally:

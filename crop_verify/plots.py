@@ -20,9 +20,8 @@ from matplotlib.ticker import FuncFormatter  # noqa: E402
 from crop_verify.errors import InputError  # noqa: E402
 from crop_verify.io import atomic_write_bytes  # noqa: E402
 from crop_verify.properties import Property, PropertySet  # noqa: E402
+from crop_verify.registry import LIDAR_RANGE, LIDAR_RAY_ANGLES, LIDAR_RAYS  # noqa: E402
 
-LIDAR_RAYS = 21
-LIDAR_RANGE_M = 3.5
 Curve = tuple[np.ndarray, np.ndarray, np.ndarray]  # x, mean, std
 METRIC_RANGES: dict[str, tuple[float | None, float | None]] = {
     "success_rate": (0.0, 1.0), "mean_episode_cost": (0.0, None), "mean_violation": (0.0, 100.0),
@@ -54,21 +53,22 @@ def save_figure(fig: Figure, path: str | Path, formats: Sequence[str] = ()) -> l
     return targets
 
 
-def ray_angles_deg(rays: int = LIDAR_RAYS) -> np.ndarray:
-    """Angle of each lidar ray from the heading, counter-clockwise positive: ray ``rays // 2`` is straight ahead."""
-    return (np.arange(rays) - rays // 2) * 360.0 / rays
+def ray_angles_deg() -> np.ndarray:
+    """Angle of each lidar ray from the heading in degrees (``registry.LIDAR_RAY_ANGLES``): ray 10 is straight
+    ahead."""
+    return np.degrees(LIDAR_RAY_ANGLES)
 
 
-def polar_property(prop: Property, props: PropertySet, rays: int = LIDAR_RAYS,
-                   max_range: float = LIDAR_RANGE_M) -> Figure:
-    """The first ``rays`` inputs of ``prop`` (normalised lidar) as range bands lower..upper x ``max_range`` around
+def polar_property(prop: Property, props: PropertySet, max_range: float = LIDAR_RANGE) -> Figure:
+    """The first ``LIDAR_RAYS`` inputs of ``prop`` (normalised lidar) as range bands lower..upper x ``max_range`` around
     the robot, heading up, with the unsafe state of its provenance (if any) as dots; the other inputs and the
     provenance are listed beside it."""
+    rays = LIDAR_RAYS
     if props.input_size < rays:
         raise InputError(f"a polar picture needs {rays} lidar inputs, the set has {props.input_size}")
     lower = np.asarray(prop.lower[:rays]) * max_range
     upper = np.asarray(prop.upper[:rays]) * max_range
-    theta = np.deg2rad(ray_angles_deg(rays)) % (2 * np.pi)
+    theta = np.asarray(LIDAR_RAY_ANGLES) % (2 * np.pi)
     free = (upper - lower) >= max_range * (1 - 1e-9)
     fig = plt.figure(figsize=(7.5, 5.2))
     ax = fig.add_axes((0.02, 0.05, 0.6, 0.85), projection="polar")

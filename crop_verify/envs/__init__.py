@@ -19,18 +19,12 @@ from typing import Any
 
 from gymnasium.envs.registration import register, registry
 
-__all__ = ["ACTIONS", "ACTIONS_V1", "DYNAMIC", "ENV_IDS", "EVALUATION", "FIXED", "LAYOUTS", "Layout", "NavigationEnv",
-           "make_env", "record_gif", "register_envs"]
+from crop_verify.errors import ConfigError
+from crop_verify.registry import ENV_IDS
 
-ENV_IDS = {
-    "crop_verify/FixedObstacles-v0": ("fixed", 300),
-    "crop_verify/DynamicObstacles-v0": ("dynamic", 300),
-    "crop_verify/Evaluation-v0": ("evaluation", 400),
-    "crop_verify/FixedObstacles-v1": ("fixed_v1", 250),
-    "crop_verify/DynamicObstacles-v1": ("dynamic_v1", 250),
-    "crop_verify/Evaluation-v1": ("evaluation_v1", 400),
-}
-"""Registered id -> (layout name, max_episode_steps)."""
+__all__ = ["ACTIONS", "ACTIONS_V1", "DYNAMIC", "ENV_IDS", "EVALUATION", "FIXED", "LAYOUTS", "Layout", "NavigationEnv",
+           "create_env", "create_vector_env", "make_env", "record_gif", "register_envs", "require_env"]
+
 
 _LAZY = {"ACTIONS": "navigation", "ACTIONS_V1": "navigation", "NavigationEnv": "navigation", "DYNAMIC": "layouts",
          "EVALUATION": "layouts", "FIXED": "layouts", "LAYOUTS": "layouts", "Layout": "layouts",
@@ -51,6 +45,35 @@ def make_env(layout: str, **kwargs: Any) -> Any:
     v1 = {"actions": navigation.ACTIONS_V1, "goal_range": navigation.GOAL_DISTANCE_RANGE_V1,
           "friction": navigation.FRICTION_V1} if layout.endswith("_v1") else {}
     return navigation.NavigationEnv(layout=layout, **{**v1, **kwargs})
+
+
+def require_env(env_id: str) -> None:
+    """Raise ``ConfigError`` unless gymnasium knows ``env_id``; cheap, so a typo is reported before torch is
+    imported."""
+    import gymnasium as gym
+
+    try:
+        gym.spec(env_id)
+    except gym.error.Error:
+        raise ConfigError(f"unknown environment {env_id!r}") from None
+
+
+def create_env(env_id: str, render_mode: str | None = None) -> Any:
+    """One environment of ``env_id`` (the trainer's, the evaluation's); an unknown id raises ``ConfigError``."""
+    import gymnasium as gym
+
+    require_env(env_id)
+    return gym.make(env_id) if render_mode is None else gym.make(env_id, render_mode=render_mode)
+
+
+def create_vector_env(env_id: str, num_envs: int) -> Any:
+    """``num_envs`` copies of ``env_id`` with SAME_STEP autoreset (the trainer's rollouts); an unknown id raises
+    ``ConfigError``."""
+    import gymnasium as gym
+
+    require_env(env_id)
+    return gym.vector.SyncVectorEnv([lambda: create_env(env_id) for _ in range(num_envs)],
+                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
 
 def register_envs() -> None:

@@ -10,7 +10,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from crop_verify.rl.config import METHODS, ConfigError, TrainConfig, require_env
+from crop_verify.envs import require_env
+from crop_verify.rl.config import METHODS, ConfigError, TrainConfig
 
 __all__ = ["METHODS", "ConfigError", "RunError", "TrainConfig", "train"]
 

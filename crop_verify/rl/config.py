@@ -12,18 +12,18 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from crop_verify.errors import InputError
-
-METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")
-CROP_MATCHES = ("action", "contains")
-"""``crop_match`` values, as ``crop.MATCHES`` (not imported: this module stays free of numpy)."""
-# The paper's cost thresholds for LPPO (Sec. IV): 5 in Fixed obstacles, 12 in Dynamic obstacles.
-COST_LIMITS = {"crop_verify/FixedObstacles-v0": 5.0, "crop_verify/DynamicObstacles-v0": 12.0}
-DEFAULT_COST_LIMIT = 5.0
-
-
-class ConfigError(InputError):
-    """A hyper-parameter is out of range; the message names it."""
+from crop_verify.errors import ConfigError
+from crop_verify.registry import (
+    COST_LIMITS,
+    CROP_BETA,
+    CROP_EPS,
+    CROP_MATCH,
+    CROP_MATCHES,
+    CROP_PSI,
+    CROP_PSI_INPUTS,
+    DEFAULT_COST_LIMIT,
+    METHODS,
+)
 
 
 @dataclass(frozen=True)
@@ -58,13 +58,13 @@ class TrainConfig:
     samples: int = 10_000
     hardcoded: str = "hardcoded"
     # CROP
-    crop_eps: float = 0.01
-    crop_beta: float = 0.1
-    crop_psi: tuple[float, float] = (0.0, 0.09)
-    crop_psi_inputs: tuple[int, ...] = tuple(range(21))
+    crop_eps: float = CROP_EPS
+    crop_beta: float = CROP_BETA
+    crop_psi: tuple[float, float] = CROP_PSI
+    crop_psi_inputs: tuple[int, ...] = CROP_PSI_INPUTS
     # which buffer properties a new one is compared with: "action" (same forbidden action) or "contains" (also a box
     # containing s_{t-1}, Alg. 1 line 6 as written); docs/training.md says which the protocol uses and why
-    crop_match: str = "action"
+    crop_match: str = CROP_MATCH
     monitor_violation: bool = False
     # LPPO: once per rollout, one Adam step (lr lagrange_lr) raising lambda while the mean episode cost exceeds
     # cost_limit and lowering it below, then lambda clamped at 0 (rl/penalties.py, Lagrange)
@@ -135,17 +135,6 @@ class TrainConfig:
         if unknown:
             raise ConfigError(f"unknown options {unknown}")
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
-
-
-def require_env(env_id: str) -> None:
-    """Raise ``ConfigError`` unless gymnasium knows ``env_id`` (``import crop_verify`` registers the package's ids);
-    cheap, so a typo is reported before torch is imported."""
-    import gymnasium as gym
-
-    try:
-        gym.spec(env_id)
-    except gym.error.Error:
-        raise ConfigError(f"unknown environment {env_id!r}") from None
 
 
 def _finite(value: Any) -> bool:

@@ -11,6 +11,7 @@ is ``violation_coef * violation``. ``ppo_cost``'s penalty is ``cost_coef * cost`
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,9 +20,12 @@ import torch
 
 from crop_verify.bounds import decide_boxes
 from crop_verify.crop import CropBuffer
+from crop_verify.errors import ConfigError
 from crop_verify.estimate import violation_counts
 from crop_verify.network import Network
-from crop_verify.properties import PropertySet
+from crop_verify.properties import PropertySet, load_properties
+from crop_verify.registry import CONSTRAINED_METHOD
+from crop_verify.rl.config import TrainConfig
 
 CHUNK_POINTS = 1 << 14
 """Points per forward pass: small batches keep the hidden activations in cache (about 3x faster than 1M points)."""
@@ -156,8 +160,13 @@ class ViolationPenalty(Penalty):
 class HardcodedViolation(ViolationPenalty):
     """``ppo_violation``: the hard-coded properties whose box contains the state that led to the unsafe step."""
 
-    properties: PropertySet | None = None
+    properties: PropertySet
     states: list[np.ndarray] = field(default_factory=list, init=False)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not isinstance(self.properties, PropertySet):
+            raise TypeError(f"properties must be a PropertySet, got {type(self.properties).__name__}")
 
     def record(self, t: int, env: int, state: np.ndarray, buffer: CropBuffer) -> None:
         self.steps.append((t, env))
@@ -189,7 +198,12 @@ class CropViolation(ViolationPenalty):
     action: list[int] = field(default_factory=list, init=False)
     row_of: dict[int, int] = field(default_factory=dict, init=False)
     pairs: list[tuple[int, int]] = field(default_factory=list, init=False)
-    num_actions: int = 0
+    num_actions: int
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not isinstance(self.num_actions, int) or self.num_actions < 1:
+            raise ValueError(f"num_actions must be a positive integer, got {self.num_actions!r}")
 
     def record(self, t: int, env: int, state: np.ndarray, buffer: CropBuffer) -> None:
         step = len(self.steps)
@@ -216,6 +230,33 @@ class CropViolation(ViolationPenalty):
         super()._clear()
         for items in (self.lower, self.upper, self.action, self.row_of, self.pairs):
             items.clear()
+
+
+def make_penalty(config: TrainConfig, num_actions: int, input_size: int) -> Penalty:
+    """The method's penalty (``ppo_violation`` loads ``config.hardcoded``); ``monitor_violation`` adds CROP's
+    violation with coefficient 0 to the methods without a violation penalty. A method of ``registry.METHODS`` gets
+    its penalty here, the one place that names it."""
+    violation = {"coef": config.violation_coef, "samples": config.samples, "seed": config.seed}
+    penalties: dict[str, Callable[[], Penalty]] = {
+        "ppo": Penalty,
+        "ppo_cost": lambda: CostPenalty(config.cost_coef),
+        "ppo_violation": lambda: HardcodedViolation(
+            **violation, properties=_hardcoded(config.hardcoded, num_actions, input_size)),
+        "ppo_crop": lambda: CropViolation(**violation, num_actions=num_actions),
+        CONSTRAINED_METHOD: Penalty,  # its constraint is ``Lagrange``
+    }
+    penalty = penalties[config.method]()
+    if config.monitor_violation and not isinstance(penalty, ViolationPenalty):
+        return PenaltySum((penalty, CropViolation(**{**violation, "coef": 0.0}, num_actions=num_actions)))
+    return penalty
+
+
+def _hardcoded(path: str, num_actions: int, input_size: int) -> PropertySet:
+    props = load_properties(path)
+    if (props.input_size, props.num_actions) != (input_size, num_actions):
+        raise ConfigError(f"{path}: properties over {props.input_size} inputs and {props.num_actions} actions, "
+                          f"the environment has {input_size} and {num_actions}")
+    return props
 
 
 class Lagrange:

@@ -9,6 +9,7 @@ cost and success come from ``final_obs`` / ``final_info``, and a truncated episo
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from typing import Any
@@ -19,13 +20,17 @@ import torch
 from torch import nn
 
 from crop_verify.crop import CropCollector, CropRule
-from crop_verify.properties import PropertySet, load_properties
-from crop_verify.rl.config import ConfigError, TrainConfig, require_env
-from crop_verify.rl.penalties import CostPenalty, CropViolation, HardcodedViolation, Lagrange, Penalty, PenaltySum
+from crop_verify.envs import create_vector_env
+from crop_verify.registry import CONSTRAINED_METHOD
+from crop_verify.rl.config import ConfigError, TrainConfig
+from crop_verify.rl.penalties import Lagrange, make_penalty
 
 METRIC_COLUMNS = ("update", "env_steps", "episodes", "success_rate", "mean_episode_cost", "mean_violation",
                   "properties_used", "buffer_size", "lambda", "policy_loss", "value_loss", "entropy", "steps_per_s",
-                  "archive_size")
+                  "archive_size", "approx_kl", "clip_fraction", "explained_variance")
+DIAGNOSTIC_COLUMNS = ("approx_kl", "clip_fraction", "explained_variance")
+"""Columns added after the others (CleanRL's and stable-baselines3's diagnostics): a ``metrics.csv`` written before
+them is resumed with these cells empty in its old rows (``checkpoint.RunDir``)."""
 
 
 def mlp(sizes: tuple[int, ...], last_gain: float) -> nn.Sequential:
@@ -71,6 +76,24 @@ def gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, 
     return advantages, advantages + values
 
 
+def approx_kl(logratio: torch.Tensor) -> torch.Tensor:
+    """Estimated KL(old || new) from ``log(pi_new / pi_old)`` of the taken actions: ``mean((ratio - 1) - log ratio)``
+    (Schulman's k3 estimator, unbiased and never negative; as CleanRL and stable-baselines3 log it)."""
+    return (logratio.exp() - 1.0 - logratio).mean()
+
+
+def clip_fraction(ratio: torch.Tensor, clip: float) -> torch.Tensor:
+    """Share of the samples whose probability ratio the PPO objective clips: ``mean(|ratio - 1| > clip)``."""
+    return ((ratio - 1.0).abs() > clip).float().mean()
+
+
+def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
+    """``1 - Var(returns - values) / Var(returns)``: 1 for a perfect critic, 0 for a constant one, negative when it is
+    worse than a constant; NaN when the returns do not vary (as in CleanRL and stable-baselines3)."""
+    var = returns.var(unbiased=False).item()
+    return math.nan if var == 0.0 else 1.0 - (returns - values).var(unbiased=False).item() / var
+
+
 def step_info(infos: dict[str, Any], key: str, ended: np.ndarray) -> np.ndarray:
     """``infos[key]`` per environment as float64 (N,), taken from ``final_info`` where the episode ended.
 
@@ -84,42 +107,13 @@ def step_info(infos: dict[str, Any], key: str, ended: np.ndarray) -> np.ndarray:
     return value
 
 
-def make_envs(env_id: str, num_envs: int) -> gym.vector.SyncVectorEnv:
-    """``num_envs`` copies of ``env_id`` with SAME_STEP autoreset; an unknown id raises ``ConfigError``."""
-    require_env(env_id)
-    return gym.vector.SyncVectorEnv([lambda: gym.make(env_id) for _ in range(num_envs)],
-                                    autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-
-
-def make_penalty(config: TrainConfig, num_actions: int, input_size: int) -> Penalty:
-    """The method's penalty (``ppo_violation`` loads ``config.hardcoded``); ``monitor_violation`` adds CROP's
-    violation with coefficient 0 to the methods without a violation penalty."""
-    violation = {"coef": config.violation_coef, "samples": config.samples, "seed": config.seed}
-    if config.method == "ppo_violation":
-        return HardcodedViolation(**violation, properties=_hardcoded(config.hardcoded, num_actions, input_size))
-    if config.method == "ppo_crop":
-        return CropViolation(**violation, num_actions=num_actions)
-    base = CostPenalty(config.cost_coef) if config.method == "ppo_cost" else Penalty()
-    if config.monitor_violation:
-        return PenaltySum((base, CropViolation(**{**violation, "coef": 0.0}, num_actions=num_actions)))
-    return base
-
-
-def _hardcoded(path: str, num_actions: int, input_size: int) -> PropertySet:
-    props = load_properties(path)
-    if (props.input_size, props.num_actions) != (input_size, num_actions):
-        raise ConfigError(f"{path}: properties over {props.input_size} inputs and {props.num_actions} actions, "
-                          f"the environment has {input_size} and {num_actions}")
-    return props
-
-
 class Trainer:
     """PPO on a vector env for one ``TrainConfig``; ``run_update`` does one rollout and one update."""
 
     def __init__(self, config: TrainConfig) -> None:
         self.config = c = config
         torch.manual_seed(c.seed)
-        self.envs = make_envs(c.env, c.num_envs)
+        self.envs = create_vector_env(c.env, c.num_envs)
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
         if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1
                 and isinstance(act_space, gym.spaces.Discrete)):
@@ -127,13 +121,14 @@ class Trainer:
         self.obs_size, self.num_actions = int(obs_space.shape[0]), int(act_space.n)
         if any(i >= self.obs_size for i in c.crop_psi_inputs):
             raise ConfigError(f"crop_psi_inputs {list(c.crop_psi_inputs)} out of range for {self.obs_size} inputs")
-        self.agent = Agent(self.obs_size, self.num_actions, c.hidden, cost_critic=c.method == "lppo")
+        self.agent = Agent(self.obs_size, self.num_actions, c.hidden, cost_critic=c.method == CONSTRAINED_METHOD)
         self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=c.learning_rate, eps=1e-5)
         rule = CropRule(tuple(obs_space.low.tolist()), tuple(obs_space.high.tolist()), c.crop_eps, c.crop_beta,
                         tuple(c.crop_psi), tuple(c.crop_psi_inputs), c.crop_match)
         self.collector = CropCollector(rule, c.num_envs)
         self.penalty = make_penalty(c, self.num_actions, self.obs_size)
-        self.lagrange = Lagrange(c.lagrange_init, c.lagrange_lr, c.resolved_cost_limit) if c.method == "lppo" else None
+        self.lagrange = (Lagrange(c.lagrange_init, c.lagrange_lr, c.resolved_cost_limit)
+                         if c.method == CONSTRAINED_METHOD else None)
         self.update = 0
         self.episodes = 0
         self.started = c.num_envs
@@ -209,15 +204,20 @@ class Trainer:
                 "finished_costs": finished}
 
     def learn(self, batch: dict[str, Any]) -> dict[str, float]:
-        """PPO epochs over shuffled minibatches; returns mean policy loss, value loss and entropy."""
+        """PPO epochs over shuffled minibatches; returns the means over the minibatches of the policy loss, value
+        loss, entropy, approximate KL and clip fraction (each measured before its minibatch's gradient step, as in
+        CleanRL and stable-baselines3), and the reward critic's explained variance on the rollout."""
         c = self.config
         flat = {k: v.reshape(c.batch_size, *v.shape[2:]) for k, v in batch.items() if isinstance(v, torch.Tensor)}
         size = c.batch_size // c.num_minibatches
-        totals = np.zeros(3)
+        totals = np.zeros(5)
         for _ in range(c.update_epochs):
             for mb in torch.randperm(c.batch_size).split(size):
                 dist = torch.distributions.Categorical(logits=self.agent.actor(flat["obs"][mb]))
-                ratio = (dist.log_prob(flat["actions"][mb]) - flat["logprobs"][mb]).exp()
+                logratio = dist.log_prob(flat["actions"][mb]) - flat["logprobs"][mb]
+                ratio = logratio.exp()
+                with torch.no_grad():
+                    totals[3:] += (approx_kl(logratio).item(), clip_fraction(ratio, c.clip_coef).item())
                 adv, cadv = flat["advantages"][mb], flat["cost_advantages"][mb]
                 if c.norm_adv:
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
@@ -235,9 +235,11 @@ class Trainer:
                 loss.backward()
                 nn.utils.clip_grad_norm_(self.agent.parameters(), c.max_grad_norm)
                 self.optimizer.step()
-                totals += (pg_loss.item(), v_loss.item(), entropy.item())
+                totals[:3] += (pg_loss.item(), v_loss.item(), entropy.item())
         totals /= c.update_epochs * c.num_minibatches
-        return {"policy_loss": totals[0], "value_loss": totals[1], "entropy": totals[2]}
+        explained = explained_variance(flat["values"], flat["returns"])
+        return {"policy_loss": totals[0], "value_loss": totals[1], "entropy": totals[2], "approx_kl": totals[3],
+                "clip_fraction": totals[4], "explained_variance": "" if math.isnan(explained) else explained}
 
     def _value_loss(self, value: torch.Tensor, returns: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
         loss = (value - returns) ** 2
