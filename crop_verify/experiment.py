@@ -26,34 +26,39 @@ from pathlib import Path
 from typing import Any
 
 from crop_verify.backend import check_backend, map_jobs
-from crop_verify.errors import InputError
+from crop_verify.errors import ConfigError
 from crop_verify.io import atomic_write_json, locked_dir, parse_json, remove_stale_tmp
 from crop_verify.progress import Progress
-from crop_verify.registry import BOUNDS
-from crop_verify.rl.config import ConfigError as TrainConfigError
+from crop_verify.registry import (
+    BOUNDS,
+    CONFIG_FILE,
+    CONSTRAINED_METHOD,
+    COST_LIMITS_FILE,
+    DONE_FILE,
+    ENVS,
+    EVALUATION_ENV,
+    EVALUATION_FILE,
+    EXPERIMENT_FILE,
+    METHODS,
+    METRICS_FILE,
+    PENALTY_METHODS,
+    POLICY_FILE,
+    SUMMARY_FILE,
+    TIMING_FILE,
+    TRAIN_LOG,
+    VERIFICATION_FILE,
+    verification_file,
+)
 from crop_verify.rl.config import config_from_options, option_kinds
 from crop_verify.shipped import resolve_properties
 
-METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")
-ENVS = tuple(f"crop_verify/{name}-{version}" for version in ("v0", "v1")
-             for name in ("FixedObstacles", "DynamicObstacles", "Evaluation"))
-PENALTY_METHODS = ("ppo_cost", "ppo_violation", "ppo_crop")
-"""The penalty-based baselines whose average cost at convergence sets LPPO's cost limit (the paper, Sec. IV)."""
-COST_LIMITS_FILE = "cost_limits.json"
 CONVERGENCE_FRACTION = 0.1
 """A run's cost at convergence: the mean of ``mean_episode_cost`` over the last 10 % of its updates."""
-EXPERIMENT_FILE = "experiment.json"
-SUMMARY_FILE = "summary.json"
-TIMING_FILE = "timing.json"
 TRAIN_COMMAND = (sys.executable, "-m", "crop_verify", "train", "--quiet")
 POST_COMMAND = (sys.executable, "-m", "crop_verify.experiment")
-POST_STEPS = {"verify": "verification.json", "evaluate": "evaluation.json"}
+POST_STEPS = {"verify": VERIFICATION_FILE, "evaluate": EVALUATION_FILE}
 
 Scalar = str | int | float | bool
-
-
-class ConfigError(InputError):
-    """An experiment config is malformed; the message is one line naming the file and the field."""
 
 
 def _require(ok: bool, message: str) -> None:
@@ -111,7 +116,7 @@ class VerificationOptions:
 class EvaluationOptions:
     """How each final policy is evaluated: episodes on an env unseen in training, violation on a property set."""
 
-    env: str = "crop_verify/Evaluation-v0"
+    env: str = EVALUATION_ENV
     episodes: int = 10
     seed: int = 1000
     properties: str = "hardcoded"
@@ -163,9 +168,10 @@ class ExperimentConfig:
         for env, limit in self.cost_limits.items():
             _require(env in self.envs, f"'cost_limits': {env!r} is not one of the experiment's envs")
             _require(_is_number(limit) and limit >= 0, f"'cost_limits.\"{env}\"' must be a non-negative number")
-        if "lppo" in self.methods and any(e not in self.cost_limits for e in self.envs):
+        if CONSTRAINED_METHOD in self.methods and any(e not in self.cost_limits for e in self.envs):
             _require(any(m in PENALTY_METHODS for m in self.methods),
-                     f"'cost_limits': lppo needs a cost limit per env, or one of {list(PENALTY_METHODS)} to set it")
+                     f"'cost_limits': {CONSTRAINED_METHOD} needs a cost limit per env, or one of "
+                     f"{list(PENALTY_METHODS)} to set it")
         object.__setattr__(self, "cost_limits", dict(self.cost_limits))
         object.__setattr__(self, "train_options", _check_options(self.train_options, "train_options"))
         _require(isinstance(self.method_options, Mapping), "'method_options' must be a table of method = options")
@@ -208,11 +214,11 @@ def _check_train_options(config: ExperimentConfig, method: str) -> None:
         except ValueError:
             raise ConfigError(f"'{where}.{key}' must be {'an integer' if kind is int else 'a number'}, "
                               f"got {value!r}") from None
-    if method == "lppo" and config.envs[0] in config.cost_limits:
+    if method == CONSTRAINED_METHOD and config.envs[0] in config.cost_limits:
         values.setdefault("cost_limit", config.cost_limits[config.envs[0]])
     try:
         config_from_options(config.envs[0], method, config.steps, 0, values)
-    except TrainConfigError as exc:
+    except ConfigError as exc:
         raise ConfigError(f"'{where}': {exc}") from None
 
 
@@ -319,7 +325,7 @@ def train_args(config: ExperimentConfig, run: Run, resume: bool,
     limit from ``config.cost_limits``, else from ``cost_limits`` (the ones derived by ``derive_cost_limits``)."""
     args = ["--env", run.env, "--method", run.method, "--steps", str(config.steps), "--seed", str(run.seed),
             "--out", str(run.dir)]
-    if run.method == "lppo":
+    if run.method == CONSTRAINED_METHOD:
         args += ["--cost-limit", str({**(cost_limits or {}), **config.cost_limits}[run.env])]
     args += _flags(config.train_options) + _flags(config.method_options.get(run.method, {}))
     return args + (["--resume"] if resume else [])
@@ -358,8 +364,8 @@ def derive_cost_limits(config: ExperimentConfig, runs: Sequence[Run]) -> dict[st
     for env in (e for e in config.envs if e not in config.cost_limits):
         methods = {}
         for m in (m for m in config.methods if m in PENALTY_METHODS):
-            costs = [c for r in runs if r.env == env and r.method == m and (r.dir / "done").exists()
-                     for c in [converged_cost(r.dir / "metrics.csv")] if math.isfinite(c)]
+            costs = [c for r in runs if r.env == env and r.method == m and (r.dir / DONE_FILE).exists()
+                     for c in [converged_cost(r.dir / METRICS_FILE)] if math.isfinite(c)]
             if costs:
                 methods[m] = {"mean": sum(costs) / len(costs), "seeds": len(costs)}
         if methods:
@@ -379,7 +385,7 @@ def output_ok(path: Path) -> bool:
 
 
 def is_complete(run: Run) -> bool:
-    return (run.dir / "done").exists() and all(output_ok(run.dir / f) for f in POST_STEPS.values())
+    return (run.dir / DONE_FILE).exists() and all(output_ok(run.dir / f) for f in POST_STEPS.values())
 
 
 def _last_env_steps(metrics: Path) -> int:
@@ -500,7 +506,7 @@ class _Runner:
                         out.write("# stopped by the runner\n")
                         return proc.wait()
                     if run is not None:
-                        self.on_steps(run, _last_env_steps(run.dir / "metrics.csv"))
+                        self.on_steps(run, _last_env_steps(run.dir / METRICS_FILE))
             out.write(f"# exit status {rc}\n")
         return rc
 
@@ -508,18 +514,18 @@ class _Runner:
         start = time.monotonic()
         if is_complete(run):
             return Outcome(run, "skipped")
-        if not (run.dir / "done").exists():
-            resume = (run.dir / "config.json").exists()
+        if not (run.dir / DONE_FILE).exists():
+            resume = (run.dir / CONFIG_FILE).exists()
             staged = run.dir.with_name(f"{run.dir.name}.train.log")
             began = time.monotonic()
-            if run.method == "lppo" and run.env not in {**self.config.cost_limits, **self.cost_limits}:
+            if run.method == CONSTRAINED_METHOD and run.env not in {**self.config.cost_limits, **self.cost_limits}:
                 return Outcome(run, "failed", "train", "no cost limit: no penalty-based run of this env finished")
             rc = self._call(self.train_command + train_args(self.config, run, resume, self.cost_limits), staged, run)
             _add_seconds(run, "train", time.monotonic() - began)
-            log = _keep_log(staged, run.dir / "train.log")
+            log = _keep_log(staged, run.dir / TRAIN_LOG)
             if self.stop.is_set():
                 return Outcome(run, "failed", "train", "interrupted", time.monotonic() - start)
-            if rc != 0 or not (run.dir / "done").exists():
+            if rc != 0 or not (run.dir / DONE_FILE).exists():
                 why = f"exit status {rc}" if rc else "the trainer exited without writing 'done'"
                 return Outcome(run, "failed", "train", f"{why}; see {log}: {_log_tail(log)}", time.monotonic() - start)
         self.on_steps(run, self.config.steps)
@@ -630,7 +636,7 @@ def _run_all(config: ExperimentConfig, runs: list[Run], runs_dir: Path, experime
 
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
-    derived = [r for r in runs if r.method == "lppo" and r.env not in config.cost_limits]
+    derived = [r for r in runs if r.method == CONSTRAINED_METHOD and r.env not in config.cost_limits]
     try:
         outcomes = each([r for r in runs if r not in derived])
         if derived:
@@ -703,7 +709,7 @@ def verify_run(run: Path, config: ExperimentConfig) -> None:
     is complete. The verifier is imported here, in the step's own process, so the runner itself stays light.
     """
     for ref in config.verification.also:
-        _verify_set(run, config, ref, run / f"verification_{set_key(ref)}.json")
+        _verify_set(run, config, ref, run / verification_file(set_key(ref)))
     _verify_set(run, config, config.verification.properties, run / POST_STEPS["verify"])
 
 
@@ -716,7 +722,7 @@ def _verify_set(run: Path, config: ExperimentConfig, ref: str, out: Path) -> Non
 
     v = config.verification
     options = VerifyOptions(bounds=v.bounds, tolerance_pct=v.tolerance, time_limit=v.time_limit)
-    result = verify_model(run / "policy.onnx", load_properties(ref), ref, options, samples=v.samples, seed=v.seed)
+    result = verify_model(run / POLICY_FILE, load_properties(ref), ref, options, samples=v.samples, seed=v.seed)
     if result.interrupted:
         raise KeyboardInterrupt
     save_results(result.document, out)
@@ -727,7 +733,7 @@ def evaluate_run(run: Path, config: ExperimentConfig) -> None:
     from crop_verify.evaluate import evaluate_policy
 
     ev = config.evaluation
-    result = evaluate_policy(run / "policy.onnx", ev.env, ev.episodes, ev.seed, ev.properties)
+    result = evaluate_policy(run / POLICY_FILE, ev.env, ev.episodes, ev.seed, ev.properties)
     atomic_write_json(run / POST_STEPS["evaluate"], {**result, "properties_file": ev.properties})
 
 
