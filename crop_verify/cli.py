@@ -356,11 +356,19 @@ def vnncomp_run(model: Path, spec: Path, timeout: float, result_path: Path | Non
               help="Published answers (onnx, vnnlib, answer columns) to count wrong answers against.")
 @click.option("--out", "out_path", type=click.Path(dir_okay=False, path_type=Path), default=Path("vnncomp.csv"),
               show_default=True, help="Results CSV, written after every instance; a rerun resumes from it.")
-def vnncomp_batch(instances: Path, reference: Path | None, out_path: Path) -> None:
+@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Instances at once (each its own timeout: on a busy machine they slow each other).")
+@click.option("--backend", type=click.Choice(("local", "ray")), default="local", show_default=True,
+              help="Run the instances in this process, or as Ray tasks (pip install 'crop-verify[ray]').")
+@click.option("--address", default=None, help="The Ray cluster to join (e.g. auto, ray://head:10001).")
+def vnncomp_batch(instances: Path, reference: Path | None, out_path: Path, jobs: int, backend: str,
+                  address: str | None) -> None:
     """Answer every instance of the list INSTANCES (onnx,vnnlib,timeout; paths relative to its folder)."""
+    from crop_verify.backend import check_backend
     from crop_verify.progress import Progress
     from crop_verify.vnncomp import read_instances, read_reference, run_batch, summary
 
+    check_backend(backend, address)
     todo = read_instances(instances)
     known = read_reference(reference) if reference is not None else {}
     bar = Progress(len(todo), "vnncomp", "instances")
@@ -371,7 +379,7 @@ def vnncomp_batch(instances: Path, reference: Path | None, out_path: Path) -> No
         bar.update(1)
 
     try:
-        rows = run_batch(todo, out_path, known, on_result)
+        rows = run_batch(todo, out_path, known, on_result, backend, address, jobs)
     finally:
         bar.close()
     click.echo(summary(rows, known))

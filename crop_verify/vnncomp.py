@@ -20,7 +20,7 @@ from crop_verify.errors import InputError
 from crop_verify.falsify import SearchOptions, find_counterexamples
 from crop_verify.io import atomic_write_text
 from crop_verify.network import Network
-from crop_verify.onnx_io import OnnxError, load_onnx, onnx_runner
+from crop_verify.onnx_io import load_onnx, onnx_runner
 from crop_verify.properties import Property
 from crop_verify.verify import VerifyOptions, verify_property
 from crop_verify.vnnlib import VnnlibSpec, read_vnnlib
@@ -231,30 +231,39 @@ def _row(instance: Instance, answer: Answer, reference: Mapping[tuple[str, str],
             "reference": expected, "wrong": "yes" if wrong else ""}
 
 
+def _answer(instance: Instance) -> tuple[Instance, Answer]:
+    """One instance's answer; a bad instance (unreadable file, sizes that disagree) is a ``timeout`` with its error."""
+    try:
+        return instance, solve(instance.onnx, instance.vnnlib, instance.timeout)
+    except InputError as exc:
+        return instance, Answer("timeout", 0.0, f"error: {' '.join(str(exc).split())}"[:200])
+
+
 def run_batch(instances: Sequence[Instance], out: str | Path,
               reference: Mapping[tuple[str, str], Mapping[str, str]] | None = None,
-              on_result: Callable[[dict[str, str]], None] | None = None) -> list[dict[str, str]]:
-    """Answer every instance in order, writing ``out`` (CSV) atomically after each; instances already in ``out``
-    are kept, not rerun, so a killed batch resumes where it stopped."""
+              on_result: Callable[[dict[str, str]], None] | None = None, backend: str = "local",
+              address: str | None = None, jobs: int = 1) -> list[dict[str, str]]:
+    """Answer every instance, ``jobs`` at a time on ``backend`` (``crop_verify.backend``: local, or Ray at
+    ``address``), writing ``out`` (CSV, in the list's order) atomically after each; instances already in ``out``
+    are kept, not rerun, so a killed batch resumes where it stopped. ``on_result`` sees every row: those kept
+    first, then each new one as it finishes."""
+    from crop_verify.backend import map_jobs
+
     out, reference = Path(out), reference or {}
     done = _read_done(out)
-    rows = []
-    for instance in instances:
-        key = instance.key
-        if key in done:
-            row = done[key]
-        else:
-            try:
-                answer = solve(instance.onnx, instance.vnnlib, instance.timeout)
-            except (InstanceError, OnnxError, ValueError) as exc:
-                answer = Answer("timeout", 0.0, f"error: {' '.join(str(exc).split())}"[:200])
-            row = _row(instance, answer, reference)
-            done[key] = row
-            _write_rows(out, [*rows, row, *(r for k, r in done.items() if k not in {i.key for i in instances})])
-        rows.append(row)
+    keys = {i.key for i in instances}
+    others = [row for key, row in done.items() if key not in keys]
+    todo = [i for i in instances if i.key not in done]
+    if on_result is not None:
+        for instance in instances:
+            if instance.key in done:
+                on_result(done[instance.key])
+    for instance, answer in map_jobs(_answer, todo, backend, address, jobs):
+        row = done[instance.key] = _row(instance, answer, reference)
+        _write_rows(out, [*(done[i.key] for i in instances if i.key in done), *others])
         if on_result is not None:
             on_result(row)
-    return rows
+    return [done[i.key] for i in instances]
 
 
 def summary(rows: Sequence[Mapping[str, str]], reference: Mapping[tuple[str, str], Mapping[str, str]] | None = None

@@ -113,3 +113,19 @@ def test_counterexample_search_finds_a_rare_region_and_nothing_where_there_is_no
     assert len(found) and np.all(found.sum(1) >= 2.97) and np.all((found >= 0) & (found <= 1))
     none = Property("none", (0.0,) * 3, (1.0,) * 3, unsafe=OutputRegion(((LinearConstraint((1.0,), -3.5),),)))
     assert len(find_counterexamples(net, none, SearchOptions(samples=1000, steps=20, starts=8))) == 0
+
+
+@pytest.mark.parametrize("backend", ["local", pytest.param("ray", marks=pytest.mark.slow)])
+def test_batch_on_a_backend_keeps_the_list_order(tmp_path, backend):
+    if backend == "ray":
+        pytest.importorskip("ray")
+    for name, upper in (("a", 1.0), ("b", 0.6), ("c", 1.0)):
+        _instance(tmp_path, upper, name)
+    (tmp_path / "list.csv").write_text("a.onnx,a.vnnlib,10\nb.onnx,b.vnnlib,10\nc.onnx,c.vnnlib,10\n")
+    out = tmp_path / "results.csv"
+    out_cli = CliRunner().invoke(cli, ["vnncomp", "batch", str(tmp_path / "list.csv"), "--out", str(out),
+                                       "--jobs", "2", "--backend", backend])
+    assert out_cli.exit_code == 0, out_cli.output
+    rows = list(csv.DictReader(out.open()))
+    assert [(r["onnx"], r["result"]) for r in rows] == [("a.onnx", "sat"), ("b.onnx", "unsat"), ("c.onnx", "sat")]
+    assert "solved 3 (sat 2, unsat 1)" in out_cli.stdout
