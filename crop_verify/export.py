@@ -28,10 +28,11 @@ from crop_verify.properties import (
     region_to_dict,
     save_properties,
 )
+from crop_verify.registry import PROPERTIES_FILE
 from crop_verify.vnnlib import action_label, flatten, number, one_line, vnnlib_text
 
 FORMATS = ("json", "vnnlib", "csv")
-RUN_PROPERTIES = "properties.json"
+RUN_PROPERTIES = PROPERTIES_FILE
 
 
 def load_source(path: str | Path) -> PropertySet:
