@@ -2,6 +2,7 @@
 
 import csv
 import json
+import math
 
 import gymnasium as gym
 import numpy as np
@@ -12,7 +13,16 @@ import torch
 from crop_verify.properties import Property, PropertySet, load_properties, save_properties
 from crop_verify.rl import ConfigError, RunError, TrainConfig, train
 from crop_verify.rl.checkpoint import read_checkpoint
-from crop_verify.rl.ppo import METRIC_COLUMNS, Trainer, gae, step_info
+from crop_verify.rl.ppo import (
+    DIAGNOSTIC_COLUMNS,
+    METRIC_COLUMNS,
+    Trainer,
+    approx_kl,
+    clip_fraction,
+    explained_variance,
+    gae,
+    step_info,
+)
 
 TINY = "crop_verify_test/Tiny-v0"
 TINY_TRUNC = "crop_verify_test/TinyTrunc-v0"
@@ -74,6 +84,30 @@ def test_gae_termination_does_not_bootstrap_truncation_does():
         expected = [d0 + g * lam * d1, d1, d2]  # the recursion is cut after step 1
         assert adv[:, 0].tolist() == pytest.approx(expected)
         assert ret[:, 0].tolist() == pytest.approx([e + 0.5 for e in expected])
+
+
+def test_diagnostics_on_a_hand_checkable_batch():
+    ratio = torch.tensor([1.0, 2.0, 0.5, 1.1])
+    logratio = ratio.log()
+    expected_kl = (0.0 + (1.0 - math.log(2.0)) + (-0.5 + math.log(2.0)) + (0.1 - math.log(1.1))) / 4
+    assert approx_kl(logratio).item() == pytest.approx(expected_kl, rel=1e-5)
+    assert approx_kl(torch.zeros(3)).item() == 0.0  # an unchanged policy
+    assert clip_fraction(ratio, 0.2).item() == 0.5  # 2.0 and 0.5 are clipped, 1.0 and 1.1 are not
+    assert clip_fraction(ratio, 0.05).item() == 0.75
+    returns = torch.tensor([1.0, 2.0, 3.0, 4.0])  # Var = 1.25
+    assert explained_variance(torch.tensor([1.0, 2.0, 3.0, 5.0]), returns) == pytest.approx(1 - 0.1875 / 1.25)
+    assert explained_variance(returns, returns) == 1.0
+    assert explained_variance(torch.full((4,), 7.0), returns) == pytest.approx(0.0)
+    assert math.isnan(explained_variance(returns, torch.ones(4)))
+
+
+def test_update_reports_the_diagnostics():
+    trainer = Trainer(tiny_config())
+    row = trainer.run_update()
+    assert set(DIAGNOSTIC_COLUMNS) <= set(row) <= set(METRIC_COLUMNS)
+    assert row["approx_kl"] >= 0.0 and 0.0 <= row["clip_fraction"] <= 1.0
+    assert row["explained_variance"] == "" or row["explained_variance"] <= 1.0
+    trainer.close()
 
 
 def test_step_info_takes_the_final_info_of_ended_envs():
@@ -209,6 +243,31 @@ def test_resume_continues_without_losing_or_duplicating_rows(tmp_path):
     same = ("episodes", "policy_loss", "value_loss", "entropy")
     assert [[r[k] for k in same] for r in rows[:2]] == [[r[k] for k in same] for r in reference[:2]]
     assert not train(config, cut, resume=True, progress=False)  # finished: not retrained
+
+
+def test_metrics_csv_has_the_diagnostics_and_an_older_file_resumes(tmp_path):
+    config = tiny_config(steps=16 * 4, checkpoint_every=2)
+
+    def kill_after_3(row):
+        if row["update"] == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(config, tmp_path, progress=False, on_update=kill_after_3)
+    metrics = tmp_path / "metrics.csv"
+    with metrics.open() as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == METRIC_COLUMNS and all(r[k] != "" for r in rows for k in ("approx_kl", "clip_fraction"))
+    old = [c for c in METRIC_COLUMNS if c not in DIAGNOSTIC_COLUMNS]  # as written before the diagnostics existed
+    with metrics.open("w", newline="") as f:
+        writer = csv.DictWriter(f, old, extrasaction="ignore", lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+    assert train(config, tmp_path, resume=True, progress=False)
+    with metrics.open() as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0]) == METRIC_COLUMNS and [r["update"] for r in rows] == ["1", "2", "3", "4"]
+    assert [r["approx_kl"] == "" for r in rows] == [True, True, False, False]  # checkpoint at 2: rows 3, 4 are new
 
 
 def test_output_dir_with_another_run_is_refused(tmp_path):

@@ -34,7 +34,7 @@ from crop_verify.io import (
 from crop_verify.onnx_io import export_onnx
 from crop_verify.properties import save_properties
 from crop_verify.rl.config import TrainConfig
-from crop_verify.rl.ppo import METRIC_COLUMNS, Trainer
+from crop_verify.rl.ppo import DIAGNOSTIC_COLUMNS, METRIC_COLUMNS, Trainer
 
 DONE = "done"
 _ARRAY_TAG = "__ndarray__"
@@ -158,18 +158,25 @@ class RunDir:
                            f"{str(exc)[:120]}); delete it to start this run over with --resume") from None
 
     def _truncate_metrics(self, updates: int) -> None:
-        """Keep the rows of updates 1..``updates``; fewer complete rows than that (a truncated file) raise."""
-        rows = []
+        """Keep the rows of updates 1..``updates``; fewer complete rows than that (a truncated file) raise.
+
+        A file written before the ``DIAGNOSTIC_COLUMNS`` existed keeps its rows with those cells empty, under the
+        current header.
+        """
+        rows, header = [], []
         if self.metrics_file.exists():
             with self.metrics_file.open(newline="", encoding="utf-8") as f:
-                rows = [r for r in csv.DictReader(f) if r.get("update", "").isdigit() and int(r["update"]) <= updates]
-        complete = [r for r in rows if None not in r and all(r.get(c) is not None for c in METRIC_COLUMNS)]
+                reader = csv.DictReader(f)
+                rows = [r for r in reader if r.get("update", "").isdigit() and int(r["update"]) <= updates]
+                header = reader.fieldnames or []
+        required = [c for c in METRIC_COLUMNS if c in header or c not in DIAGNOSTIC_COLUMNS]
+        complete = [r for r in rows if None not in r and all(r.get(c) is not None for c in required)]
         if [int(r["update"]) for r in complete] != list(range(1, updates + 1)):
             raise RunError(f"{self.metrics_file}: holds {len(complete)} complete rows of the {updates} updates in "
                            f"{self.checkpoint_file.name} (truncated or edited); restore it, or delete {self.path} "
                            f"to train this run again")
         out = io.StringIO()
-        writer = csv.DictWriter(out, METRIC_COLUMNS, lineterminator="\n", extrasaction="ignore")
+        writer = csv.DictWriter(out, METRIC_COLUMNS, restval="", lineterminator="\n", extrasaction="ignore")
         writer.writeheader()
         writer.writerows(complete)
         atomic_write_text(self.metrics_file, out.getvalue())
