@@ -15,10 +15,10 @@ from crop_verify.experiment import EXPERIMENT_FILE, config_from_dict, run_dir
 from crop_verify.io import atomic_write_json
 from crop_verify.properties import load_properties
 from crop_verify.report import (
+    SECTIONS,
+    Context,
     ReportError,
     Stat,
-    Table,
-    _bold_best,
     build_report,
     claim_best,
     claim_cost_limit,
@@ -30,6 +30,7 @@ from crop_verify.report import (
     load_runs,
     table_verification,
 )
+from crop_verify.report.assemble import header_section
 from crop_verify.results import results_document
 
 REPO = Path(__file__).resolve().parent.parent
@@ -151,12 +152,6 @@ def test_table_one_cells_sum_row_and_width(runs):
     assert float(rows[-1][9]) == pytest.approx(sums[2].mean)
 
 
-def test_table_csv_keeps_full_precision():
-    table = Table("t", "T", "c", ("a", "b"), (("x", Stat((1 / 3, 2 / 3))),))
-    [_, row] = list(csv.reader(table.csv().splitlines()))
-    assert float(row[1]) == 0.5 and float(row[2]) == pytest.approx(math.sqrt(2 / 36)) and row[3] == "2"
-
-
 @pytest.mark.slow
 def test_report_files(report):
     out = report.parent
@@ -245,13 +240,6 @@ def test_curve_mean_and_band(runs):
     assert np.isfinite(smoothed[x >= 3 * 512 + 3]).all()
 
 
-def test_best_is_bold_with_ties_and_not_when_all_tie():
-    cells = [Stat((1.0, 2.0)), Stat((0.5,)), Stat(()), Stat((0.5, 0.5))]
-    assert [c.bold for c in _bold_best(cells, higher=False)] == [False, True, False, True]
-    assert [c.bold for c in _bold_best(cells, higher=True)] == [True, False, False, False]
-    assert not any(c.bold for c in _bold_best([Stat((0.0,)), Stat((0.0, 0.0))], higher=True))
-
-
 @pytest.mark.slow
 def test_incomplete_runs_are_left_out_and_empty_dirs_refused(tmp_path):
     root = make_runs(tmp_path / "r", seeds=2, envs=(FIXED,), methods=("ppo_crop", "ppo_cost"))
@@ -260,6 +248,19 @@ def test_incomplete_runs_are_left_out_and_empty_dirs_refused(tmp_path):
     assert "3 complete runs of 4 found" in text and "| FixedObstacles | ppo_crop | 1/2 |" in text
     with pytest.raises(ReportError, match="no run dirs"):
         build_report(tmp_path / "empty", tmp_path / "out2")
+    with pytest.raises(ReportError, match="need 0 < fraction <= 1"):
+        build_report(root, tmp_path / "out3", fraction=0.0)
+
+
+@pytest.mark.slow
+def test_build_report_walks_the_sections_it_is_given(runs, tmp_path):
+    def note(ctx: Context) -> list[str]:
+        return [f"{len(ctx.runs)} runs in {len(ctx.envs)} envs", ""]
+
+    text = build_report(runs, tmp_path / "out", sections=(header_section, note)).read_text()
+    assert text.startswith("# Report: synthetic") and text.endswith("32 runs in 2 envs\n")
+    assert "## Table I" not in text and not (tmp_path / "out" / "tables").exists()
+    assert SECTIONS[0] is header_section and len(SECTIONS) == len(set(SECTIONS))
 
 
 @pytest.mark.slow

@@ -1,0 +1,170 @@
+"""The runs: what each run dir ``RUNS/<env>/<method>/seed<k>/`` recorded (``load_runs``), and the per-run numbers
+that tables, checks and claims share (a metric at convergence, an evaluation metric, certified sums)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from crop_verify.registry import (
+    DONE_FILE,
+    ENVS,
+    EVALUATION_FILE,
+    METHODS,
+    METRICS_FILE,
+    TIMING_FILE,
+    VERIFICATION_FILE,
+    verification_file,
+)
+from crop_verify.results import load_results
+
+# ppo_violation's training violation is measured on the hard-coded properties, everyone else's on CROP's collected
+# ones: the two numbers are not the same quantity, so that metric is not compared across them.
+INCOMPARABLE = {"mean_violation": ("ppo_violation",)}
+
+
+def comparable_methods(methods: Sequence[str], metric: str) -> list[str]:
+    """The methods whose ``metric`` measures the same quantity (see ``INCOMPARABLE``)."""
+    return [m for m in methods if m not in INCOMPARABLE.get(metric, ())]
+
+
+TRAIN_METRICS = {"success_rate": "success rate", "mean_episode_cost": "cost per episode",
+                 "mean_violation": "violation (%)"}
+
+
+EVAL_METRICS = {"eval_success_rate": "success rate", "mean_collisions": "collisions", "mean_cost": "steps in contact",
+                "stuck_rate": "stuck share", "mean_episode_violation": "mean violation",
+                "mean_violation_pct": "violation per unsafe step (%)"}
+
+
+HIGHER_IS_BETTER = {"success_rate", "successes", "eval_success_rate"}
+
+
+EVAL_FIELDS = {"eval_success_rate": "success_rate"}
+"""Evaluation metrics whose ``evaluation.json`` key is also a training metric's name."""
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """What one run dir recorded; ``metrics`` maps a metrics.csv column to its values (NaN where empty)."""
+
+    method: str
+    env: str
+    seed: int
+    dir: Path
+    done: bool
+    metrics: Mapping[str, np.ndarray] = field(default_factory=dict)
+    verification: Mapping[str, Any] | None = None
+    evaluation: Mapping[str, Any] | None = None
+    timing: Mapping[str, float] = field(default_factory=dict)
+    also_verification: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    """Results documents of further property sets (``verification_<name>.json``), by set name."""
+
+
+def _env_id(key: str) -> str:
+    return next((e for e in ENVS if e.rsplit("/", 1)[-1] == key), key)
+
+
+def short_env(env: str) -> str:
+    """``crop_verify/FixedObstacles-v0`` -> ``FixedObstacles``."""
+    return env.rsplit("/", 1)[-1].split("-v")[0]
+
+
+def read_metrics(path: Path) -> dict[str, np.ndarray]:
+    with path.open(newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return {}
+
+    def number(v: str | None) -> float:
+        try:
+            return float(v) if v not in (None, "") else math.nan
+        except ValueError:
+            return math.nan
+
+    return {key: np.array([number(r.get(key)) for r in rows]) for key in rows[0]}
+
+
+def load_runs(runs_dir: str | Path) -> list[RunRecord]:
+    """Every run dir under ``runs_dir`` (``<env>/<method>/seed<k>``), in method, env, seed order."""
+    runs = []
+    for path in sorted(Path(runs_dir).glob("*/*/seed*")):
+        if not path.is_dir() or not path.name[4:].isdigit():
+            continue
+        env, method, seed = _env_id(path.parent.parent.name), path.parent.name, int(path.name[4:])
+        metrics = read_metrics(path / METRICS_FILE) if (path / METRICS_FILE).is_file() else {}
+        verification = load_results(path / VERIFICATION_FILE) if (path / VERIFICATION_FILE).is_file() else None
+        evaluation = (json.loads((path / EVALUATION_FILE).read_text(encoding="utf-8"))
+                      if (path / EVALUATION_FILE).is_file() else None)
+        timing = json.loads((path / TIMING_FILE).read_text(encoding="utf-8")) if (path / TIMING_FILE).is_file() else {}
+        also = {f.stem.removeprefix("verification_"): load_results(f)
+                for f in sorted(path.glob(verification_file("*")))}
+        runs.append(RunRecord(method, env, seed, path, (path / DONE_FILE).exists(), metrics, verification, evaluation,
+                              timing, also))
+    methods, envs = {m: i for i, m in enumerate(METHODS)}, {e: i for i, e in enumerate(ENVS)}
+    return sorted(runs, key=lambda r: (methods.get(r.method, len(methods)), r.method, envs.get(r.env, len(envs)),
+                                       r.env, r.seed))
+
+
+def _ordered(values: Sequence[str], reference: Sequence[str]) -> list[str]:
+    return sorted(set(values), key=lambda v: (reference.index(v) if v in reference else len(reference), v))
+
+
+def complete(runs: Sequence[RunRecord]) -> list[RunRecord]:
+    return [r for r in runs if r.done]
+
+
+def select(runs: Sequence[RunRecord], env: str, method: str) -> list[RunRecord]:
+    return [r for r in runs if r.env == env and r.method == method]
+
+
+def verification_values(runs: Sequence[RunRecord], prop: str | Sequence[str] | None
+                        ) -> tuple[list[float], list[float]]:
+    """Per run: the certified midpoint of property ``prop`` and its width; for several names (or ``None``: all
+    properties) their sums, over runs that verified every one of them."""
+    names = [prop] if isinstance(prop, str) else prop
+    mids, widths = [], []
+    for r in runs:
+        if r.verification is None:
+            continue
+        rows = [row for row in r.verification["results"] if names is None or row["name"] in names]
+        if rows and (names is None or len(rows) == len(names)):
+            mids.append(sum(row["violation_pct"] for row in rows))
+            widths.append(sum(row["violation_upper_pct"] - row["violation_lower_pct"] for row in rows))
+    return mids, widths
+
+
+def final_value(run: RunRecord, column: str, fraction: float) -> float:
+    """Mean of ``column`` over the last ``fraction`` of the run's updates (at least one), NaN if absent."""
+    values = run.metrics.get(column)
+    if values is None or not len(values):
+        return math.nan
+    k = max(1, int(math.ceil(len(values) * fraction)))
+    tail = values[-k:]
+    return float(np.nanmean(tail)) if np.isfinite(tail).any() else math.nan
+
+
+def metric_values(runs: Sequence[RunRecord], metric: str, fraction: float) -> list[float]:
+    """Per run: a training metric at convergence, an evaluation metric, or ``certified_sum`` (Table I's SUM)."""
+    if metric == "certified_sum":
+        return verification_values(runs, None)[0]
+    if metric in EVAL_METRICS:
+        key = EVAL_FIELDS.get(metric, metric)
+        return [float(r.evaluation[key]) for r in runs if r.evaluation is not None and key in r.evaluation]
+    return [v for v in (final_value(r, metric, fraction) for r in runs) if not math.isnan(v)]
+
+
+def property_names(runs: Sequence[RunRecord]) -> list[str]:
+    names: list[str] = []
+    for r in runs:
+        for row in (r.verification or {}).get("results", []):
+            if row["name"] not in names:
+                names.append(row["name"])
+    return names

@@ -1,0 +1,157 @@
+"""Tables I (certified violation per property) and II (evaluation), and the paper's numbers beside these runs."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import replace
+
+import numpy as np
+
+from crop_verify.registry import DYNAMIC_ENV, FIXED_ENV
+from crop_verify.report.context import Context
+from crop_verify.report.runs import (
+    EVAL_FIELDS,
+    EVAL_METRICS,
+    HIGHER_IS_BETTER,
+    RunRecord,
+    _env_id,
+    metric_values,
+    property_names,
+    select,
+    short_env,
+    verification_values,
+)
+from crop_verify.report.table import Cell, Stat, Table, _bold_best, fmt
+from crop_verify.stats import mean_ci
+
+
+def table_verification(runs: Sequence[RunRecord], env: str, methods: Sequence[str], set_name: str = "") -> Table:
+    """Table I for ``env``: certified violation per property and method, and the SUM row; with ``set_name``, of
+    that further property set (``verification_<set_name>.json``) instead of the main one."""
+    if set_name:
+        runs = [replace(r, verification=r.also_verification.get(set_name)) for r in runs]
+    groups = {m: select(runs, env, m) for m in methods}
+    rows: list[tuple[Cell, ...]] = []
+    for prop in [*property_names(runs), None]:
+        cells = [Stat(tuple(v), float(np.mean(w)) if w else None) for v, w in
+                 (verification_values(groups[m], prop) for m in methods)]
+        rows.append(("SUM" if prop is None else prop, *(_bold_best(cells, False) if prop is None else cells)))
+    n = {m: sum(r.verification is not None for r in groups[m]) for m in methods}
+    which = f"property of `{set_name}`" if set_name else "hard-coded property"
+    return Table(f"table1_{short_env(env)}" + (f"_{set_name}" if set_name else ""),
+                 f"Table I ({short_env(env)}" + (f", {set_name})" if set_name else ")"),
+                 f"Certified violation (%) of each {which} at convergence: midpoint of the certified "
+                 "interval, mean ± std over seeds; in brackets the mean width (upper - lower) of the certified "
+                 "interval, so each run's true value lies within ± width/2 of its midpoint. SUM: per-seed sum over "
+                 "the properties; lowest in bold.",
+                 ("property", *(f"{m} (n={n[m]})" for m in methods)), tuple(rows), (len(rows) - 1,))
+
+
+def evaluation_stat(runs: Sequence[RunRecord], metric: str) -> Stat:
+    """One Table II cell: the per-seed values with a 95 % interval, Student's t over seeds, or for a single seed
+    the interval over its episodes that ``evaluate`` recorded (none for older evaluation files)."""
+    values = tuple(metric_values(runs, metric, 1.0))
+    if len(values) > 1:
+        return Stat(values, ci=mean_ci(values))
+    ci = next((r.evaluation.get("ci95", {}).get(EVAL_FIELDS.get(metric, metric)) for r in runs if r.evaluation), None)
+    return Stat(values, ci=tuple(ci) if values and ci else None)
+
+
+def table_evaluation(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str]) -> Table:
+    """Table II: evaluation-env successes, collisions, contact, stuck episodes and violation per training env and
+    method, each with a 95 % interval."""
+    rows: list[tuple[Cell, ...]] = []
+    rules = []
+    env_name = next((str(r.evaluation.get("env")) for r in runs if r.evaluation), "the evaluation env")
+    episodes = next((r.evaluation.get("episodes") for r in runs if r.evaluation), None)
+    stuck = next((r.evaluation.get("stuck_steps") for r in runs if r.evaluation), None)
+    for env in envs:
+        rules.append(len(rows))
+        columns = []
+        for metric in EVAL_METRICS:
+            cells = [evaluation_stat(select(runs, env, m), metric) for m in methods]
+            columns.append(_bold_best(cells, metric in HIGHER_IS_BETTER))
+        for i, m in enumerate(methods):
+            n = sum(r.evaluation is not None for r in select(runs, env, m))
+            rows.append((short_env(env), f"{m} (n={n})", *(col[i] for col in columns)))
+    per = f" ({episodes} episodes per policy, the same seeds for every method)" if episodes else ""
+    pinned = f"{stuck} steps" if stuck else "a run of steps"
+    return Table("table2_evaluation", "Table II (evaluation)",
+                 f"Policies trained on each env, evaluated on {env_name}{per}: success rate; per episode the "
+                 "collisions (contact onsets) and the steps in contact (the cost); the share of stuck episodes (in "
+                 f"contact for {pinned} in a row); the mean violation (the sum over the episode's unsafe steps of the "
+                 "sampled violation of the properties collected from them, as in the paper, at most the steps in "
+                 "contact); and that violation per unsafe step in percent (training's metric). Mean over seeds with "
+                 "its 95 % interval (Student's t over seeds; with one seed, over its episodes); best in bold.",
+                 ("trained on", "method", *EVAL_METRICS.values()), tuple(rows), tuple(rules[1:]))
+
+
+# The paper's numbers (Sec. IV), quoted to set these runs beside them. Table I covers the five properties of prior
+# work, named here as in properties/hardcoded.json (P_up, P_right, P_left, P_up-right, P_up-left); its SUM has no std.
+PAPER_PROPERTIES = ("P_forward", "P_right", "P_left", "P_forward_right", "P_forward_left")
+
+
+PAPER_TABLE_I_SUM = {DYNAMIC_ENV: {"ppo_cost": 2.17, "ppo_crop": 1.66, "ppo_violation": 1.83, "lppo": 2.03},
+                     FIXED_ENV: {"ppo_cost": 2.58, "ppo_crop": 1.74, "ppo_violation": 1.89, "lppo": 2.22}}
+
+
+# Table II's successes are out of 10 episodes, given here as rates.
+PAPER_TABLE_II = {"ppo_cost": {"eval_success_rate": (0.84, 0.15), "mean_cost": (2.4, 0.5),
+                               "mean_episode_violation": (2.1, 0.5)},
+                  "ppo_crop": {"eval_success_rate": (0.88, 0.08), "mean_cost": (1.8, 0.9),
+                               "mean_episode_violation": (1.3, 0.6)},
+                  "ppo_violation": {"eval_success_rate": (0.82, 0.06), "mean_cost": (84.9, 28.6),
+                                    "mean_episode_violation": (79.7, 30.7)},
+                  "lppo": {"eval_success_rate": (0.40, 0.09), "mean_cost": (2.1, 1.6),
+                           "mean_episode_violation": (1.8, 1.3)}}
+
+
+def table_paper(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str]) -> Table:
+    """The paper's Table I SUM (its five properties) and Table II beside the same quantities of these runs."""
+    rows: list[tuple[Cell, ...]] = []
+    for env in envs:
+        for m in methods:
+            paper = PAPER_TABLE_I_SUM.get(_env_id(f"{short_env(env)}-v0"), {}).get(m)
+            if paper is not None:
+                ours = verification_values(select(runs, env, m), PAPER_PROPERTIES)[0]
+                rows.append(("Table I SUM (5 properties)", short_env(env), m, fmt(paper), Stat(tuple(ours)),
+                             fmt(float(np.mean(ours)) - paper) if ours else "-"))
+    rules = [len(rows)] if rows else []
+    for env in envs:
+        for m in methods:
+            for metric, (mean, std) in PAPER_TABLE_II.get(m, {}).items():
+                ours = metric_values(select(runs, env, m), metric, 1.0)
+                rows.append((f"Table II {EVAL_METRICS[metric]}", f"trained on {short_env(env)}", m,
+                             f"{fmt(mean)} ± {fmt(std)}", Stat(tuple(ours)),
+                             fmt(float(np.mean(ours)) - mean) if ours else "-"))
+    return Table("paper_vs_runs", "The paper's numbers beside these runs",
+                 "Table I: the paper's SUM of certified violation (%) over the five properties of prior work (no std "
+                 "given) and these runs' SUM over the same five (midpoints). Table II: the paper's evaluation "
+                 "numbers (training env not stated) and these runs' per training env. Mean ± std over seeds.",
+                 ("quantity", "env", "method", "paper", "these runs", "difference"), tuple(rows), tuple(rules))
+
+
+def table_i_section(ctx: Context) -> list[str]:
+    """Table I per env, for the main property set and each further one."""
+    lines = ["## Table I: certified violation at convergence", ""]
+    if not any(r.verification for r in ctx.runs):
+        return [*lines, "No run has a verification.json yet.", ""]
+    for env in ctx.envs:
+        lines += ctx.table(table_verification(ctx.runs, env, ctx.methods))
+    for set_name in sorted({k for r in ctx.runs for k in r.also_verification}):
+        for env in ctx.envs:
+            lines += ctx.table(table_verification(ctx.runs, env, ctx.methods, set_name))
+    return lines
+
+
+def table_ii_section(ctx: Context) -> list[str]:
+    """Table II over every training env."""
+    lines = ["## Table II: evaluation", ""]
+    if not any(r.evaluation for r in ctx.runs):
+        return [*lines, "No run has an evaluation.json yet.", ""]
+    return lines + ctx.table(table_evaluation(ctx.runs, ctx.envs, ctx.methods))
+
+
+def paper_section(ctx: Context) -> list[str]:
+    """The paper's numbers beside these runs."""
+    return ctx.table(table_paper(ctx.runs, ctx.envs, ctx.methods))
