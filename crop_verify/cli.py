@@ -22,8 +22,8 @@ from crop_verify.export import FORMATS as EXPORT_FORMATS
 from crop_verify.export import describe, export_properties, find_property, load_source, summarise
 from crop_verify.io import atomic_write_json, atomic_write_text
 from crop_verify.properties import PropertySet, load_property_file
-from crop_verify.registry import BOUNDS, BRANCHINGS
-from crop_verify.rl.config import METHODS, TrainConfig, config_from_options, option_kinds
+from crop_verify.registry import BOUNDS, BRANCHINGS, METHODS, POLICY_FILE
+from crop_verify.rl.config import TrainConfig, config_from_options, option_kinds
 from crop_verify.shipped import property_set_path, property_sets
 
 if TYPE_CHECKING:
@@ -208,7 +208,7 @@ def train(env: str, method: str, steps: int, seed: int, out: Path, resume: bool,
 
     config = config_from_options(env, method, steps, seed, options)
     if run_training(config, out, resume=resume, progress=not quiet):
-        click.echo(f"{out}: trained {method} on {env} ({config.num_updates} updates); wrote policy.onnx")
+        click.echo(f"{out}: trained {method} on {env} ({config.num_updates} updates); wrote {POLICY_FILE}")
     else:
         click.echo(f"{out}: this run is already finished; not retrained")
 

@@ -33,10 +33,11 @@ from crop_verify.io import (
 )
 from crop_verify.onnx_io import export_onnx
 from crop_verify.properties import save_properties
+from crop_verify.registry import CHECKPOINT_FILE, CONFIG_FILE, DONE_FILE, METRICS_FILE, POLICY_FILE, PROPERTIES_FILE
 from crop_verify.rl.config import TrainConfig
 from crop_verify.rl.ppo import DIAGNOSTIC_COLUMNS, METRIC_COLUMNS, Trainer
 
-DONE = "done"
+DONE = DONE_FILE
 _ARRAY_TAG = "__ndarray__"
 
 
@@ -93,9 +94,9 @@ class RunDir:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self.config_file = self.path / "config.json"
-        self.metrics_file = self.path / "metrics.csv"
-        self.checkpoint_file = self.path / "checkpoint.pt"
+        self.config_file = self.path / CONFIG_FILE
+        self.metrics_file = self.path / METRICS_FILE
+        self.checkpoint_file = self.path / CHECKPOINT_FILE
         self._stack = ExitStack()
 
     def __enter__(self) -> RunDir:
@@ -193,11 +194,11 @@ class RunDir:
 
     def finish(self, trainer: Trainer) -> None:
         """Write ``policy.onnx`` (the actor), ``properties.json`` (every CROP property) and the ``done`` marker."""
-        export_onnx(trainer.agent.actor, self.path / "policy.onnx", trainer.obs_size)
+        export_onnx(trainer.agent.actor, self.path / POLICY_FILE, trainer.obs_size)
         trainer.collector.end_all()
         names = ((OBSERVATION_NAMES, ACTION_NAMES)
                  if (trainer.obs_size, trainer.num_actions) == (len(OBSERVATION_NAMES), len(ACTION_NAMES))
                  else (None, None))
         archive = trainer.collector.archive.to_property_set(trainer.obs_size, trainer.num_actions, *names)
-        save_properties(archive, self.path / "properties.json")
+        save_properties(archive, self.path / PROPERTIES_FILE)
         atomic_write_text(self.path / DONE, time.strftime("%Y-%m-%dT%H:%M:%SZ\n", time.gmtime()))
