@@ -37,6 +37,7 @@ from crop_verify.envs import create_env
 from crop_verify.errors import ConfigError
 from crop_verify.estimate import property_tensors, to_estimates, violation_counts, wilson_interval
 from crop_verify.properties import PropertySet, load_properties
+from crop_verify.registry import DOCUMENT_VERSION, EVALUATION_FORMAT
 from crop_verify.rl.penalties import CropViolation
 from crop_verify.stats import mean_ci
 
@@ -109,7 +110,8 @@ def contact_runs(costs: Sequence[float]) -> tuple[int, int]:
 def evaluate_policy(policy_path: str | Path, env_id: str, episodes: int = EPISODES, seed: int = 0,
                     properties: str | Path | PropertySet | None = None, samples: int = 10_000,
                     stuck_steps: int = STUCK_STEPS) -> dict[str, Any]:
-    """Run ``episodes`` episodes (reset seeds ``seed``, ``seed + 1``, ...) and return a JSON-able summary."""
+    """Run ``episodes`` episodes (reset seeds ``seed``, ``seed + 1``, ...) and return a JSON-able summary, the
+    versioned evaluation document (``registry.EVALUATION_FORMAT``)."""
     if episodes < 1 or samples < 1 or stuck_steps < 1:
         raise ConfigError(f"episodes, samples and stuck_steps must be positive, got {episodes}, {samples} and "
                           f"{stuck_steps}")
@@ -159,6 +161,7 @@ def evaluate_policy(policy_path: str | Path, env_id: str, episodes: int = EPISOD
     ci95.update({f"mean_{k}": mean_ci(per[k]) for k in MEANS})
     ci95["mean_cost"] = ci95["mean_contact_steps"]
     out: dict[str, Any] = {
+        "format": EVALUATION_FORMAT, "version": DOCUMENT_VERSION,
         "policy": str(policy_path), "env": env_id, "episodes": episodes, "seed": seed, "samples": samples,
         "decision": "argmax", "runtime": "onnxruntime", "stuck_steps": stuck_steps,
         "successes": int(sum(per["success"])), "success_rate": float(np.mean(per["success"])),

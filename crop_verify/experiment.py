@@ -11,7 +11,6 @@ its output goes to ``seed<k>.train.log`` beside the run dir while it runs and is
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import signal
@@ -26,25 +25,38 @@ from pathlib import Path
 from typing import Any
 
 from crop_verify.backend import check_backend, map_jobs
-from crop_verify.errors import ConfigError
-from crop_verify.io import atomic_write_json, locked_dir, parse_json, remove_stale_tmp
+from crop_verify.errors import ConfigError, InputError
+from crop_verify.io import (
+    atomic_write_json,
+    document,
+    locked_dir,
+    parse_json,
+    read_document,
+    read_text,
+    remove_stale_tmp,
+)
 from crop_verify.progress import Progress
 from crop_verify.registry import (
     BOUNDS,
     CONFIG_FILE,
     CONSTRAINED_METHOD,
     COST_LIMITS_FILE,
+    COST_LIMITS_FORMAT,
+    DOCUMENT_VERSION,
     DONE_FILE,
     ENVS,
     EVALUATION_ENV,
     EVALUATION_FILE,
     EXPERIMENT_FILE,
+    EXPERIMENT_FORMAT,
     METHODS,
     METRICS_FILE,
     PENALTY_METHODS,
     POLICY_FILE,
     SUMMARY_FILE,
+    SUMMARY_FORMAT,
     TIMING_FILE,
+    TIMING_FORMAT,
     TRAIN_LOG,
     VERIFICATION_FILE,
     verification_file,
@@ -370,17 +382,17 @@ def derive_cost_limits(config: ExperimentConfig, runs: Sequence[Run]) -> dict[st
                 methods[m] = {"mean": sum(costs) / len(costs), "seeds": len(costs)}
         if methods:
             envs[env] = {"limit": sum(v["mean"] for v in methods.values()) / len(methods), "methods": methods}
-    return {"format": "crop-verify/cost-limits", "version": 1,
-            "rule": "mean over the penalty-based methods of their mean cost per episode at convergence (last "
-                    f"{CONVERGENCE_FRACTION:.0%} of updates) over seeds", "envs": envs}
+    return document(COST_LIMITS_FORMAT, DOCUMENT_VERSION, {
+        "rule": "mean over the penalty-based methods of their mean cost per episode at convergence (last "
+                f"{CONVERGENCE_FRACTION:.0%} of updates) over seeds", "envs": envs})
 
 
 def output_ok(path: Path) -> bool:
     """True when a post-training step's output is a readable JSON object; a truncated or corrupt one is not, so
     its step is redone."""
     try:
-        return isinstance(json.loads(path.read_text(encoding="utf-8")), dict)
-    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return isinstance(parse_json(read_text(path, InputError), path, InputError), dict)
+    except (InputError, UnicodeDecodeError):
         return False
 
 
@@ -417,12 +429,21 @@ def _add_seconds(run: Run, step: str, seconds: float) -> None:
     if not run.dir.is_dir():
         return
     try:
-        timing = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError, RecursionError):
+        timing = read_timing(path)
+    except (ConfigError, UnicodeDecodeError):
         timing = {}  # none yet, or corrupt: the times of this attempt on
-    timing = timing if isinstance(timing, dict) else {}
     timing[step] = timing.get(step, 0.0) + seconds
-    atomic_write_json(path, timing)
+    atomic_write_json(path, document(TIMING_FORMAT, DOCUMENT_VERSION, {"seconds": timing}))
+
+
+def read_timing(path: Path, error: type[Exception] = ConfigError) -> dict[str, float]:
+    """Wall seconds per step of a run's ``timing.json``; a file without a header (written before version 1) is the
+    mapping itself. A missing or malformed file raises ``error`` with one line."""
+    doc = read_document(path, TIMING_FORMAT, DOCUMENT_VERSION, error, legacy=True)
+    seconds = doc.get("seconds") if "format" in doc else doc
+    if not isinstance(seconds, dict) or not all(_is_number(v) for v in seconds.values()):
+        raise error(f"{path}: 'seconds' must map each step to its wall seconds")
+    return dict(seconds)
 
 
 def _keep_log(staged: Path, log: Path) -> Path:
@@ -580,15 +601,15 @@ def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | N
         experiment_file = runs_dir / EXPERIMENT_FILE
         if experiment_file.exists() and read_experiment(experiment_file)[0] != config:
             raise ConfigError(f"{runs_dir} holds runs of a different config; choose another --out")
-        atomic_write_json(experiment_file, {"format": "crop-verify/experiment", "version": 1, "command": command,
-                                            "cwd": os.getcwd(), "config": config.to_dict()})
+        atomic_write_json(experiment_file, document(EXPERIMENT_FORMAT, DOCUMENT_VERSION, {
+            "command": command, "cwd": os.getcwd(), "config": config.to_dict()}))
         runs = plan_runs(config, runs_dir)
         with Progress(len(runs) * config.steps, config.name, "step", unit_scale=True, enabled=progress) as bar:
             outcomes = _run_all(config, runs, runs_dir, experiment_file, bar, progress, jobs, backend, address,
                                 train_command, post_command)
-        atomic_write_json(runs_dir / SUMMARY_FILE, {"jobs": jobs, "backend": backend,
-                                                    "wall_seconds": time.monotonic() - began,
-                                                    "outcomes": [o.to_dict() for o in outcomes]})
+        atomic_write_json(runs_dir / SUMMARY_FILE, document(SUMMARY_FORMAT, DOCUMENT_VERSION, {
+            "jobs": jobs, "backend": backend, "wall_seconds": time.monotonic() - began,
+            "outcomes": [o.to_dict() for o in outcomes]}))
     return outcomes
 
 
@@ -643,7 +664,7 @@ def _run_all(config: ExperimentConfig, runs: list[Run], runs_dir: Path, experime
             limits_file = runs_dir / COST_LIMITS_FILE
             limits_record = derive_cost_limits(config, runs)
             if limits_file.exists():  # limits already given to lppo runs stay as recorded
-                old = parse_json(limits_file.read_text(encoding="utf-8"), limits_file, ConfigError)
+                old = read_document(limits_file, COST_LIMITS_FORMAT, DOCUMENT_VERSION, ConfigError)
                 limits_record["envs"].update(old.get("envs", {}))
             atomic_write_json(limits_file, limits_record)
             runner.cost_limits = {env: float(v["limit"]) for env, v in limits_record["envs"].items()}
@@ -689,9 +710,9 @@ def read_experiment(path: str | Path) -> tuple[ExperimentConfig, str]:
     """The config and the command recorded in an ``experiment.json``."""
     path = Path(path)
     try:
-        data = parse_json(path.read_text(encoding="utf-8"), path, ConfigError)
+        data = read_document(path, EXPERIMENT_FORMAT, DOCUMENT_VERSION, ConfigError)
         return config_from_dict(data["config"]), data.get("command", "")
-    except (OSError, KeyError, TypeError, ConfigError) as exc:
+    except (KeyError, TypeError, ConfigError) as exc:
         raise ConfigError(f"{path}: not a readable experiment record ({exc}); move it away, or choose another "
                           f"--out") from None
 

@@ -79,6 +79,22 @@ def check_header(doc: Any, fmt: str, version: int, label: str, error: type[Excep
         raise error(f"{label}: unsupported 'version' {doc.get('version')!r} (expected {version})")
 
 
+def read_document(path: str | Path, fmt: str, version: int, error: type[Exception],
+                  legacy: bool = False) -> dict[str, Any]:
+    """The versioned JSON document at ``path``: read, parsed and its ``format`` and ``version`` checked, every
+    problem raising ``error`` with one line naming the file. With ``legacy``, a JSON object with neither key (a file
+    written before the document had a header) is read as it is."""
+    doc = parse_json(read_text(path, error), path, error)
+    if not (legacy and isinstance(doc, dict) and "format" not in doc and "version" not in doc):
+        check_header(doc, fmt, version, str(path), error)
+    return doc
+
+
+def document(fmt: str, version: int, body: dict[str, Any]) -> dict[str, Any]:
+    """``body`` with its ``format`` and ``version`` header first, as ``read_document`` checks it."""
+    return {"format": fmt, "version": version, **body}
+
+
 class InUseError(InputError):
     """A folder is locked by another process (a second writer would corrupt it)."""
 

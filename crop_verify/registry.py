@@ -74,6 +74,16 @@ EXPERIMENT_FILE = "experiment.json"
 SUMMARY_FILE = "summary.json"
 COST_LIMITS_FILE = "cost_limits.json"
 
+# the versioned JSON documents among them (``io.read_document``), version 1 each; properties.json and
+# verification.json carry their own (crop_verify.properties, crop_verify.results)
+DOCUMENT_VERSION = 1
+TRAIN_CONFIG_FORMAT = "crop-verify/train-config"  # config.json
+EVALUATION_FORMAT = "crop-verify/evaluation"  # evaluation.json
+TIMING_FORMAT = "crop-verify/timing"  # timing.json
+EXPERIMENT_FORMAT = "crop-verify/experiment"  # experiment.json
+SUMMARY_FORMAT = "crop-verify/summary"  # summary.json
+COST_LIMITS_FORMAT = "crop-verify/cost-limits"  # cost_limits.json
+
 
 def verification_file(set_name: str = "") -> str:
     """The results document of a run: ``verification.json``, or ``verification_<set_name>.json`` for a further set."""

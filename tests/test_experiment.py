@@ -20,6 +20,7 @@ from crop_verify.experiment import (
     load_config,
     plan_runs,
     read_experiment,
+    read_timing,
     run_dir,
     run_experiment,
     train_args,
@@ -170,7 +171,8 @@ def test_runs_complete_then_skip(tmp_path, fakes):
         for name in ("done", "metrics.csv", "verification.json", "evaluation.json", "train.log"):
             assert (o.run.dir / name).exists()
     assert len(logged()) == 4
-    timing = json.loads((outcomes[0].run.dir / "timing.json").read_text())
+    assert json.loads((outcomes[0].run.dir / "timing.json").read_text())["format"] == "crop-verify/timing"
+    timing = read_timing(outcomes[0].run.dir / "timing.json")
     assert set(timing) == {"train", "verify", "evaluate"} and all(0 < t < 30 for t in timing.values())
     assert read_experiment(tmp_path / "runs/experiment.json")[0] == config
     summary = json.loads((tmp_path / "runs/summary.json").read_text())

@@ -4,14 +4,22 @@ section function, listed here."""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
 from crop_verify.errors import ConfigError
 from crop_verify.experiment import POST_STEPS, read_experiment
-from crop_verify.io import atomic_write_text
-from crop_verify.registry import COST_LIMITS_FILE, ENVS, EXPERIMENT_FILE, METHODS, SUMMARY_FILE
+from crop_verify.io import atomic_write_text, read_document
+from crop_verify.registry import (
+    COST_LIMITS_FILE,
+    COST_LIMITS_FORMAT,
+    DOCUMENT_VERSION,
+    ENVS,
+    EXPERIMENT_FILE,
+    METHODS,
+    SUMMARY_FILE,
+    SUMMARY_FORMAT,
+)
 from crop_verify.report.claims import claims_section
 from crop_verify.report.compare import comparison_section, consistency_section
 from crop_verify.report.context import Context, ReportError, Section
@@ -99,7 +107,7 @@ def timing_section(ctx: Context) -> list[str]:
     table = table_timing(ctx.found, ctx.envs, ctx.methods)
     lines = ["## Wall time", ""]
     try:
-        last = json.loads((ctx.runs_dir / SUMMARY_FILE).read_text(encoding="utf-8"))
+        last = read_document(ctx.runs_dir / SUMMARY_FILE, SUMMARY_FORMAT, DOCUMENT_VERSION, ReportError, legacy=True)
         done = sum(o["status"] == "complete" for o in last["outcomes"])
         lines += [f"The last `crop-verify experiment` call processed {done} of {len(last['outcomes'])} runs in "
                   f"{last['wall_seconds'] / 60:.1f} min with {last['jobs']} at once.", ""]
@@ -146,4 +154,8 @@ def _derived_limits(runs_dir: Path) -> dict[str, float]:
     path = runs_dir / COST_LIMITS_FILE
     if not path.is_file():
         return {}
-    return {env: float(v["limit"]) for env, v in json.loads(path.read_text(encoding="utf-8"))["envs"].items()}
+    limits = read_document(path, COST_LIMITS_FORMAT, DOCUMENT_VERSION, ReportError)
+    try:
+        return {env: float(v["limit"]) for env, v in limits["envs"].items()}
+    except (KeyError, TypeError, ValueError, AttributeError):
+        raise ReportError(f"{path}: 'envs' must map each env to its derived 'limit'") from None

@@ -6,15 +6,12 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-from crop_verify.errors import InputError
 from crop_verify.experiment import ExperimentConfig
 from crop_verify.io import atomic_write_text
-from crop_verify.report.runs import RunRecord
+from crop_verify.report.runs import ReportError, RunRecord
 from crop_verify.report.table import Table
 
-
-class ReportError(InputError):
-    """The runs dir holds nothing to report on, or an option is out of range."""
+__all__ = ["Context", "ReportError", "Section"]
 
 
 @dataclass(frozen=True)

@@ -4,7 +4,6 @@ that tables, checks and claims share (a metric at convergence, an evaluation met
 from __future__ import annotations
 
 import csv
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -13,10 +12,15 @@ from typing import Any
 
 import numpy as np
 
+from crop_verify.errors import InputError
+from crop_verify.experiment import read_timing
+from crop_verify.io import read_document
 from crop_verify.registry import (
+    DOCUMENT_VERSION,
     DONE_FILE,
     ENVS,
     EVALUATION_FILE,
+    EVALUATION_FORMAT,
     METHODS,
     METRICS_FILE,
     TIMING_FILE,
@@ -24,6 +28,10 @@ from crop_verify.registry import (
     verification_file,
 )
 from crop_verify.results import load_results
+
+
+class ReportError(InputError):
+    """The runs dir holds nothing to report on, a file of it is malformed, or an option is out of range."""
 
 # ppo_violation's training violation is measured on the hard-coded properties, everyone else's on CROP's collected
 # ones: the two numbers are not the same quantity, so that metric is not compared across them.
@@ -93,7 +101,9 @@ def read_metrics(path: Path) -> dict[str, np.ndarray]:
 
 
 def load_runs(runs_dir: str | Path) -> list[RunRecord]:
-    """Every run dir under ``runs_dir`` (``<env>/<method>/seed<k>``), in method, env, seed order."""
+    """Every run dir under ``runs_dir`` (``<env>/<method>/seed<k>``), in method, env, seed order; a malformed
+    ``evaluation.json`` or ``timing.json`` raises ``ReportError`` naming it (``verification.json``:
+    ``ResultsError``)."""
     runs = []
     for path in sorted(Path(runs_dir).glob("*/*/seed*")):
         if not path.is_dir() or not path.name[4:].isdigit():
@@ -101,9 +111,9 @@ def load_runs(runs_dir: str | Path) -> list[RunRecord]:
         env, method, seed = _env_id(path.parent.parent.name), path.parent.name, int(path.name[4:])
         metrics = read_metrics(path / METRICS_FILE) if (path / METRICS_FILE).is_file() else {}
         verification = load_results(path / VERIFICATION_FILE) if (path / VERIFICATION_FILE).is_file() else None
-        evaluation = (json.loads((path / EVALUATION_FILE).read_text(encoding="utf-8"))
-                      if (path / EVALUATION_FILE).is_file() else None)
-        timing = json.loads((path / TIMING_FILE).read_text(encoding="utf-8")) if (path / TIMING_FILE).is_file() else {}
+        evaluation = (read_document(path / EVALUATION_FILE, EVALUATION_FORMAT, DOCUMENT_VERSION, ReportError,
+                                    legacy=True) if (path / EVALUATION_FILE).is_file() else None)
+        timing = read_timing(path / TIMING_FILE, ReportError) if (path / TIMING_FILE).is_file() else {}
         also = {f.stem.removeprefix("verification_"): load_results(f)
                 for f in sorted(path.glob(verification_file("*")))}
         runs.append(RunRecord(method, env, seed, path, (path / DONE_FILE).exists(), metrics, verification, evaluation,

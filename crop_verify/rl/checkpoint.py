@@ -27,13 +27,23 @@ from crop_verify.io import (
     atomic_write_bytes,
     atomic_write_json,
     atomic_write_text,
+    document,
     locked_dir,
-    parse_json,
+    read_document,
     remove_stale_tmp,
 )
 from crop_verify.onnx_io import export_onnx
 from crop_verify.properties import save_properties
-from crop_verify.registry import CHECKPOINT_FILE, CONFIG_FILE, DONE_FILE, METRICS_FILE, POLICY_FILE, PROPERTIES_FILE
+from crop_verify.registry import (
+    CHECKPOINT_FILE,
+    CONFIG_FILE,
+    DOCUMENT_VERSION,
+    DONE_FILE,
+    METRICS_FILE,
+    POLICY_FILE,
+    PROPERTIES_FILE,
+    TRAIN_CONFIG_FORMAT,
+)
 from crop_verify.rl.config import TrainConfig
 from crop_verify.rl.ppo import DIAGNOSTIC_COLUMNS, METRIC_COLUMNS, Trainer
 
@@ -89,6 +99,13 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     return decode_state(state)
 
 
+def read_config(path: Path) -> dict[str, Any]:
+    """The options of a run's ``config.json`` (``TrainConfig.to_dict``), without its header; a file without one
+    (written before version 1) is the options themselves. A malformed file raises ``RunError`` with one line."""
+    doc = read_document(path, TRAIN_CONFIG_FORMAT, DOCUMENT_VERSION, RunError, legacy=True)
+    return {k: v for k, v in doc.items() if k not in ("format", "version")}
+
+
 class RunDir:
     """Reading and writing one run directory; ``with RunDir(path) as run`` holds its lock."""
 
@@ -124,12 +141,7 @@ class RunDir:
         """
         wanted = config.to_dict()
         if self.config_file.exists():
-            try:
-                held = parse_json(self.config_file.read_text(encoding="utf-8"), self.config_file, RunError)
-            except OSError as exc:
-                raise RunError(f"{self.config_file}: unreadable ({exc.strerror})") from None
-            if not isinstance(held, dict):
-                raise RunError(f"{self.config_file}: not a run config; delete {self.path} to train this run again")
+            held = read_config(self.config_file)
             differ = sorted(k for k in set(wanted) | set(held) if wanted.get(k) != held.get(k))
             if differ:
                 raise RunError(f"{self.path} holds another run (different {', '.join(differ)}); "
@@ -143,7 +155,7 @@ class RunDir:
             return state
         if self._content():
             raise RunError(f"{self.path} is not empty and holds no training run")
-        atomic_write_json(self.config_file, wanted)
+        atomic_write_json(self.config_file, document(TRAIN_CONFIG_FORMAT, DOCUMENT_VERSION, wanted))
         self._truncate_metrics(0)
         return None
 
