@@ -24,6 +24,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -58,16 +59,21 @@ class CropRule:
         if any(not 0 <= i < len(self.low) for i in self.psi_inputs):
             raise ValueError(f"CROP: psi_inputs {list(self.psi_inputs)} out of range for {len(self.low)} inputs")
 
-    @property
+    @cached_property
     def psi_mask(self) -> np.ndarray:
         mask = np.zeros(len(self.low), dtype=bool)
         mask[list(self.psi_inputs)] = True
         return mask
 
+    @cached_property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``low`` and ``high`` as arrays, made once: ``generate`` runs on every unsafe step."""
+        return np.asarray(self.low), np.asarray(self.high)
+
     def generate(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The box ``[x - eps, x]`` of a state, clipped to the observation bounds."""
         x = np.asarray(state, dtype=np.float64)
-        low, high = np.asarray(self.low), np.asarray(self.high)
+        low, high = self.bounds
         return np.clip(x - self.eps, low, high), np.clip(x, low, high)
 
     def not_similar(self, lower: np.ndarray, upper: np.ndarray, lowers: np.ndarray, uppers: np.ndarray) -> np.ndarray:
@@ -123,7 +129,8 @@ class CropBuffer:
         self.upper.append(upper)
         self.action.append(int(action))
         self.stamp.append(next(self.clock))
-        self.provenance.append({**provenance, "state": [float(v) for v in state], "action": int(action), "merges": 0})
+        values = np.asarray(state, dtype=np.float64).tolist()
+        self.provenance.append({**provenance, "state": values, "action": int(action), "merges": 0})
         return len(self) - 1
 
     def reset(self) -> None:

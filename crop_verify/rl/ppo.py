@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from crop_verify.crop import CropCollector, CropRule
 from crop_verify.envs import create_vector_env
@@ -45,6 +46,14 @@ def mlp(sizes: tuple[int, ...], last_gain: float) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+def run_mlp(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``layers(x)`` for the Linear/ReLU stacks of ``mlp`` with torch's functions, skipping nn.Module's call machinery
+    (half the time on one env step's few rows; the same values)."""
+    for layer in layers:
+        x = F.linear(x, layer.weight, layer.bias) if isinstance(layer, nn.Linear) else torch.relu(x)
+    return x
+
+
 class Agent(nn.Module):
     """Separate actor (obs -> logits) and critic (obs -> value); ``lppo`` adds a cost critic."""
 
@@ -58,6 +67,14 @@ class Agent(nn.Module):
         """Reward and cost values (zeros without a cost critic), shape (B,)."""
         v = self.critic(obs).squeeze(-1)
         return v, (self.cost_critic(obs).squeeze(-1) if self.cost_critic is not None else torch.zeros_like(v))
+
+
+def sample_actions(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """One action per row of ``logits`` and its log-probability: the draws and values of ``Categorical(logits=...)``'s
+    ``sample`` and ``log_prob``, without building the distribution and checking its arguments on every env step."""
+    log_probs = logits - logits.logsumexp(dim=-1, keepdim=True)
+    action = torch.multinomial(log_probs.softmax(dim=-1), 1, True)
+    return action.squeeze(-1), log_probs.gather(-1, action).squeeze(-1)
 
 
 def gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, terminated: torch.Tensor,
@@ -122,7 +139,9 @@ class Trainer:
         if any(i >= self.obs_size for i in c.crop_psi_inputs):
             raise ConfigError(f"crop_psi_inputs {list(c.crop_psi_inputs)} out of range for {self.obs_size} inputs")
         self.agent = Agent(self.obs_size, self.num_actions, c.hidden, cost_critic=c.method == CONSTRAINED_METHOD)
-        self.optimizer = torch.optim.Adam(self.agent.parameters(), lr=c.learning_rate, eps=1e-5)
+        self.parameters = list(self.agent.parameters())  # listed once: walking the modules costs per minibatch
+        # foreach: one kernel per step for all tensors (torch's default only on GPUs); the same values
+        self.optimizer = torch.optim.Adam(self.parameters, lr=c.learning_rate, eps=1e-5, foreach=True)
         rule = CropRule(tuple(obs_space.low.tolist()), tuple(obs_space.high.tolist()), c.crop_eps, c.crop_beta,
                         tuple(c.crop_psi), tuple(c.crop_psi_inputs), c.crop_match)
         self.collector = CropCollector(rule, c.num_envs)
@@ -144,24 +163,25 @@ class Trainer:
 
     @torch.no_grad()
     def rollout(self) -> dict[str, Any]:
-        """Collect ``num_steps`` steps of every env with the current policy; penalties come at the end."""
+        """Collect ``num_steps`` steps of every env with the current policy; penalties come at the end.
+
+        Only the actor runs on every env step; the critics run once on the whole rollout's observations.
+        """
         c, T, N = self.config, self.config.num_steps, self.config.num_envs
         if self.obs is None:
             self._reset_envs()
         obs = np.zeros((T, N, self.obs_size), dtype=np.float32)
         actions, rewards, costs = np.zeros((T, N), dtype=np.int64), np.zeros((T, N)), np.zeros((T, N))
         terminated, ended = np.zeros((T, N), dtype=bool), np.zeros((T, N), dtype=bool)
-        logprobs, values, cost_values = (torch.zeros(T, N) for _ in range(3))
+        logprobs: list[torch.Tensor] = []
         final_values, final_cost_values = torch.zeros(T, N), torch.zeros(T, N)
         finished: list[float] = []
+        obs_t = torch.from_numpy(obs)
         for t in range(T):
             obs[t] = self.obs
-            x = torch.from_numpy(obs[t])
-            dist = torch.distributions.Categorical(logits=self.agent.actor(x))
-            action = dist.sample()
-            logprobs[t] = dist.log_prob(action)
-            values[t], cost_values[t] = self.agent.values(x)
+            action, logprob = sample_actions(run_mlp(self.agent.actor, obs_t[t]))
             actions[t] = action.numpy()
+            logprobs.append(logprob)
             self.obs, rewards[t], terminated[t], truncated, infos = self.envs.step(actions[t])
             ended[t] = terminated[t] | truncated
             costs[t] = step_info(infos, "cost", ended[t])
@@ -184,6 +204,7 @@ class Trainer:
                     self.episode_id[i], self.ep_len[i], self.ep_cost[i] = self.started, 0, 0.0
                     self.started += 1
                 self.episodes += len(idx)
+        values, cost_values = (v.reshape(T, N) for v in self.agent.values(obs_t.reshape(T * N, -1)))
         last_values = self.agent.values(torch.from_numpy(self.obs.astype(np.float32)))
         penalties, stats = self.penalty.penalties(self.agent.actor, costs)
         term, end = torch.from_numpy(terminated), torch.from_numpy(ended)
@@ -197,7 +218,7 @@ class Trainer:
         if self.lagrange is not None:
             cadv, cret = gae(torch.from_numpy(costs).float(), cost_values,
                              shifted(cost_values, final_cost_values, last_values[1]), term, end, c.gamma, c.gae_lambda)
-        return {"obs": torch.from_numpy(obs), "actions": torch.from_numpy(actions), "logprobs": logprobs,
+        return {"obs": obs_t, "actions": torch.from_numpy(actions), "logprobs": torch.stack(logprobs),
                 "advantages": adv, "returns": ret, "values": values, "cost_advantages": cadv, "cost_returns": cret,
                 "cost_values": cost_values, "rewards": torch.from_numpy(rewards), "costs": torch.from_numpy(costs),
                 "penalties": torch.from_numpy(penalties), "terminated": term, "ended": end, "stats": stats,
@@ -233,7 +254,7 @@ class Trainer:
                 loss = pg_loss - c.ent_coef * entropy + c.vf_coef * v_loss
                 self.optimizer.zero_grad()
                 loss.backward()
-                nn.utils.clip_grad_norm_(self.agent.parameters(), c.max_grad_norm)
+                nn.utils.clip_grad_norm_(self.parameters, c.max_grad_norm)
                 self.optimizer.step()
                 totals[:3] += (pg_loss.item(), v_loss.item(), entropy.item())
         totals /= c.update_epochs * c.num_minibatches
