@@ -33,6 +33,7 @@ from crop_verify.results import load_results
 class ReportError(InputError):
     """The runs dir holds nothing to report on, a file of it is malformed, or an option is out of range."""
 
+
 # ppo_violation's training violation is measured on the hard-coded properties, everyone else's on CROP's collected
 # ones: the two numbers are not the same quantity, so that metric is not compared across them.
 INCOMPARABLE = {"mean_violation": ("ppo_violation",)}
@@ -45,16 +46,10 @@ def comparable_methods(methods: Sequence[str], metric: str) -> list[str]:
 
 TRAIN_METRICS = {"success_rate": "success rate", "mean_episode_cost": "cost per episode",
                  "mean_violation": "violation (%)"}
-
-
 EVAL_METRICS = {"eval_success_rate": "success rate", "mean_collisions": "collisions", "mean_cost": "steps in contact",
                 "stuck_rate": "stuck share", "mean_episode_violation": "mean violation",
                 "mean_violation_pct": "violation per unsafe step (%)"}
-
-
 HIGHER_IS_BETTER = {"success_rate", "successes", "eval_success_rate"}
-
-
 EVAL_FIELDS = {"eval_success_rate": "success_rate"}
 """Evaluation metrics whose ``evaluation.json`` key is also a training metric's name."""
 

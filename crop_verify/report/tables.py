@@ -89,12 +89,8 @@ def table_evaluation(runs: Sequence[RunRecord], envs: Sequence[str], methods: Se
 # The paper's numbers (Sec. IV), quoted to set these runs beside them. Table I covers the five properties of prior
 # work, named here as in properties/hardcoded.json (P_up, P_right, P_left, P_up-right, P_up-left); its SUM has no std.
 PAPER_PROPERTIES = ("P_forward", "P_right", "P_left", "P_forward_right", "P_forward_left")
-
-
 PAPER_TABLE_I_SUM = {DYNAMIC_ENV: {"ppo_cost": 2.17, "ppo_crop": 1.66, "ppo_violation": 1.83, "lppo": 2.03},
                      FIXED_ENV: {"ppo_cost": 2.58, "ppo_crop": 1.74, "ppo_violation": 1.89, "lppo": 2.22}}
-
-
 # Table II's successes are out of 10 episodes, given here as rates.
 PAPER_TABLE_II = {"ppo_cost": {"eval_success_rate": (0.84, 0.15), "mean_cost": (2.4, 0.5),
                                "mean_episode_violation": (2.1, 0.5)},
