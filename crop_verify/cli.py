@@ -22,7 +22,7 @@ from crop_verify.export import FORMATS as EXPORT_FORMATS
 from crop_verify.export import describe, export_properties, find_property, load_source, summarise
 from crop_verify.io import atomic_write_json, atomic_write_text
 from crop_verify.properties import PropertySet, load_property_file
-from crop_verify.registry import BOUNDS, BRANCHINGS, METHODS, POLICY_FILE
+from crop_verify.registry import BOUNDS, BRANCHINGS, DEFAULT_BOUNDS, DEFAULT_BRANCHING, METHODS, POLICY_FILE
 from crop_verify.rl.config import TrainConfig, config_from_options, option_kinds
 from crop_verify.shipped import property_set_path, property_sets
 
@@ -110,9 +110,9 @@ class _SetProgress:
               help="Seconds for the whole set: shared by the open properties, the widest intervals refined first.")
 @click.option("--tolerance", type=click.FloatRange(min=0), default=0.01, show_default=True,
               help="Stop when upper - lower is at most this many percentage points.")
-@click.option("--bounds", type=click.Choice(BOUNDS), default="crown", show_default=True,
+@click.option("--bounds", type=click.Choice(BOUNDS), default=DEFAULT_BOUNDS, show_default=True,
               help="Interval bounds, or CROWN-style linear bounds.")
-@click.option("--branching", type=click.Choice(BRANCHINGS), default="smart", show_default=True,
+@click.option("--branching", type=click.Choice(BRANCHINGS), default=DEFAULT_BRANCHING, show_default=True,
               help="How each box picks its split dimension.")
 @click.option("--batch-size", type=click.IntRange(min=2), default=4096, show_default=True,
               help="Boxes bounded per batch.")

@@ -42,6 +42,7 @@ from crop_verify.registry import (
     CONSTRAINED_METHOD,
     COST_LIMITS_FILE,
     COST_LIMITS_FORMAT,
+    DEFAULT_BOUNDS,
     DOCUMENT_VERSION,
     DONE_FILE,
     ENVS,
@@ -102,7 +103,7 @@ class VerificationOptions:
     properties: str = "hardcoded"
     time_limit: float = 60.0
     tolerance: float = 0.01
-    bounds: str = "crown"
+    bounds: str = DEFAULT_BOUNDS
     samples: int = 100_000
     seed: int = 0
     also: tuple[str, ...] = ()

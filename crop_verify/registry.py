@@ -12,6 +12,8 @@ import math
 
 BOUNDS = ("ibp", "crown")  # bound rules: crop_verify.bounds.RULES
 BRANCHINGS = ("smart", "influence", "widest")  # split-dimension rules: crop_verify.branching.split_dims
+DEFAULT_BOUNDS = "crown"
+DEFAULT_BRANCHING = "smart"
 
 # trainer methods: crop_verify.rl.penalties.make_penalty (what each adds to PPO)
 METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")

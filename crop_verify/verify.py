@@ -36,7 +36,7 @@ from crop_verify.branching import split_dims
 from crop_verify.errors import InputError
 from crop_verify.network import Network
 from crop_verify.properties import Property
-from crop_verify.registry import BOUNDS, BRANCHINGS
+from crop_verify.registry import BOUNDS, BRANCHINGS, DEFAULT_BOUNDS, DEFAULT_BRANCHING
 
 CLOSE_GAP = 1e-6  # an undecided box whose certified share is known to within this is not split further
 MIN_WIDTH = 2.0 ** -52  # narrower unit-coordinate sides are not split (keeps every midpoint exact)
@@ -55,8 +55,8 @@ class VerifyOptions:
     boxes per second in the CLI), while a second thread gains under 1.5x on a quiet machine.
     """
 
-    bounds: str = "crown"
-    branching: str = "smart"
+    bounds: str = DEFAULT_BOUNDS
+    branching: str = DEFAULT_BRANCHING
     tolerance_pct: float = 0.01
     time_limit: float = 60.0
     batch_size: int = 4096

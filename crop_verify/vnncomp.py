@@ -22,6 +22,7 @@ from crop_verify.io import atomic_write_text
 from crop_verify.network import Network
 from crop_verify.onnx_io import load_onnx, onnx_runner
 from crop_verify.properties import Property
+from crop_verify.registry import DEFAULT_BOUNDS
 from crop_verify.verify import VerifyOptions, verify_property
 from crop_verify.vnnlib import VnnlibSpec, read_vnnlib
 
@@ -105,7 +106,8 @@ DEEP_SECONDS = 25.0
 
 
 def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
-          quick: SearchOptions = QUICK_SEARCH, deep: SearchOptions = DEEP_SEARCH, bounds: str = "crown") -> Answer:
+          quick: SearchOptions = QUICK_SEARCH, deep: SearchOptions = DEEP_SEARCH,
+          bounds: str = DEFAULT_BOUNDS) -> Answer:
     """Answer one instance within ``timeout`` seconds (wall time from the call): a quick counterexample search,
     then verification, and if that runs out of time a deeper search in the time kept back for it."""
     start = time.perf_counter()
