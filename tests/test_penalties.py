@@ -8,6 +8,7 @@ from crop_verify.crop import CropBuffer, CropRule
 from crop_verify.estimate import violation_counts
 from crop_verify.properties import Property, PropertySet
 from crop_verify.rl.penalties import (
+    BufferedMLP,
     CostPenalty,
     CropViolation,
     HardcodedViolation,
@@ -149,3 +150,22 @@ def test_lagrange_actor_advantage():
     lag = Lagrange(init=1.0, lr=0.1, limit=0.0)
     adv = lag.actor_advantage(torch.tensor([2.0, 0.0]), torch.tensor([1.0, -2.0]))
     assert adv.tolist() == [0.5, 1.0]
+
+
+def test_buffered_mlp_gives_the_layers_values_and_the_same_counts():
+    torch.manual_seed(0)
+    actor = mlp((23, 16, 16, 6), 1.0)
+    fast = BufferedMLP(actor)
+    lower = torch.rand(5, 23) * 0.5
+    upper = lower + 0.3
+    forbidden = torch.zeros(5, 6, dtype=torch.bool)
+    forbidden[:, 2] = True
+    with torch.no_grad():
+        for rows in (300, 300, 7):  # a reused buffer, then a new size
+            x = torch.rand(rows, 23)
+            assert torch.equal(fast(x).clone(), actor(x))
+    counts = [violation_counts(policy, lower, upper, forbidden, 500, torch.Generator().manual_seed(1), chunk_points=500)
+              for policy in (actor, BufferedMLP(actor))]
+    assert torch.equal(*counts)
+    with pytest.raises(TypeError, match="Linear and ReLU"):
+        BufferedMLP(torch.nn.Sequential(torch.nn.ReLU(), torch.nn.Linear(2, 2)))

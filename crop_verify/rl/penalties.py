@@ -40,6 +40,34 @@ def bound_decisions(layers: torch.nn.Sequential, lower: torch.Tensor, upper: tor
     return torch.from_numpy(safe), torch.from_numpy(violated)
 
 
+class BufferedMLP:
+    """``layers(x)`` for a Linear/ReLU stack without autograd, into output buffers reused from call to call.
+
+    The sampled violations run the policy on batches of the same size (``samples`` points) hundreds of times per
+    rollout; a fresh tensor per layer and call (2.5 MB for 10,000 x 64) costs page faults, and with the ReLUs in
+    place this halves the time of the pass. The same values as ``layers(x)``; the result is overwritten by the next
+    call, so use it before calling again (as ``violation_counts`` does).
+    """
+
+    def __init__(self, layers: torch.nn.Sequential) -> None:
+        if not isinstance(layers[0], torch.nn.Linear) or not all(
+                isinstance(layer, (torch.nn.Linear, torch.nn.ReLU)) for layer in layers):
+            raise TypeError("BufferedMLP takes Linear and ReLU layers, a Linear first (it runs the ReLUs in place)")
+        self.layers = layers
+        self.buffers: dict[tuple[int, int], torch.Tensor] = {}
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        for i, layer in enumerate(self.layers):
+            if isinstance(layer, torch.nn.ReLU):
+                x = x.relu_()
+                continue
+            out = self.buffers.get((i, len(x)))
+            if out is None:
+                out = self.buffers[i, len(x)] = x.new_empty(len(x), layer.out_features)
+            x = torch.addmm(layer.bias, x, layer.weight.t(), out=out)
+        return x
+
+
 class Penalty:
     """No penalty (plain PPO, LPPO); the base of the others. ``record`` sees every unsafe step of the rollout."""
 
@@ -145,8 +173,8 @@ class ViolationPenalty(Penalty):
         counts = violated.long() * self.samples
         open_ = ~(safe | violated)
         if open_.any():
-            counts[open_] = violation_counts(policy, lo[open_], hi[open_], mask[open_], self.samples, self.generator,
-                                             chunk_points=CHUNK_POINTS)
+            counts[open_] = violation_counts(BufferedMLP(policy), lo[open_], hi[open_], mask[open_], self.samples,
+                                             self.generator, chunk_points=CHUNK_POINTS)
         return counts.numpy()
 
     def state_dict(self) -> dict[str, Any]:
