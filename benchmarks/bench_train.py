@@ -3,18 +3,21 @@
 Every trainer runs the same number of env steps with the same PPO hyper-parameters (the TrainConfig defaults: 4 envs
 x 128 steps, 4 epochs x 4 minibatches, actor and critic 64-64 ReLU), in rounds whose order alternates, so that a
 ratio compares runs measured side by side on this shared machine. A method's rate is env steps / wall time of its
-rollouts (penalties included) and updates, after one warm-up update. ``--policy CHECKPOINT`` starts every trainer from
+rollouts (penalties included) and updates, after one warm-up update; the rate per CPU second of the process (user +
+system time, single-threaded: one torch thread) is printed beside it, since on a loaded machine it varies far less
+than the wall-clock rate. ``--policy CHECKPOINT`` starts every trainer from
 a trained agent (e.g. a plain-ppo run's checkpoint.pt): the steady state of a run, where collisions are rarer than in
 the first updates from scratch. stable-baselines3 is optional (``pip install -e ".[bench]"``); without it the peer
 is skipped; it always starts from scratch.
 
-    python benchmarks/bench_train.py [--env crop_verify/FixedObstacles-v0] [--steps 20480] [--rounds 2]
+    python benchmarks/bench_train.py [--env crop_verify/FixedObstacles-v0] [--steps 20480] [--rounds 3]
                                      [--policy runs/learn/ppo_default_s0/checkpoint.pt]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -23,8 +26,15 @@ import torch
 from crop_verify.rl import METHODS, TrainConfig
 from crop_verify.rl.ppo import Trainer
 
+Rate = tuple[float, float]
+"""Env steps per second of wall time and per second of CPU time."""
 
-def time_method(env: str, method: str, steps: int, samples: int, seed: int, agent: dict | None) -> float:
+
+def _rate(steps: int, wall: float, cpu: float) -> Rate:
+    return steps / (time.perf_counter() - wall), steps / (time.process_time() - cpu)
+
+
+def time_method(env: str, method: str, steps: int, samples: int, seed: int, agent: dict | None) -> Rate:
     """Env steps/s of ``method``: ``steps`` env steps of rollouts and updates after a warm-up update."""
     config = TrainConfig(env=env, method=method, steps=10 ** 9, seed=seed, samples=samples)
     trainer = Trainer(config)
@@ -33,15 +43,15 @@ def time_method(env: str, method: str, steps: int, samples: int, seed: int, agen
     try:
         trainer.run_update()
         updates = max(1, steps // config.batch_size)
-        start = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         for _ in range(updates):
             trainer.run_update()
-        return updates * config.batch_size / (time.perf_counter() - start)
+        return _rate(updates * config.batch_size, wall, cpu)
     finally:
         trainer.close()
 
 
-def time_sb3(env: str, steps: int, seed: int) -> float | None:
+def time_sb3(env: str, steps: int, seed: int) -> Rate | None:
     """Env steps/s of stable-baselines3's PPO with the same hyper-parameters, or None when it is not installed."""
     try:
         from stable_baselines3 import PPO
@@ -58,9 +68,9 @@ def time_sb3(env: str, steps: int, seed: int) -> float | None:
                 max_grad_norm=c.max_grad_norm, seed=seed, device="cpu",
                 policy_kwargs={"net_arch": {"pi": list(c.hidden), "vf": list(c.hidden)},
                                "activation_fn": torch.nn.ReLU})
-    start = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=steps)
-    rate = model.num_timesteps / (time.perf_counter() - start)
+    rate = _rate(model.num_timesteps, wall, cpu)
     venv.close()
     return rate
 
@@ -69,7 +79,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="crop_verify/FixedObstacles-v0")
     parser.add_argument("--steps", type=int, default=20_480)
-    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--samples", type=int, default=10_000, help="m, points per property (violation methods)")
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--policy", help="start the trainers from this checkpoint.pt's agent")
@@ -78,24 +88,30 @@ def main() -> None:
     torch.set_num_threads(1)
     agent = torch.load(args.policy, weights_only=False)["agent"] if args.policy else None
     names = args.methods.split(",") + ([] if args.no_sb3 else ["sb3_ppo"])
-    rates: dict[str, list[float]] = {n: [] for n in names}
+    rates: dict[str, list[Rate]] = {n: [] for n in names}
     for r in range(args.rounds):
         for name in names if r % 2 == 0 else names[::-1]:
             rate = (time_sb3(args.env, args.steps, r) if name == "sb3_ppo"
                     else time_method(args.env, name, args.steps, args.samples, r, agent))
             if rate is not None:
                 rates[name].append(rate)
-                print(f"round {r}: {name:14s} {rate:8.0f} steps/s", flush=True)
+                print(f"round {r}: {name:14s} {rate[0]:8.0f} steps/s {rate[1]:8.0f} per CPU s  "
+                      f"load {os.getloadavg()[0]:.2f}", flush=True)
     start = f"from {args.policy}" if args.policy else "from scratch"
     print(f"\n{args.env}, {args.steps} env steps {start}, m = {args.samples}, median of {args.rounds} rounds")
-    print(f"{'method':14s} {'steps/s':>8s} {'time vs ppo':>12s}")
-    base = statistics.median(rates["ppo"]) if rates.get("ppo") else None
-    for name, values in rates.items():
-        if not values:
+    print(f"{'method':14s} {'steps/s':>8s} {'time vs ppo':>12s} {'per CPU s':>10s} {'CPU vs ppo':>11s}")
+    medians = {n: tuple(statistics.median(r[k] for r in v) for k in (0, 1)) for n, v in rates.items() if v}
+    base = medians.get("ppo")
+    for name in names:
+        if name not in medians:
             print(f"{name:14s} {'skipped (not installed)' if name == 'sb3_ppo' else 'not run'}")
             continue
-        rate = statistics.median(values)
-        print(f"{name:14s} {rate:8.0f} {base / rate if base else float('nan'):11.2f}x")
+        (wall, cpu), nan = medians[name], float("nan")
+        print(f"{name:14s} {wall:8.0f} {base[0] / wall if base else nan:11.2f}x {cpu:10.0f} "
+              f"{base[1] / cpu if base else nan:10.2f}x")
+    if base and "sb3_ppo" in medians:
+        sb3 = medians["sb3_ppo"]
+        print(f"ppo / stable-baselines3 steps/s: {base[0] / sb3[0]:.2f}x (wall), {base[1] / sb3[1]:.2f}x (CPU)")
 
 
 if __name__ == "__main__":
