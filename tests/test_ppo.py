@@ -21,6 +21,9 @@ from crop_verify.rl.ppo import (
     clip_fraction,
     explained_variance,
     gae,
+    mlp,
+    run_mlp,
+    sample_actions,
     step_info,
 )
 
@@ -108,6 +111,21 @@ def test_update_reports_the_diagnostics():
     assert row["approx_kl"] >= 0.0 and 0.0 <= row["clip_fraction"] <= 1.0
     assert row["explained_variance"] == "" or row["explained_variance"] <= 1.0
     trainer.close()
+
+
+def test_rollout_fast_paths_give_what_torch_modules_give():
+    torch.manual_seed(0)
+    actor = mlp((23, 16, 16, 6), 0.5)
+    x = torch.rand(4, 23)
+    with torch.no_grad():
+        logits = actor(x)
+        assert torch.equal(run_mlp(actor, x), logits)
+        torch.manual_seed(1)
+        dist = torch.distributions.Categorical(logits=logits)
+        expected = dist.sample()
+        torch.manual_seed(1)
+        action, logprob = sample_actions(logits)
+    assert torch.equal(action, expected) and torch.equal(logprob, dist.log_prob(expected))
 
 
 def test_step_info_takes_the_final_info_of_ended_envs():
