@@ -2,6 +2,7 @@
 
 import math
 from fractions import Fraction
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -254,3 +255,40 @@ def test_decide_boxes_agrees_with_sampling_on_many_boxes_of_mixed_sizes():
     y = torch.from_numpy(net.forward(x.reshape(-1, 23))).reshape(61, 500, 6)
     bad = violates(y, torch.from_numpy(forbidden)[:, None, :].expand(-1, 500, -1)).numpy()
     assert not bad[safe].any() and bad[violated].all()
+
+
+ACAS = Path(__file__).resolve().parents[2] / "shared" / "benchmarks" / "acasxu"
+
+
+@pytest.mark.skipif(not ACAS.is_dir(), reason="needs ../shared/benchmarks/acasxu")
+def test_margins_on_acasxu_are_below_1e9_of_the_output_scale(monkeypatch):
+    """The rounding margins on ACAS Xu N2_1 over property 3's box, measured as the change they make to the bounds
+    (intermediate layers' margins carried through included): CROWN's at most 1e-9 of the output scale (the largest
+    output magnitude on the box), IBP's at most 1e-7 of it (IBP's own widths there are about 1). The old global
+    margin was 0.18."""
+    import crop_verify.bounds as bounds
+    from crop_verify.onnx_io import load_onnx
+    from crop_verify.vnnlib import read_vnnlib
+
+    net = load_onnx(ACAS / "ACASXU_run2a_2_1_batch_2000.onnx")
+    prop = read_vnnlib(ACAS / "prop_3.vnnlib").properties[0]
+    spec, offset, _ = prop.region(5).matrices()
+    gen = torch.Generator().manual_seed(0)
+    lo = torch.rand(64, 5, generator=gen, dtype=torch.float64) * 0.9
+    hi = lo + 0.1
+
+    def bound_all():
+        bnet = BoundNet.from_network(net, np.array(prop.lower), np.array(prop.upper), spec, offset)
+        return bnet, ibp(bnet, lo, hi), crown(bnet, lo, hi)
+
+    _, ib, cr = bound_all()
+    box_lo, box_hi = np.array(prop.lower), np.array(prop.upper)
+    x = box_lo + (box_hi - box_lo) * np.random.default_rng(0).random((20_000, 5))
+    scale = float(np.abs(net.forward(x)).max())
+    monkeypatch.setattr(bounds, "gamma", lambda n: 0.0)
+    monkeypatch.setattr(bounds, "UNIT", 0.0)
+    _, ib0, cr0 = bound_all()
+    for with_margin, without, share in ((ib, ib0, 1e-7), (cr, cr0, 1e-9)):
+        change = max(float((without.lower - with_margin.lower).max()), float((with_margin.upper - without.upper).max()))
+        assert 0 <= change <= share * scale
+    assert float((cr0.lower - cr.lower).max()) > 0  # the margins are there
