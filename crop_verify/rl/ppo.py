@@ -140,7 +140,7 @@ class Trainer:
             raise ConfigError(f"crop_psi_inputs {list(c.crop_psi_inputs)} out of range for {self.obs_size} inputs")
         self.agent = Agent(self.obs_size, self.num_actions, c.hidden, cost_critic=c.method == CONSTRAINED_METHOD)
         self.parameters = list(self.agent.parameters())  # listed once: walking the modules costs per minibatch
-        # foreach: one kernel per step for all tensors (torch's default only on GPUs); the same values
+        # foreach: all tensors updated by a few batched calls, not small ops per tensor (torch's default only on GPUs)
         self.optimizer = torch.optim.Adam(self.parameters, lr=c.learning_rate, eps=1e-5, foreach=True)
         rule = CropRule(tuple(obs_space.low.tolist()), tuple(obs_space.high.tolist()), c.crop_eps, c.crop_beta,
                         tuple(c.crop_psi), tuple(c.crop_psi_inputs), c.crop_match)
