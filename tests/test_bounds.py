@@ -59,6 +59,7 @@ def test_ibp_and_crown_enclose_sampled_outputs(hidden, inputs, outputs, seed, sc
         h = h.clamp(min=0)
 
 
+@pytest.mark.slow
 def test_crown_is_much_tighter_than_ibp_on_a_wide_network():
     net = random_network([23, 64, 64, 6], seed=3)
     bnet = BoundNet.from_network(net, np.zeros(23), np.ones(23), np.eye(6)[:5] - np.eye(6)[1:])
@@ -206,6 +207,7 @@ def test_every_registered_bound_rule_is_implemented_and_declares_what_it_returns
         assert isinstance(b, LinearBounds) == rule.linear and rule.chunk > 0
 
 
+@pytest.mark.slow
 @settings(max_examples=60, deadline=None)
 @given(st.sampled_from(["tanh", "sigmoid"]), st.floats(-8, 8), st.floats(0, 8))
 def test_smooth_relaxations_are_valid(kind, lo, width):
@@ -237,6 +239,7 @@ def test_bounds_enclose_networks_with_smooth_activations(activations, seed):
     assert (cr.upper - cr.lower).mean() <= (ib.upper - ib.lower).mean() + tol
 
 
+@pytest.mark.slow
 def test_decide_boxes_agrees_with_sampling_on_many_boxes_of_mixed_sizes():
     """decide_boxes on 61 boxes of a 23-64-64-6 network (the shape of a CROP rollout; it once failed on a
     non-contiguous view): a box called safe or violated has every sampled point so."""
@@ -261,6 +264,7 @@ ACAS = Path(__file__).resolve().parents[2] / "shared" / "benchmarks" / "acasxu"
 
 
 @pytest.mark.skipif(not ACAS.is_dir(), reason="needs ../shared/benchmarks/acasxu")
+@pytest.mark.slow
 def test_margins_on_acasxu_are_below_1e9_of_the_output_scale(monkeypatch):
     """The rounding margins on ACAS Xu N2_1 over property 3's box, measured as the change they make to the bounds
     (intermediate layers' margins carried through included): CROWN's at most 1e-9 of the output scale (the largest

@@ -107,6 +107,7 @@ def test_crop_violation_snapshots_a_property_before_and_after_a_merge():
     assert out[1, 0] == pytest.approx(0.4 / 0.61, abs=0.04)
 
 
+@pytest.mark.slow
 def test_bound_decisions_agree_with_sampling():
     torch.manual_seed(0)
     net = mlp((N, 32, 32, A), 1.0)
@@ -121,6 +122,7 @@ def test_bound_decisions_agree_with_sampling():
     assert (counts[safe] == 0).all() and (counts[violated] == 500).all()
 
 
+@pytest.mark.slow
 def test_lagrange_rises_above_the_limit_falls_below_and_stays_non_negative():
     lag = Lagrange(init=0.001, lr=0.1, limit=5.0)
     lag.update(15.0)
