@@ -158,7 +158,8 @@ def evaluate_policy(policy_path: str | Path, env_id: str, episodes: int = EPISOD
     finally:
         env.close()
     ci95: dict[str, tuple[float, float]] = {f"{k}_rate": wilson_interval(int(sum(per[k])), episodes) for k in RATES}
-    ci95.update({f"mean_{k}": mean_ci(per[k]) for k in MEANS})
+    # counts, lengths and shares cannot have a negative mean; returns can
+    ci95.update({f"mean_{k}": mean_ci(per[k], floor=-math.inf if k == "return" else 0.0) for k in MEANS})
     ci95["mean_cost"] = ci95["mean_contact_steps"]
     out: dict[str, Any] = {
         "format": EVALUATION_FORMAT, "version": DOCUMENT_VERSION,

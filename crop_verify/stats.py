@@ -98,8 +98,9 @@ def bootstrap_diff_ci(a: Sequence[float], b: Sequence[float], resamples: int = 1
     return float(low), float(high)
 
 
-def mean_ci(values: Sequence[float], level: float = 0.95) -> tuple[float, float]:
-    """Student's t interval of the mean of ``values`` (the mean twice for fewer than two values or no spread)."""
+def mean_ci(values: Sequence[float], level: float = 0.95, floor: float = -math.inf) -> tuple[float, float]:
+    """Student's t interval of the mean of ``values`` (the mean twice for fewer than two values or no spread),
+    clipped below at ``floor`` (0 for counts, whose mean cannot be negative)."""
     x = np.asarray(values, dtype=np.float64)
     m = float(x.mean()) if x.size else math.nan
     sd = float(x.std(ddof=1)) if x.size > 1 else 0.0
@@ -110,4 +111,4 @@ def mean_ci(values: Sequence[float], level: float = 0.95) -> tuple[float, float]
         mid = (lo + hi) / 2
         lo, hi = (mid, hi) if t_two_sided_p(mid, x.size - 1) > 1 - level else (lo, mid)
     half = hi * sd / math.sqrt(x.size)
-    return m - half, m + half
+    return max(m - half, floor), m + half

@@ -56,3 +56,12 @@ def test_mean_std():
     assert mean_std([1.0, 3.0]) == (2.0, pytest.approx(math.sqrt(2)))
     assert mean_std([4.0]) == (4.0, 0.0)
     assert all(math.isnan(v) for v in mean_std([]))
+
+
+def test_mean_ci_of_counts_is_clipped_at_zero():
+    from crop_verify.stats import mean_ci
+
+    lo, hi = mean_ci([0.0, 0.0, 1.0])
+    assert lo < 0 < hi
+    clipped = mean_ci([0.0, 0.0, 1.0], floor=0.0)
+    assert clipped == (0.0, hi)
