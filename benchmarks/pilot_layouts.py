@@ -46,24 +46,3 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
-
-
-def planner_steps(env_id: str, episodes: int, seed: int, cell: float = 0.05) -> np.ndarray:
-    """Env steps a robot needs on the grid planner's path at full speed (0.22 m/s), plus turning on the spot to the
-    path's first heading (2.84 rad/s): a lower bound on any policy's episode length; the success ceiling under a
-    time limit is the share of episodes within it."""
-    env = gym.make(env_id)
-    out = []
-    for k in range(episodes):
-        env.reset(seed=seed + k)
-        u = env.unwrapped
-        dist = geodesic_distances(u.layout, u.goal, cell=cell)
-        x, y = u.robot.position
-        i, j = min(int(y / cell), dist.shape[0] - 1), min(int(x / cell), dist.shape[1] - 1)
-        window = dist[max(i - 2, 0):i + 3, max(j - 2, 0):j + 3]
-        a, b = np.unravel_index(np.argmin(window), window.shape)
-        heading = math.atan2(a - min(i, 2), b - min(j, 2))
-        turn = abs((heading - u.robot.angle + math.pi) % (2 * math.pi) - math.pi)
-        out.append(math.ceil(max(dist[i, j] - 0.2, 0.0) / 0.022 + turn / 0.284))
-    env.close()
-    return np.array(out)
