@@ -239,9 +239,9 @@ def test_refuses_a_runs_dir_of_another_config(tmp_path, fakes):
         run(_config(methods=["ppo_crop"], seeds=[0], steps=200), tmp_path / "runs")
 
 
-@pytest.mark.slow
-def test_sigterm_stops_the_children_and_the_run_resumes(tmp_path, fakes, monkeypatch):
-    run, logged = fakes
+def _runner_with_a_slow_trainer(tmp_path: Path) -> tuple[subprocess.Popen, int]:
+    """A runner process (one ppo_crop run, the fake trainer of ``fakes``, kept busy) and its trainer's pid, once the
+    trainer has started."""
     trainer, post = tmp_path / "fake_train.py", tmp_path / "fake_post.py"
     pid_file = tmp_path / "trainer.pid"
     script = (f"import sys; from crop_verify.experiment import config_from_dict, run_experiment\n"
@@ -256,6 +256,13 @@ def test_sigterm_stops_the_children_and_the_run_resumes(tmp_path, fakes, monkeyp
         assert time.monotonic() < deadline and runner.poll() is None
         time.sleep(0.05)
     child = int(pid_file.read_text())
+    return runner, child
+
+
+@pytest.mark.slow
+def test_sigterm_stops_the_children_and_the_run_resumes(tmp_path, fakes, monkeypatch):
+    run, logged = fakes
+    runner, child = _runner_with_a_slow_trainer(tmp_path)
     runner.send_signal(signal.SIGTERM)
     assert runner.wait(timeout=30) != 0
     with pytest.raises(ProcessLookupError):
@@ -421,20 +428,7 @@ def _alive(pid: int) -> bool:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the parent-death signal is Linux's prctl")
 def test_a_sigkilled_runner_takes_its_trainers_with_it(tmp_path, fakes):
     run, logged = fakes
-    trainer, post = tmp_path / "fake_train.py", tmp_path / "fake_post.py"
-    pid_file = tmp_path / "trainer.pid"
-    script = (f"import sys; from crop_verify.experiment import config_from_dict, run_experiment\n"
-              f"config = config_from_dict({{'name': 't', 'methods': ['ppo_crop'], "
-              f"'envs': ['crop_verify/FixedObstacles-v0'], 'seeds': [0], 'steps': 100}})\n"
-              f"run_experiment(config, {str(tmp_path / 'runs')!r}, progress=False, "
-              f"train_command=[sys.executable, {str(trainer)!r}], post_command=[sys.executable, {str(post)!r}])\n")
-    runner = subprocess.Popen([sys.executable, "-c", script], cwd=REPO,
-                              env={**os.environ, "FAKE_SLOW": str(pid_file)})
-    deadline = time.monotonic() + 30
-    while not pid_file.exists() or not pid_file.read_text():
-        assert time.monotonic() < deadline and runner.poll() is None
-        time.sleep(0.05)
-    child = int(pid_file.read_text())
+    runner, child = _runner_with_a_slow_trainer(tmp_path)
     assert os.getpgid(child) == child != os.getpgid(runner.pid)  # the trainer leads its own process group
     runner.kill()
     runner.wait(timeout=30)
