@@ -177,11 +177,12 @@ def test_report_files(report):
 def test_claims_are_computed(report, runs):
     text = report.read_text()
     section = text.split("## Does the paper reproduce?")[1]
-    assert "FixedObstacles: PPO_CROP reaches the highest success rate at convergence (Sec. IV-C, Fig. 4): ahead of " \
-        "every" in section
+    assert "FixedObstacles: PPO_CROP reaches the highest success rate at convergence (Sec. IV-C, Fig. 4; testable " \
+        "here: yes): ahead of every" in section
     assert "FixedObstacles: LPPO satisfies its cost limit" in section
     rows = list(csv.DictReader((report.parent / "tables/claims.csv").open()))
     verdicts = {r["claim"]: r["verdict"] for r in rows}
+    assert all(r["testable here"] == "yes" or r["testable here"].startswith("no: ") for r in rows)
     assert verdicts["FixedObstacles: PPO_CROP has the lowest certified violation (SUM)"] == "reproduces"
     assert verdicts["FixedObstacles: LPPO has the fewest successes"] == "reproduces"
     assert verdicts["FixedObstacles: PPO_CROP uses more properties for the violation than PPO_violation"] == \
@@ -319,3 +320,27 @@ def test_a_further_property_set_gets_its_own_table_one(tmp_path):
     assert "### Table I (FixedObstacles)" in text and "### Table I (FixedObstacles, prior_work)" in text
     assert "Certified violation (%) of each property of `prior_work`" in text
     assert (tmp_path / "out/tables/table1_FixedObstacles_prior_work.csv").is_file()
+
+
+
+def test_testability_is_computed_from_the_runs(tmp_path):
+    """A success claim is not testable when every method is at the ceiling; a cost limit that no method's cost
+    reaches never binds; PPO_violation with no property ever used cannot be compared on properties."""
+    from crop_verify.report.claims import limit_testable, properties_testable, success_testable
+    from crop_verify.report.runs import RunRecord
+
+    def record(method: str, seed: int, success: float, cost: float, used: float) -> RunRecord:
+        series = np.full(20, 1.0)
+        return RunRecord(method, FIXED, seed, tmp_path, True, {"success_rate": series * success,
+                                                                "mean_episode_cost": series * cost,
+                                                                "properties_used": series * used})
+
+    methods = ("ppo_cost", "ppo_violation", "lppo")
+    at_ceiling = [record(m, s, 0.99, 3.0, 0.0) for m in methods for s in range(3)]
+    assert success_testable(at_ceiling, FIXED, methods, "success_rate", 0.1).startswith("no: every method")
+    assert limit_testable(at_ceiling, FIXED, methods, 12.0, 0.1).startswith("no: the limit 12")
+    assert properties_testable(at_ceiling, FIXED).startswith("no: PPO_violation")
+    spread = [record(m, s, 0.5 + 0.1 * k, 20.0, 2.0) for k, m in enumerate(methods) for s in range(3)]
+    assert success_testable(spread, FIXED, methods, "success_rate", 0.1) == "yes"
+    assert limit_testable(spread, FIXED, methods, 12.0, 0.1) == "yes"
+    assert properties_testable(spread, FIXED) == "yes"

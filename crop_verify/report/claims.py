@@ -26,12 +26,48 @@ from crop_verify.stats import mean_std, t_two_sided_p, welch_test
 
 @dataclass(frozen=True)
 class Claim:
-    """A claim of the paper, where it is made, and the computed verdict with its evidence."""
+    """A claim of the paper, where it is made, the computed verdict with its evidence, and whether our setup can
+    test it at all (``testable``: "yes", or "no: why", computed from the runs)."""
 
     where: str
     claim: str
     verdict: str
     evidence: str
+    testable: str = "yes"
+
+
+SUCCESS_CEILING = 0.95  # a success claim cannot separate methods that all succeed at least this often
+
+Testability = Callable[[], str]
+
+
+def success_testable(runs: Sequence[RunRecord], env: str, methods: Sequence[str], metric: str, fraction: float
+                     ) -> str:
+    """"no" when every method's mean success is at the ceiling, so "the highest success" cannot be told apart."""
+    values = [np.mean(v) for v in _means(runs, env, methods, metric, fraction).values() if v]
+    if values and min(values) >= SUCCESS_CEILING:
+        return f"no: every method succeeds in at least {fmt(float(min(values)))} of episodes (ceiling " \
+               f"{SUCCESS_CEILING})"
+    return "yes"
+
+
+def limit_testable(runs: Sequence[RunRecord], env: str, methods: Sequence[str], limit: float | None,
+                   fraction: float) -> str:
+    """"no" when the cost limit is above every unconstrained method's cost: it never binds."""
+    others = [m for m in methods if m != CONSTRAINED_METHOD]
+    costs = [np.mean(v) for v in _means(runs, env, others, "mean_episode_cost", fraction).values() if v]
+    if limit is not None and costs and max(costs) <= limit:
+        return f"no: the limit {fmt(limit)} is above every other method's cost (at most {fmt(float(max(costs)))})," \
+               f" so it never binds"
+    return "yes"
+
+
+def properties_testable(runs: Sequence[RunRecord], env: str) -> str:
+    """"no" when PPO_violation never used a hard-coded property: its states are never in their boxes."""
+    used = _mean_used(select(runs, env, "ppo_violation"))
+    if used and max(used) == 0:
+        return "no: PPO_violation's hard-coded properties were never reached in training (0 used)"
+    return "yes"
 
 
 def _means(runs: Sequence[RunRecord], env: str, methods: Sequence[str], metric: str, fraction: float
@@ -147,40 +183,53 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
     fixed = next((e for e in envs if short_env(e) == short_env(FIXED_ENV)), FIXED_ENV)
     dynamic = next((e for e in envs if short_env(e) == short_env(DYNAMIC_ENV)), DYNAMIC_ENV)
     f_name, d_name = short_env(fixed), short_env(dynamic)
-    checks: list[tuple[str, str, Callable[[], tuple[str, str]]]] = []
+    checks: list[tuple[str, str, Callable[[], tuple[str, str]], Testability]] = []
 
-    def add(where: str, text: str, check: Callable[[], tuple[str, str]], env: str) -> None:
+    def add(where: str, text: str, check: Callable[[], tuple[str, str]], env: str,
+            testable: Testability = lambda: "yes") -> None:
         if env in envs:
-            checks.append((where, text, check))
+            checks.append((where, text, check, testable))
+
+    def success(env: str, metric: str) -> Testability:
+        return lambda: success_testable(runs, env, methods, metric, fraction)
 
     for metric, text in (("success_rate", "the highest success rate"), ("mean_episode_cost", "the lowest cost"),
                          ("mean_violation", "the lowest violation")):
         add("Sec. IV-C, Fig. 4", f"{f_name}: PPO_CROP reaches {text} at convergence",
-            lambda m=metric: claim_best(runs, fixed, methods, m, fraction), fixed)
+            lambda m=metric: claim_best(runs, fixed, methods, m, fraction), fixed,
+            success(fixed, metric) if metric == "success_rate" else lambda: "yes")
     for metric, text in (("success_rate", "success rate is"), ("mean_episode_cost", "cost is")):
         add("Sec. IV-C, Fig. 4", f"{d_name}: PPO_CROP's {text} better than or comparable to the baselines'",
-            lambda m=metric: claim_best(runs, dynamic, methods, m, fraction, comparable=True), dynamic)
+            lambda m=metric: claim_best(runs, dynamic, methods, m, fraction, comparable=True), dynamic,
+            success(dynamic, metric) if metric == "success_rate" else lambda: "yes")
     add("Sec. IV-C, Fig. 4", f"{d_name}: PPO_CROP has the lowest violation at convergence",
         lambda: claim_best(runs, dynamic, methods, "mean_violation", fraction), dynamic)
     for env in envs:
         name = short_env(env)
         if CONSTRAINED_METHOD in methods:
             add("Sec. IV-C", f"{name}: LPPO satisfies its cost limit",
-                lambda e=env: claim_cost_limit(runs, e, cost_limits.get(e), fraction), env)
+                lambda e=env: claim_cost_limit(runs, e, cost_limits.get(e), fraction), env,
+                lambda e=env: limit_testable(runs, e, methods, cost_limits.get(e), fraction))
             add("Sec. IV-C", f"{name}: LPPO has the fewest successes",
-                lambda e=env: claim_fewest_successes(runs, e, methods, fraction), env)
+                lambda e=env: claim_fewest_successes(runs, e, methods, fraction), env, success(env, "success_rate"))
         add("Table I, Sec. IV-E", f"{name}: PPO_CROP has the lowest certified violation (SUM)",
             lambda e=env: claim_best(runs, e, methods, "certified_sum", fraction), env)
         for metric, text in (("eval_success_rate", "the highest success rate"), ("mean_cost", "the lowest cost"),
                              ("mean_episode_violation", "the lowest violation")):
             add("Table II, Sec. IV-D", f"trained on {name}: PPO_CROP has {text} on the evaluation env",
-                lambda e=env, m=metric: claim_best(runs, e, methods, m, fraction), env)
+                lambda e=env, m=metric: claim_best(runs, e, methods, m, fraction), env,
+                success(env, metric) if metric == "eval_success_rate" else lambda: "yes")
         if "ppo_violation" in methods:
             add("Fig. 5, Sec. IV-B", f"{name}: PPO_CROP uses more properties for the violation than PPO_violation",
-                lambda e=env: claim_more_properties(runs, e), env)
+                lambda e=env: claim_more_properties(runs, e), env, lambda e=env: properties_testable(runs, e))
         add("Fig. 5, Sec. IV-B", f"{name}: PPO_CROP's number of properties used increases by the end of training",
             lambda e=env: claim_increasing(runs, e), env)
-    return [Claim(where, text, *check()) for where, text, check in checks]
+    out = []
+    for where, text, check, testable in checks:
+        verdict, evidence = check()
+        out.append(Claim(where, text, verdict, evidence,
+                         "no: the runs lack the data" if verdict == "not testable" else testable()))
+    return out
 
 
 def claims_section(ctx: Context) -> list[str]:
@@ -189,10 +238,12 @@ def claims_section(ctx: Context) -> list[str]:
     table = Table("claims", "Does the paper reproduce?",
                   f"Each claim of the paper checked against these runs. reproduces: holds (at p < {ALPHA} where it "
                   "compares methods); direction only: holds in the means but not significantly; does not "
-                  "reproduce: fails in the means or significantly; not testable: the runs lack the data.",
-                  ("where", "claim", "verdict", "evidence"),
-                  tuple((c.where, c.claim, c.verdict, c.evidence) for c in verdicts),
-                  latex_columns="p{2.2cm}p{4.5cm}p{2cm}p{8cm}")
+                  "reproduce: fails in the means or significantly; not testable: the runs lack the data. testable "
+                  "here: whether our setup can separate the methods on this claim at all (e.g. not when every "
+                  "method is at the success ceiling, or a cost limit never binds), and why not.",
+                  ("where", "claim", "verdict", "testable here", "evidence"),
+                  tuple((c.where, c.claim, c.verdict, c.testable, c.evidence) for c in verdicts),
+                  latex_columns="p{2cm}p{4cm}p{1.8cm}p{3cm}p{6.5cm}")
     ctx.write(table)
     counts = {v: sum(c.verdict == v for c in verdicts)
               for v in ("reproduces", "direction only", "does not reproduce", "not testable")}
@@ -202,5 +253,5 @@ def claims_section(ctx: Context) -> list[str]:
         chosen = [c for c in verdicts if c.verdict == verdict]
         if chosen:
             lines += [f"**{verdict.capitalize()}:**", ""]
-            lines += [f"- {c.claim} ({c.where}): {c.evidence}" for c in chosen] + [""]
+            lines += [f"- {c.claim} ({c.where}; testable here: {c.testable}): {c.evidence}" for c in chosen] + [""]
     return lines + [f"*{table.caption}* ([CSV](tables/claims.csv), [LaTeX](tables/claims.tex))", ""]
