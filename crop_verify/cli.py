@@ -271,12 +271,15 @@ def experiment(config_path: Path, jobs: int | None, runs_dir: Path | None, backe
               help="Updates in the trailing mean of the training curves.")
 @click.option("--fraction", type=click.FloatRange(0, 1, min_open=True), default=0.1, show_default=True,
               help="Share of the last updates averaged for 'at convergence'.")
-def report(runs_dir: Path, out_dir: Path, window: int, fraction: float) -> None:
+@click.option("--sweep", "sweep_dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
+              help="Pilot training runs of the penalty coefficients, reported with the rule's picks.")
+def report(runs_dir: Path, out_dir: Path, window: int, fraction: float, sweep_dir: Path | None) -> None:
     """The paper's tables and figures, checks and claims, from the runs in RUNS_DIR (docs/experiments.md)."""
     from crop_verify.report import build_report
 
-    command = f"crop-verify report {runs_dir} --out {out_dir} --window {window} --fraction {fraction}"
-    click.echo(build_report(runs_dir, out_dir, command, window, fraction))
+    command = (f"crop-verify report {runs_dir} --out {out_dir} --window {window} --fraction {fraction}"
+               + (f" --sweep {sweep_dir}" if sweep_dir else ""))
+    click.echo(build_report(runs_dir, out_dir, command, window, fraction, sweep_dir=sweep_dir))
 
 
 @cli.group()

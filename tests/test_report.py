@@ -344,3 +344,54 @@ def test_testability_is_computed_from_the_runs(tmp_path):
     assert success_testable(spread, FIXED, methods, "success_rate", 0.1) == "yes"
     assert limit_testable(spread, FIXED, methods, 12.0, 0.1) == "yes"
     assert properties_testable(spread, FIXED) == "yes"
+
+
+def make_sweep(root: Path, cells: dict[tuple[str, float], tuple[float, float]]) -> Path:
+    """Synthetic pilot runs: ``cells[(method, coefficient)] = (final success, final cost)``; NaN: the reference."""
+    for i, ((method, coef), (success, cost)) in enumerate(cells.items()):
+        d = root / f"run{i}"
+        d.mkdir(parents=True)
+        options = {"method": method, "env": FIXED, "seed": 101, "cost_coef": 1.0, "violation_coef": 1.0}
+        if method == "ppo_cost":
+            options["cost_coef"] = coef
+        elif method != "ppo":
+            options["violation_coef"] = coef
+        atomic_write_json(d / "config.json", {"format": "crop-verify/train-config", "version": 1, **options})
+        with (d / "metrics.csv").open("w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(("update", "env_steps", "success_rate", "mean_episode_cost", "mean_violation"))
+            writer.writerows([(u, 512 * u, success * u / 20, cost, "") for u in range(1, 21)])
+        (d / "done").write_text("")
+    return root
+
+
+def test_sweep_section_picks_by_the_rule(tmp_path):
+    from crop_verify.report.sweep import load_sweep, picks
+
+    sweep = make_sweep(tmp_path / "sweep", {
+        ("ppo", math.nan): (0.8, 19.0),
+        ("ppo_cost", 0.3): (0.7, 7.0), ("ppo_cost", 1.0): (0.5, 4.0), ("ppo_cost", 3.0): (0.2, 3.0),
+        ("ppo_crop", 0.3): (0.8, 9.0), ("ppo_crop", 1.0): (0.66, 6.0), ("ppo_crop", 3.0): (0.3, 10.0)})
+    runs = load_sweep(sweep)
+    assert [(s.method, s.coefficient) for s in runs][1:4] == [("ppo_cost", 0.3), ("ppo_cost", 1.0), ("ppo_cost", 3.0)]
+    # the last 10 % of 20 updates are the last 2: success * (19.5 / 20); the floor is 0.75 * 0.78
+    assert picks(runs, 0.1) == {(FIXED, "ppo_cost"): 0.3, (FIXED, "ppo_crop"): 1.0}
+    out = tmp_path / "report"
+    text = build_report(make_runs(tmp_path / "runs", seeds=2, updates=10), out, sweep_dir=sweep).read_text()
+    assert "## Penalty coefficients" in text and (out / "figures" / "sweep.png").stat().st_size > 0
+    rows = (out / "tables" / "sweep.csv").read_text().splitlines()
+    assert sum(row.endswith(",yes") for row in rows) == 2
+
+
+def test_sweep_without_the_coefficient_is_refused(tmp_path):
+    from crop_verify.report.sweep import load_sweep
+
+    d = tmp_path / "sweep" / "bad"
+    d.mkdir(parents=True)
+    atomic_write_json(d / "config.json", {"method": "ppo_cost", "env": FIXED, "seed": 1})
+    (d / "metrics.csv").write_text("update\n1\n")
+    (d / "done").write_text("")
+    with pytest.raises(ReportError, match="coefficient"):
+        load_sweep(tmp_path / "sweep")
+    with pytest.raises(ReportError, match="no such sweep directory"):
+        load_sweep(tmp_path / "missing")

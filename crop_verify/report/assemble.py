@@ -25,6 +25,7 @@ from crop_verify.report.compare import comparison_section, consistency_section
 from crop_verify.report.context import Context, ReportError, Section
 from crop_verify.report.curves import fig4_section, fig5_section
 from crop_verify.report.runs import RunRecord, _ordered, complete, load_runs, select, short_env
+from crop_verify.report.sweep import sweep_section
 from crop_verify.report.table import Cell, Stat, Table, fmt
 from crop_verify.report.tables import paper_section, table_i_section, table_ii_section
 
@@ -117,18 +118,20 @@ def timing_section(ctx: Context) -> list[str]:
 
 
 SECTIONS: tuple[Section, ...] = (header_section, protocol_section, runs_section, table_i_section, table_ii_section,
-                                 fig4_section, fig5_section, consistency_section, comparison_section, timing_section,
-                                 claims_section, paper_section)
+                                 fig4_section, fig5_section, consistency_section, comparison_section, sweep_section,
+                                 timing_section, claims_section, paper_section)
 """The report's sections, in order."""
 
 
 def build_report(runs_dir: str | Path, out_dir: str | Path, command: str = "", window: int = 5,
-                 fraction: float = 0.1, seed: int = 0, sections: Sequence[Section] = SECTIONS) -> Path:
+                 fraction: float = 0.1, seed: int = 0, sections: Sequence[Section] = SECTIONS,
+                 sweep_dir: str | Path | None = None) -> Path:
     """Write the report of the runs under ``runs_dir`` into ``out_dir``; returns the path of ``report.md``.
 
     ``window``: updates in the trailing mean of the curves; ``fraction``: the share of last updates averaged for
     "at convergence"; ``seed``: the bootstrap's seed; ``command``: the report command, quoted in the report;
-    ``sections``: the parts of the report, in order.
+    ``sections``: the parts of the report, in order; ``sweep_dir``: pilot runs of the penalty coefficients
+    (``crop_verify.report.sweep``), reported in their own section.
     """
     runs_dir, out = Path(runs_dir), Path(out_dir)
     found = load_runs(runs_dir)
@@ -142,7 +145,8 @@ def build_report(runs_dir: str | Path, out_dir: str | Path, command: str = "", w
         config, experiment_command = None, ""
     ctx = Context(runs_dir, out, tuple(found), tuple(complete(found)),
                   tuple(_ordered([r.env for r in found], ENVS)), tuple(_ordered([r.method for r in found], METHODS)),
-                  config, experiment_command, command, window, fraction, seed, _derived_limits(runs_dir))
+                  config, experiment_command, command, window, fraction, seed, _derived_limits(runs_dir),
+                  Path(sweep_dir) if sweep_dir is not None else None)
     lines = [line for section in sections for line in section(ctx)]
     path = out / "report.md"
     atomic_write_text(path, "\n".join(lines).rstrip() + "\n")

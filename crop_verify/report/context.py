@@ -33,6 +33,8 @@ class Context:
     seed: int
     derived_limits: Mapping[str, float]
     """LPPO's cost limits the runner derived from the penalty-based runs (``cost_limits.json``), by env."""
+    sweep_dir: Path | None = None
+    """A dir of pilot training runs of the penalty coefficients (the "Penalty coefficients" section), if any."""
 
     @property
     def cost_limits(self) -> dict[str, float]:
