@@ -31,6 +31,7 @@ from crop_verify.report import (
     table_verification,
 )
 from crop_verify.report.assemble import header_section
+from crop_verify.report.sweep import sweep_section
 from crop_verify.results import results_document
 
 REPO = Path(__file__).resolve().parent.parent
@@ -366,7 +367,7 @@ def make_sweep(root: Path, cells: dict[tuple[str, float], tuple[float, float]]) 
 
 
 def test_sweep_section_picks_by_the_rule(tmp_path):
-    from crop_verify.report.sweep import load_sweep, picks
+    from crop_verify.report.sweep import load_sweep, picks, table_sweep
 
     sweep = make_sweep(tmp_path / "sweep", {
         ("ppo", math.nan): (0.8, 19.0),
@@ -376,11 +377,22 @@ def test_sweep_section_picks_by_the_rule(tmp_path):
     assert [(s.method, s.coefficient) for s in runs][1:4] == [("ppo_cost", 0.3), ("ppo_cost", 1.0), ("ppo_cost", 3.0)]
     # the last 10 % of 20 updates are the last 2: success * (19.5 / 20); the floor is 0.75 * 0.78
     assert picks(runs, 0.1) == {(FIXED, "ppo_cost"): 0.3, (FIXED, "ppo_crop"): 1.0}
+    rows = table_sweep(runs, 0.1).rows
+    assert [row[2] for row in rows if row[-1] == "yes"] == ["cost_coef 0.3", "violation_coef 1"]
+    without_reference = [s for s in runs if s.method != "ppo"]
+    assert picks(without_reference, 0.1) == {}
+
+
+@pytest.mark.slow
+def test_sweep_section_in_the_report(tmp_path):
+    sweep = make_sweep(tmp_path / "sweep", {("ppo", math.nan): (0.8, 19.0), ("ppo_cost", 0.3): (0.7, 7.0),
+                                            ("ppo_cost", 3.0): (0.2, 3.0)})
     out = tmp_path / "report"
-    text = build_report(make_runs(tmp_path / "runs", seeds=2, updates=10), out, sweep_dir=sweep).read_text()
+    runs = make_runs(tmp_path / "runs", seeds=1, updates=10, envs=(FIXED,), methods=("ppo_cost",))
+    text = build_report(runs, out, sections=(sweep_section,), sweep_dir=sweep).read_text()
     assert "## Penalty coefficients" in text and (out / "figures" / "sweep.png").stat().st_size > 0
-    rows = (out / "tables" / "sweep.csv").read_text().splitlines()
-    assert sum(row.endswith(",yes") for row in rows) == 2
+    assert sum(row.endswith(",yes") for row in (out / "tables" / "sweep.csv").read_text().splitlines()) == 1
+    assert build_report(runs, out, sections=(sweep_section,)).read_text().strip() == ""
 
 
 def test_sweep_without_the_coefficient_is_refused(tmp_path):
