@@ -211,7 +211,9 @@ def test_comparisons_welch_bootstrap_and_holm(runs):
     comps = comparisons(load_runs(runs), [FIXED], METHODS, 0.1)
     # ppo_violation's training violation is on other properties: not compared; these evaluation files have no
     # collisions or stuck share, so those two metrics are skipped
-    assert len(comps) == 8 * 3 - 1
+    assert len(comps) == 9 * 3 - 1
+    sampled = next(c for c in comps if c.metric == "sampled_sum" and c.baseline == "ppo_cost")
+    assert sampled.diff == pytest.approx(8 * (0.1 - 0.5), abs=0.4) and sampled.better
     assert not any(c.metric == "mean_violation" and c.baseline == "ppo_violation" for c in comps)
     summed = next(c for c in comps if c.metric == "certified_sum" and c.baseline == "ppo_cost")
     assert summed.diff == pytest.approx(8 * (0.1 - 0.5), abs=0.4) and summed.better and summed.p < 1e-4
@@ -345,6 +347,31 @@ def test_testability_is_computed_from_the_runs(tmp_path):
     assert success_testable(spread, FIXED, methods, "success_rate", 0.1) == "yes"
     assert limit_testable(spread, FIXED, methods, 12.0, 0.1) == "yes"
     assert properties_testable(spread, FIXED) == "yes"
+
+
+def test_certified_sum_is_untestable_when_its_intervals_are_wider_than_the_spread(tmp_path):
+    """Certified SUMs [0, 100] per property cannot rank methods whose midpoints differ by a few pp; the sampled
+    table still does."""
+    from crop_verify.report.claims import certified_testable
+    from crop_verify.report.runs import RunRecord
+    from crop_verify.report.tables import table_sampled
+
+    def record(method: str, seed: int, lower: float, upper: float, sampled: float) -> RunRecord:
+        rows = [{"name": f"P{i}", "violation_lower_pct": lower, "violation_upper_pct": upper,
+                 "violation_pct": (lower + upper) / 2, "sampled_violation_pct": sampled, "samples": 1000}
+                for i in range(2)]
+        return RunRecord(method, FIXED, seed, tmp_path, True, verification={"results": rows})
+
+    wide = [record(m, s, 0.0, 100.0 - k, 40.0 + 10 * k) for k, m in enumerate(("ppo_cost", "ppo_crop"))
+            for s in range(2)]
+    assert certified_testable(wide, FIXED, ("ppo_cost", "ppo_crop")).startswith("no: the certified SUM intervals")
+    narrow = [record(m, s, 10.0 * k, 10.0 * k + 0.5, 10.0 * k) for k, m in enumerate(("ppo_cost", "ppo_crop"))
+              for s in range(2)]
+    assert certified_testable(narrow, FIXED, ("ppo_cost", "ppo_crop")) == "yes"
+    table = table_sampled(wide, FIXED, ("ppo_cost", "ppo_crop"))
+    assert [row[0] for row in table.rows] == ["P0", "P1", "SUM"]
+    assert table.rows[-1][1].values == (80.0, 80.0) and table.rows[-1][2].values == (100.0, 100.0)
+    assert "1,000 uniform points" in table.caption
 
 
 def make_sweep(root: Path, cells: dict[tuple[str, float], tuple[float, float]]) -> Path:

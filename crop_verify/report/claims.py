@@ -19,6 +19,7 @@ from crop_verify.report.runs import (
     metric_values,
     select,
     short_env,
+    verification_values,
 )
 from crop_verify.report.table import Table, fmt
 from crop_verify.stats import mean_std, t_two_sided_p, welch_test
@@ -67,6 +68,18 @@ def properties_testable(runs: Sequence[RunRecord], env: str) -> str:
     used = _mean_used(select(runs, env, "ppo_violation"))
     if used and max(used) == 0:
         return "no: PPO_violation's hard-coded properties were never reached in training (0 used)"
+    return "yes"
+
+
+def certified_testable(runs: Sequence[RunRecord], env: str, methods: Sequence[str]) -> str:
+    """"no" when the certified SUM intervals are wider, on average, than the spread of the methods' midpoints: the
+    verification bounded the violation, but too loosely to rank the methods."""
+    widths = [w for m in methods for w in verification_values(select(runs, env, m), None)[1]]
+    mids = [np.mean(v) for v in (verification_values(select(runs, env, m), None)[0] for m in methods) if v]
+    if widths and len(mids) > 1 and np.mean(widths) > max(mids) - min(mids):
+        return (f"no: the certified SUM intervals are {fmt(float(np.mean(widths)))} pp wide on average, wider than "
+                f"the spread of the methods' midpoints ({fmt(float(max(mids) - min(mids)))} pp); the sampled SUM "
+                "(Table I, sampled; statistical comparison) ranks them")
     return "yes"
 
 
@@ -213,7 +226,8 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
             add("Sec. IV-C", f"{name}: LPPO has the fewest successes",
                 lambda e=env: claim_fewest_successes(runs, e, methods, fraction), env, success(env, "success_rate"))
         add("Table I, Sec. IV-E", f"{name}: PPO_CROP has the lowest certified violation (SUM)",
-            lambda e=env: claim_best(runs, e, methods, "certified_sum", fraction), env)
+            lambda e=env: claim_best(runs, e, methods, "certified_sum", fraction), env,
+            lambda e=env: certified_testable(runs, e, methods))
         for metric, text in (("eval_success_rate", "the highest success rate"), ("mean_cost", "the lowest cost"),
                              ("mean_episode_violation", "the lowest violation")):
             add("Table II, Sec. IV-D", f"trained on {name}: PPO_CROP has {text} on the evaluation env",

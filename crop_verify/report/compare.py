@@ -96,7 +96,7 @@ def comparisons(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequenc
                 seed: int = 0) -> list[Comparison]:
     """PPO_CROP against each baseline on every key metric: mean difference, bootstrap 95 % CI, Welch's test."""
     out = []
-    metrics = ["certified_sum", *TRAIN_METRICS, *EVAL_METRICS]
+    metrics = ["certified_sum", "sampled_sum", *TRAIN_METRICS, *EVAL_METRICS]
     for env in envs:
         for metric in metrics:
             ours = metric_values(select(runs, env, OURS), metric, fraction)
@@ -113,7 +113,8 @@ def comparisons(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequenc
     return [Comparison(**{**c.__dict__, "p_holm": a}) for c, a in zip(out, adjusted)]
 
 
-METRIC_LABELS = {"certified_sum": "certified SUM (%)", **{k: f"{v} (training)" for k, v in TRAIN_METRICS.items()},
+METRIC_LABELS = {"certified_sum": "certified SUM (%)", "sampled_sum": "sampled SUM (%)",
+                 **{k: f"{v} (training)" for k, v in TRAIN_METRICS.items()},
                  **{k: f"{v} (evaluation)" for k, v in EVAL_METRICS.items()}}
 
 

@@ -146,6 +146,21 @@ def verification_values(runs: Sequence[RunRecord], prop: str | Sequence[str] | N
     return mids, widths
 
 
+def sampled_values(runs: Sequence[RunRecord], prop: str | Sequence[str] | None) -> list[float]:
+    """Per run: the sampled estimate (%) of property ``prop`` that the verification recorded beside its certified
+    interval; for several names (or ``None``: all properties) their sum, over runs that estimated every one."""
+    names = [prop] if isinstance(prop, str) else prop
+    values = []
+    for r in runs:
+        if r.verification is None:
+            continue
+        rows = [row for row in r.verification["results"] if names is None or row["name"] in names]
+        if rows and (names is None or len(rows) == len(names)) and all(
+                row.get("sampled_violation_pct") is not None for row in rows):
+            values.append(sum(row["sampled_violation_pct"] for row in rows))
+    return values
+
+
 def final_value(run: RunRecord, column: str, fraction: float) -> float:
     """Mean of ``column`` over the last ``fraction`` of the run's updates (at least one), NaN if absent."""
     values = run.metrics.get(column)
@@ -157,9 +172,12 @@ def final_value(run: RunRecord, column: str, fraction: float) -> float:
 
 
 def metric_values(runs: Sequence[RunRecord], metric: str, fraction: float) -> list[float]:
-    """Per run: a training metric at convergence, an evaluation metric, or ``certified_sum`` (Table I's SUM)."""
+    """Per run: a training metric at convergence, an evaluation metric, ``certified_sum`` (Table I's SUM) or
+    ``sampled_sum`` (the same SUM of the sampled estimates)."""
     if metric == "certified_sum":
         return verification_values(runs, None)[0]
+    if metric == "sampled_sum":
+        return sampled_values(runs, None)
     if metric in EVAL_METRICS:
         key = EVAL_FIELDS.get(metric, metric)
         return [float(r.evaluation[key]) for r in runs if r.evaluation is not None and key in r.evaluation]

@@ -17,6 +17,7 @@ from crop_verify.report.runs import (
     _env_id,
     metric_values,
     property_names,
+    sampled_values,
     select,
     short_env,
     verification_values,
@@ -44,6 +45,28 @@ def table_verification(runs: Sequence[RunRecord], env: str, methods: Sequence[st
                  "interval, mean ± std over seeds; in brackets the mean width (upper - lower) of the certified "
                  "interval, so each run's true value lies within ± width/2 of its midpoint. SUM: per-seed sum over "
                  "the properties; lowest in bold.",
+                 ("property", *(f"{m} (n={n[m]})" for m in methods)), tuple(rows), (len(rows) - 1,))
+
+
+def table_sampled(runs: Sequence[RunRecord], env: str, methods: Sequence[str], set_name: str = "") -> Table:
+    """Table I's companion for ``env``: the sampled estimate of each property's violation that the verification
+    recorded beside the certified interval (where that interval is too wide to rank the methods)."""
+    if set_name:
+        runs = [replace(r, verification=r.also_verification.get(set_name)) for r in runs]
+    groups = {m: select(runs, env, m) for m in methods}
+    samples = next((row.get("samples") for r in runs if r.verification for row in r.verification["results"]), None)
+    rows: list[tuple[Cell, ...]] = []
+    for prop in [*property_names(runs), None]:
+        cells = [Stat(tuple(sampled_values(groups[m], prop))) for m in methods]
+        rows.append(("SUM" if prop is None else prop, *(_bold_best(cells, False) if prop is None else cells)))
+    n = {m: len(sampled_values(groups[m], None)) for m in methods}
+    which = f"property of `{set_name}`" if set_name else "hard-coded property"
+    points = f"{samples:,} uniform points" if samples else "uniform points"
+    return Table(f"table1s_{short_env(env)}" + (f"_{set_name}" if set_name else ""),
+                 f"Table I, sampled ({short_env(env)}" + (f", {set_name})" if set_name else ")"),
+                 f"Sampled violation (%) of each {which} at convergence ({points} per property, the estimate "
+                 "recorded beside the certified interval; an estimate, not a bound): mean ± std over seeds. SUM: "
+                 "per-seed sum over the properties; lowest in bold.",
                  ("property", *(f"{m} (n={n[m]})" for m in methods)), tuple(rows), (len(rows) - 1,))
 
 
@@ -132,11 +155,10 @@ def table_i_section(ctx: Context) -> list[str]:
     lines = ["## Table I: certified violation at convergence", ""]
     if not any(r.verification for r in ctx.runs):
         return [*lines, "No run has a verification.json yet.", ""]
-    for env in ctx.envs:
-        lines += ctx.table(table_verification(ctx.runs, env, ctx.methods))
-    for set_name in sorted({k for r in ctx.runs for k in r.also_verification}):
+    for set_name in ["", *sorted({k for r in ctx.runs for k in r.also_verification})]:
         for env in ctx.envs:
             lines += ctx.table(table_verification(ctx.runs, env, ctx.methods, set_name))
+            lines += ctx.table(table_sampled(ctx.runs, env, ctx.methods, set_name))
     return lines
 
 
