@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# The shipped results from a finished -v1 protocol run (experiments/paper.toml): seed 0's policy of every method and
+# env into models/, ppo_crop's last 20 episodes of collected properties into the package's crop_{fixed,dynamic}.json,
+# a GIF of each of these policies driving the evaluation layout's first episode (the same start and goal for all),
+# and reports/paper/ (with the coefficient sweep). Run from the repository root:
+#
+#   experiments/ship.sh runs/paper runs/pilot_v1/sweep runs/ppo_v1
+#
+# RUNS: the protocol's runs dir; SWEEP: the pilot sweep's train runs (docs/training.md); PPO: plain-PPO runs
+# <PPO>/FixedObstacles and <PPO>/DynamicObstacles (`crop-verify train --env crop_verify/FixedObstacles-v1 --method ppo
+# --steps 150000 --seed 0 --out <PPO>/FixedObstacles`), shipped as models/ppo_{fixed,dynamic}.onnx.
+set -euo pipefail
+runs=${1:?usage: experiments/ship.sh RUNS SWEEP PPO}
+sweep=${2:?usage: experiments/ship.sh RUNS SWEEP PPO}
+ppo=${3:?usage: experiments/ship.sh RUNS SWEEP PPO}
+methods="ppo_cost ppo_violation ppo_crop lppo"
+evaluation="crop_verify/Evaluation-v1"
+seed=1000  # the first evaluation episode of experiments/paper.toml
+
+for env in Fixed Dynamic; do
+    short=$(echo "$env" | tr '[:upper:]' '[:lower:]')
+    for m in $methods; do
+        install -m 644 "$runs/${env}Obstacles-v1/$m/seed0/policy.onnx" "models/${m}_${short}.onnx"
+    done
+    install -m 644 "$ppo/${env}Obstacles/policy.onnx" "models/ppo_${short}.onnx"
+    tmp=$(mktemp -d)
+    crop-verify properties export "$runs/${env}Obstacles-v1/ppo_crop/seed0" --format json --out "$tmp" \
+        --last-episodes 20 > /dev/null
+    install -m 644 "$tmp"/*.json "crop_verify/data/properties/crop_${short}.json"
+    rm -r "$tmp"
+done
+
+for env in fixed dynamic; do
+    for m in ppo $methods; do
+        crop-verify evaluate "models/${m}_${env}.onnx" --env "$evaluation" --episodes 1 --seed "$seed" \
+            --gif "reports/paper/${m}_${env}.gif" > /dev/null
+    done
+done
+
+crop-verify report "$runs" --out reports/paper --sweep "$sweep"
+(cd models && sha256sum ./*.onnx | sed 's#  \./#  #')
