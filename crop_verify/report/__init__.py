@@ -6,7 +6,8 @@
 runs (``done``) enter the statistics. Every verdict in "Does the paper reproduce?" is computed from the numbers.
 
 Modules: ``runs`` (loading, per-run numbers), ``table`` (the table engine), ``tables`` (Tables I, II, the paper's
-numbers), ``curves`` (Figs. 4 and 5), ``compare`` (sampled vs certified, PPO_CROP vs each baseline), ``claims``,
+numbers), ``curves`` (Figs. 4 and 5), ``compare`` (sampled vs certified, PPO_CROP vs each baseline), ``sweep``
+(the penalty coefficients' pilot sweep), ``claims``,
 ``context`` (what a section reads) and ``assemble`` (the sections in order, ``build_report``).
 """
 
