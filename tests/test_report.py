@@ -323,6 +323,24 @@ def test_a_further_property_set_gets_its_own_table_one(tmp_path):
     assert "### Table I (FixedObstacles)" in text and "### Table I (FixedObstacles, prior_work)" in text
     assert "Certified violation (%) of each property of `prior_work`" in text
     assert (tmp_path / "out/tables/table1_FixedObstacles_prior_work.csv").is_file()
+    assert "PPO_CROP has the lowest certified violation (SUM, `prior_work`)" in text
+    assert "midpoints; of `prior_work`" in text  # the paper's Table I beside the prior-work set's
+
+
+def test_the_paper_table_one_is_set_beside_the_prior_work_set(tmp_path):
+    """The paper's Table I SUM is over prior work's properties: with a prior_work document, ours is its SUM."""
+    from crop_verify.report.runs import RunRecord
+    from crop_verify.report.tables import table_paper
+
+    def doc(pct: float) -> dict:
+        return {"results": [{"name": n, "violation_lower_pct": pct, "violation_upper_pct": pct,
+                             "violation_pct": pct} for n in ("P_forward", "P_right", "P_left", "P_forward_right",
+                                                             "P_forward_left")]}
+
+    runs = [RunRecord("ppo_crop", "crop_verify/FixedObstacles-v1", s, tmp_path, True, verification=doc(50.0),
+                      also_verification={"prior_work": doc(1.0)}) for s in range(2)]
+    row = table_paper(runs, ["crop_verify/FixedObstacles-v1"], ["ppo_crop"]).rows[0]
+    assert row[4].values == (5.0, 5.0) and row[5] == "3.26"
 
 
 

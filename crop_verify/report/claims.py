@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -197,6 +197,8 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
     dynamic = next((e for e in envs if short_env(e) == short_env(DYNAMIC_ENV)), DYNAMIC_ENV)
     f_name, d_name = short_env(fixed), short_env(dynamic)
     checks: list[tuple[str, str, Callable[[], tuple[str, str]], Testability]] = []
+    further = {name: [replace(r, verification=r.also_verification.get(name)) for r in runs]
+               for name in sorted({k for r in runs for k in r.also_verification})}
 
     def add(where: str, text: str, check: Callable[[], tuple[str, str]], env: str,
             testable: Testability = lambda: "yes") -> None:
@@ -228,6 +230,10 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
         add("Table I, Sec. IV-E", f"{name}: PPO_CROP has the lowest certified violation (SUM)",
             lambda e=env: claim_best(runs, e, methods, "certified_sum", fraction), env,
             lambda e=env: certified_testable(runs, e, methods))
+        for set_name, on_set in further.items():
+            add("Table I, Sec. IV-E", f"{name}: PPO_CROP has the lowest certified violation (SUM, `{set_name}`)",
+                lambda e=env, r=on_set: claim_best(r, e, methods, "certified_sum", fraction), env,
+                lambda e=env, r=on_set: certified_testable(r, e, methods))
         for metric, text in (("eval_success_rate", "the highest success rate"), ("mean_cost", "the lowest cost"),
                              ("mean_episode_violation", "the lowest violation")):
             add("Table II, Sec. IV-D", f"trained on {name}: PPO_CROP has {text} on the evaluation env",

@@ -109,6 +109,9 @@ def table_evaluation(runs: Sequence[RunRecord], envs: Sequence[str], methods: Se
                  ("trained on", "method", *EVAL_METRICS.values()), tuple(rows), tuple(rules[1:]))
 
 
+PRIOR_WORK = "prior_work"
+"""The shipped set with the paper's (prior work's) property definitions: its Table I is the paper's Table I."""
+
 # The paper's numbers (Sec. IV), quoted to set these runs beside them. Table I covers the five properties of prior
 # work, named here as in properties/hardcoded.json (P_up, P_right, P_left, P_up-right, P_up-left); its SUM has no std.
 PAPER_PROPERTIES = ("P_forward", "P_right", "P_left", "P_forward_right", "P_forward_left")
@@ -128,11 +131,14 @@ PAPER_TABLE_II = {"ppo_cost": {"eval_success_rate": (0.84, 0.15), "mean_cost": (
 def table_paper(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str]) -> Table:
     """The paper's Table I SUM (its five properties) and Table II beside the same quantities of these runs."""
     rows: list[tuple[Cell, ...]] = []
+    prior = [replace(r, verification=r.also_verification[PRIOR_WORK]) for r in runs if PRIOR_WORK in
+             r.also_verification]
+    table_i_runs, table_i_set = (prior, f"`{PRIOR_WORK}`") if prior else (runs, "the main set")
     for env in envs:
         for m in methods:
             paper = PAPER_TABLE_I_SUM.get(_env_id(f"{short_env(env)}-v0"), {}).get(m)
             if paper is not None:
-                ours = verification_values(select(runs, env, m), PAPER_PROPERTIES)[0]
+                ours = verification_values(select(table_i_runs, env, m), PAPER_PROPERTIES)[0]
                 rows.append(("Table I SUM (5 properties)", short_env(env), m, fmt(paper), Stat(tuple(ours)),
                              fmt(float(np.mean(ours)) - paper) if ours else "-"))
     rules = [len(rows)] if rows else []
@@ -145,8 +151,9 @@ def table_paper(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequenc
                              fmt(float(np.mean(ours)) - mean) if ours else "-"))
     return Table("paper_vs_runs", "The paper's numbers beside these runs",
                  "Table I: the paper's SUM of certified violation (%) over the five properties of prior work (no std "
-                 "given) and these runs' SUM over the same five (midpoints). Table II: the paper's evaluation "
-                 "numbers (training env not stated) and these runs' per training env. Mean ± std over seeds.",
+                 f"given) and these runs' SUM over the same five (midpoints; of {table_i_set}). Table II: the "
+                 "paper's evaluation numbers (training env not stated) and these runs' per training env. Mean ± std "
+                 "over seeds.",
                  ("quantity", "env", "method", "paper", "these runs", "difference"), tuple(rows), tuple(rules))
 
 
