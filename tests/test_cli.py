@@ -16,7 +16,7 @@ import crop_verify.pipeline as pipeline_module
 from crop_verify.cli import cli, main
 from crop_verify.network import Network, random_network
 from crop_verify.onnx_io import export_onnx
-from crop_verify.properties import Property, PropertySet, save_properties
+from crop_verify.properties import Property, PropertySet, load_properties, save_properties
 from crop_verify.results import validate_results
 from crop_verify.verify import VerificationResult
 
@@ -206,5 +206,7 @@ def test_total_time_and_incremental_json_on_a_collected_set(tmp_path):
     result = _run(model, "crop_fixed", "--total-time", "6", "--time-limit", "2", "--samples", "500", "--json", out)
     assert result.exit_code == 0, result.output
     rows = validate_results(json.loads(out.read_text()))["results"]
-    assert len(rows) == 61 and sum(r["status"] == "exact" for r in rows) >= 40
-    assert result.stderr.count("% exact (decided") >= 40
+    shipped = len(load_properties("crop_fixed"))
+    assert shipped >= 20 and len(rows) == shipped  # every property, within the total time
+    exact = sum(r["status"] == "exact" for r in rows)
+    assert exact >= 0.8 * shipped and result.stderr.count("% exact (decided") == exact
