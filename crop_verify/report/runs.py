@@ -130,35 +130,33 @@ def select(runs: Sequence[RunRecord], env: str, method: str) -> list[RunRecord]:
     return [r for r in runs if r.env == env and r.method == method]
 
 
-def verification_values(runs: Sequence[RunRecord], prop: str | Sequence[str] | None
-                        ) -> tuple[list[float], list[float]]:
-    """Per run: the certified midpoint of property ``prop`` and its width; for several names (or ``None``: all
-    properties) their sums, over runs that verified every one of them."""
+def _verified_rows(runs: Sequence[RunRecord], prop: str | Sequence[str] | None) -> list[list[Mapping[str, Any]]]:
+    """Per run that verified every property named (``prop``: one name, several, or ``None`` for all), its rows."""
     names = [prop] if isinstance(prop, str) else prop
-    mids, widths = [], []
+    chosen = []
     for r in runs:
         if r.verification is None:
             continue
         rows = [row for row in r.verification["results"] if names is None or row["name"] in names]
         if rows and (names is None or len(rows) == len(names)):
-            mids.append(sum(row["violation_pct"] for row in rows))
-            widths.append(sum(row["violation_upper_pct"] - row["violation_lower_pct"] for row in rows))
-    return mids, widths
+            chosen.append(rows)
+    return chosen
+
+
+def verification_values(runs: Sequence[RunRecord], prop: str | Sequence[str] | None
+                        ) -> tuple[list[float], list[float]]:
+    """Per run: the certified midpoint of property ``prop`` and its width; for several names (or ``None``: all
+    properties) their sums, over runs that verified every one of them."""
+    chosen = _verified_rows(runs, prop)
+    return ([sum(row["violation_pct"] for row in rows) for rows in chosen],
+            [sum(row["violation_upper_pct"] - row["violation_lower_pct"] for row in rows) for rows in chosen])
 
 
 def sampled_values(runs: Sequence[RunRecord], prop: str | Sequence[str] | None) -> list[float]:
     """Per run: the sampled estimate (%) of property ``prop`` that the verification recorded beside its certified
     interval; for several names (or ``None``: all properties) their sum, over runs that estimated every one."""
-    names = [prop] if isinstance(prop, str) else prop
-    values = []
-    for r in runs:
-        if r.verification is None:
-            continue
-        rows = [row for row in r.verification["results"] if names is None or row["name"] in names]
-        if rows and (names is None or len(rows) == len(names)) and all(
-                row.get("sampled_violation_pct") is not None for row in rows):
-            values.append(sum(row["sampled_violation_pct"] for row in rows))
-    return values
+    return [sum(row["sampled_violation_pct"] for row in rows) for rows in _verified_rows(runs, prop)
+            if all(row.get("sampled_violation_pct") is not None for row in rows)]
 
 
 def final_value(run: RunRecord, column: str, fraction: float) -> float:
