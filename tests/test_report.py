@@ -452,3 +452,6 @@ def test_sweep_without_the_coefficient_is_refused(tmp_path):
         load_sweep(tmp_path / "sweep")
     with pytest.raises(ReportError, match="no such sweep directory"):
         load_sweep(tmp_path / "missing")
+    (d / "config.json").write_text("{")
+    with pytest.raises(ReportError, match="config.json"):
+        load_sweep(tmp_path / "sweep")

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from crop_verify import plots
-from crop_verify.errors import InputError
-from crop_verify.registry import CONFIG_FILE, DONE_FILE, METHODS, METRICS_FILE
+from crop_verify.io import read_document
+from crop_verify.registry import CONFIG_FILE, DOCUMENT_VERSION, DONE_FILE, METHODS, METRICS_FILE, TRAIN_CONFIG_FORMAT
 from crop_verify.report.context import Context
 from crop_verify.report.curves import COLOURS
 from crop_verify.report.runs import ReportError, RunRecord, final_value, read_metrics, short_env
@@ -45,18 +45,14 @@ class SweepRun:
 
 def load_sweep(sweep_dir: Path) -> list[SweepRun]:
     """The complete runs (``done``) under ``sweep_dir`` of the reference and the penalty-based methods."""
-    from crop_verify.rl.checkpoint import read_config
-
     if not sweep_dir.is_dir():
         raise ReportError(f"{sweep_dir}: no such sweep directory")
     runs = []
     for path in sorted(p for p in sweep_dir.iterdir() if (p / DONE_FILE).exists() and (p / METRICS_FILE).is_file()):
+        config = read_document(path / CONFIG_FILE, TRAIN_CONFIG_FORMAT, DOCUMENT_VERSION, ReportError, legacy=True)
         try:
-            config = read_config(path / CONFIG_FILE)
             method, env, seed = str(config["method"]), str(config["env"]), int(config["seed"])
             coefficient = float(config[COEFFICIENT[method]]) if method in COEFFICIENT else math.nan
-        except InputError as e:
-            raise ReportError(str(e)) from None
         except (KeyError, TypeError, ValueError):
             raise ReportError(f"{path / CONFIG_FILE}: not a training run's config (method, env, seed and the "
                               "coefficient)") from None
