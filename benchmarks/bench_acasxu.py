@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+from crop_verify.memory import keep_freed_memory
 from crop_verify.vnncomp import read_instances, read_reference, run_batch, summary
 
 ACAS = Path(__file__).resolve().parents[1].parent / "shared" / "benchmarks" / "acasxu"
@@ -23,7 +24,11 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("runs/acasxu.csv"))
     parser.add_argument("--limit", type=int, default=None, help="only the first N instances")
+    parser.add_argument("--default-allocator", action="store_true",
+                        help="leave glibc's malloc thresholds as they are (the CLI raises them: crop_verify.memory)")
     args = parser.parse_args()
+    if not args.default_allocator:
+        keep_freed_memory()
     if not ACAS.is_dir():
         print(f"no benchmark at {ACAS}", file=sys.stderr)
         return 2

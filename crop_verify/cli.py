@@ -390,4 +390,7 @@ def vnncomp_batch(instances: Path, reference: Path | None, out_path: Path, jobs:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of the ``crop-verify`` console script and of ``python -m crop_verify``."""
+    from crop_verify.memory import keep_freed_memory
+
+    keep_freed_memory()
     cli.main(argv, prog_name="crop-verify")
