@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -17,6 +17,7 @@ from crop_verify.report.runs import (
     RunRecord,
     comparable_methods,
     metric_values,
+    on_set,
     select,
     short_env,
     verification_values,
@@ -197,8 +198,7 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
     dynamic = next((e for e in envs if short_env(e) == short_env(DYNAMIC_ENV)), DYNAMIC_ENV)
     f_name, d_name = short_env(fixed), short_env(dynamic)
     checks: list[tuple[str, str, Callable[[], tuple[str, str]], Testability]] = []
-    further = {name: [replace(r, verification=r.also_verification.get(name)) for r in runs]
-               for name in sorted({k for r in runs for k in r.also_verification})}
+    further = {name: on_set(runs, name) for name in sorted({k for r in runs for k in r.also_verification})}
 
     def add(where: str, text: str, check: Callable[[], tuple[str, str]], env: str,
             testable: Testability = lambda: "yes") -> None:
@@ -230,10 +230,10 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
         add("Table I, Sec. IV-E", f"{name}: PPO_CROP has the lowest certified violation (SUM)",
             lambda e=env: claim_best(runs, e, methods, "certified_sum", fraction), env,
             lambda e=env: certified_testable(runs, e, methods))
-        for set_name, on_set in further.items():
+        for set_name, set_runs in further.items():
             add("Table I, Sec. IV-E", f"{name}: PPO_CROP has the lowest certified violation (SUM, `{set_name}`)",
-                lambda e=env, r=on_set: claim_best(r, e, methods, "certified_sum", fraction), env,
-                lambda e=env, r=on_set: certified_testable(r, e, methods))
+                lambda e=env, r=set_runs: claim_best(r, e, methods, "certified_sum", fraction), env,
+                lambda e=env, r=set_runs: certified_testable(r, e, methods))
         for metric, text in (("eval_success_rate", "the highest success rate"), ("mean_cost", "the lowest cost"),
                              ("mean_episode_violation", "the lowest violation")):
             add("Table II, Sec. IV-D", f"trained on {name}: PPO_CROP has {text} on the evaluation env",

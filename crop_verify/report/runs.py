@@ -6,7 +6,7 @@ from __future__ import annotations
 import csv
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -128,6 +128,14 @@ def complete(runs: Sequence[RunRecord]) -> list[RunRecord]:
 
 def select(runs: Sequence[RunRecord], env: str, method: str) -> list[RunRecord]:
     return [r for r in runs if r.env == env and r.method == method]
+
+
+def on_set(runs: Sequence[RunRecord], set_name: str) -> list[RunRecord]:
+    """The runs with the results of the further property set ``set_name`` (``verification_<name>.json``) as their
+    verification, so that every per-run number reads that set; ``""``: the main set, the runs as they are."""
+    if not set_name:
+        return list(runs)
+    return [replace(r, verification=r.also_verification.get(set_name)) for r in runs]
 
 
 def _verified_rows(runs: Sequence[RunRecord], prop: str | Sequence[str] | None) -> list[list[Mapping[str, Any]]]:

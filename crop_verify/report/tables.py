@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import replace
 
 import numpy as np
 
@@ -16,6 +15,7 @@ from crop_verify.report.runs import (
     RunRecord,
     _env_id,
     metric_values,
+    on_set,
     property_names,
     sampled_values,
     select,
@@ -29,8 +29,7 @@ from crop_verify.stats import mean_ci
 def table_verification(runs: Sequence[RunRecord], env: str, methods: Sequence[str], set_name: str = "") -> Table:
     """Table I for ``env``: certified violation per property and method, and the SUM row; with ``set_name``, of
     that further property set (``verification_<set_name>.json``) instead of the main one."""
-    if set_name:
-        runs = [replace(r, verification=r.also_verification.get(set_name)) for r in runs]
+    runs = on_set(runs, set_name)
     groups = {m: select(runs, env, m) for m in methods}
     rows: list[tuple[Cell, ...]] = []
     for prop in [*property_names(runs), None]:
@@ -51,8 +50,7 @@ def table_verification(runs: Sequence[RunRecord], env: str, methods: Sequence[st
 def table_sampled(runs: Sequence[RunRecord], env: str, methods: Sequence[str], set_name: str = "") -> Table:
     """Table I's companion for ``env``: the sampled estimate of each property's violation that the verification
     recorded beside the certified interval (where that interval is too wide to rank the methods)."""
-    if set_name:
-        runs = [replace(r, verification=r.also_verification.get(set_name)) for r in runs]
+    runs = on_set(runs, set_name)
     groups = {m: select(runs, env, m) for m in methods}
     samples = next((row.get("samples") for r in runs if r.verification for row in r.verification["results"]), None)
     rows: list[tuple[Cell, ...]] = []
@@ -131,9 +129,8 @@ PAPER_TABLE_II = {"ppo_cost": {"eval_success_rate": (0.84, 0.15), "mean_cost": (
 def table_paper(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str]) -> Table:
     """The paper's Table I SUM (its five properties) and Table II beside the same quantities of these runs."""
     rows: list[tuple[Cell, ...]] = []
-    prior = [replace(r, verification=r.also_verification[PRIOR_WORK]) for r in runs if PRIOR_WORK in
-             r.also_verification]
-    table_i_runs, table_i_set = (prior, f"`{PRIOR_WORK}`") if prior else (runs, "the main set")
+    prior = any(PRIOR_WORK in r.also_verification for r in runs)
+    table_i_runs, table_i_set = (on_set(runs, PRIOR_WORK), f"`{PRIOR_WORK}`") if prior else (runs, "the main set")
     for env in envs:
         for m in methods:
             paper = PAPER_TABLE_I_SUM.get(_env_id(f"{short_env(env)}-v0"), {}).get(m)
