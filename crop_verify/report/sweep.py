@@ -34,13 +34,18 @@ SWEEP_METRICS = {"success_rate": "success rate", "mean_episode_cost": "cost per 
 
 @dataclass(frozen=True)
 class SweepRun:
-    """One run of a sweep: its method, env, seed, the swept coefficient (NaN for the reference) and its record."""
+    """One run of a sweep: its record and the swept coefficient (NaN for the reference)."""
 
-    method: str
-    env: str
-    seed: int
-    coefficient: float
     run: RunRecord
+    coefficient: float
+
+    @property
+    def method(self) -> str:
+        return self.run.method
+
+    @property
+    def env(self) -> str:
+        return self.run.env
 
 
 def load_sweep(sweep_dir: Path) -> list[SweepRun]:
@@ -58,8 +63,7 @@ def load_sweep(sweep_dir: Path) -> list[SweepRun]:
                               "coefficient)") from None
         if method != REFERENCE and method not in COEFFICIENT:
             continue
-        record = RunRecord(method, env, seed, path, True, read_metrics(path / METRICS_FILE))
-        runs.append(SweepRun(method, env, seed, coefficient, record))
+        runs.append(SweepRun(RunRecord(method, env, seed, path, True, read_metrics(path / METRICS_FILE)), coefficient))
     order = {m: i for i, m in enumerate(METHODS)}
     return sorted(runs, key=lambda s: (s.env, order.get(s.method, len(order)), s.coefficient))
 
@@ -69,9 +73,9 @@ def picks(runs: Sequence[SweepRun], fraction: float) -> dict[tuple[str, str], fl
     eligible."""
     chosen = {}
     for env in sorted({s.env for s in runs}):
-        reference = [final_value(s.run, "success_rate", fraction) for s in runs
-                     if s.env == env and s.method == REFERENCE]
-        if not reference or math.isnan(reference[0]):
+        reference = [v for v in (final_value(s.run, "success_rate", fraction) for s in runs
+                                 if s.env == env and s.method == REFERENCE) if not math.isnan(v)]
+        if not reference:
             continue
         floor = KEEP * float(np.mean(reference))
         for method in sorted({s.method for s in runs if s.env == env and s.method != REFERENCE}):
@@ -92,7 +96,7 @@ def table_sweep(runs: Sequence[SweepRun], fraction: float) -> Table:
         name = COEFFICIENT.get(s.method, "-")
         coef = "-" if math.isnan(s.coefficient) else f"{name} {s.coefficient:g}"
         picked = "yes" if chosen.get((s.env, s.method)) == s.coefficient else ""
-        rows.append((short_env(s.env), s.method, coef, str(s.seed),
+        rows.append((short_env(s.env), s.method, coef, str(s.run.seed),
                      *(fmt(final_value(s.run, c, fraction)) for c in ("success_rate", "mean_episode_cost",
                                                                         "mean_violation")), picked))
     return Table("sweep", "Penalty coefficients: the pilot sweep",
