@@ -516,24 +516,29 @@ def decide_boxes(net: Network, lower: np.ndarray, upper: np.ndarray, forbidden: 
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Boxes (R, n) on which the argmax is certainly never (``safe``) or always (``violated``) a forbidden action
     (``forbidden`` (R, A) bool), ties unsafe: the same sound CROWN bounds as the verifier, on every pairwise
-    difference ``y_j - y_k`` at once, for a batch of boxes of one network (one ``BoundNet`` over their hull)."""
+    difference ``y_j - y_k`` at once, for a batch of boxes of one network (one ``BoundNet`` over their hull).
+
+    Only the ``A (A - 1) / 2`` differences with ``j < k`` are bounded: CROWN bounds each spec row from below and
+    above, and the lower bound of ``y_k - y_j`` is minus the upper bound of ``y_j - y_k`` (the same float
+    operations on the negated row), so the other half would be the same bounds at twice the cost."""
     lower, upper = np.atleast_2d(np.asarray(lower, np.float64)), np.atleast_2d(np.asarray(upper, np.float64))
     forbidden = np.atleast_2d(np.asarray(forbidden, bool))
     count, actions = forbidden.shape
     if count == 0:
         return np.zeros(0, bool), np.zeros(0, bool)
+    first, second = np.triu_indices(actions, k=1)
     eye = np.eye(actions)
-    bnet = BoundNet.from_network(net, lower.min(0), upper.max(0), (eye[:, None] - eye[None]).reshape(-1, actions))
+    bnet = BoundNet.from_network(net, lower.min(0), upper.max(0), eye[first] - eye[second])
     free, width = bnet.free, bnet.width[bnet.free]
     # unit coordinates of each box inside the hull, rounded outwards so each unit box covers its box
     u_lo = np.clip(np.nextafter((lower[:, free] - bnet.x0[free]) / width, -np.inf), 0, 1)
     u_hi = np.clip(np.nextafter((upper[:, free] - bnet.x0[free]) / width, np.inf), 0, 1)
-    low = []
+    low = np.zeros((count, actions, actions))  # low[r, j, k] <= y_j - y_k on box r (0 on the diagonal)
     with torch.inference_mode():
         for i in range(0, count, DECIDE_CHUNK):
             b = crown(bnet, torch.from_numpy(u_lo[i:i + DECIDE_CHUNK]), torch.from_numpy(u_hi[i:i + DECIDE_CHUNK]))
-            low.append(b.lower.numpy())
-    low = np.concatenate(low).reshape(count, actions, actions)  # low[r, j, k] <= y_j - y_k on box r
+            low[i:i + DECIDE_CHUNK, first, second] = b.lower.numpy()
+            low[i:i + DECIDE_CHUNK, second, first] = -b.upper.numpy()
     allowed = ~forbidden
     beats = low > 0
     safe = ((beats | ~forbidden[:, None, :]).all(2) & allowed).any(1)

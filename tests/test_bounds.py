@@ -260,6 +260,31 @@ def test_decide_boxes_agrees_with_sampling_on_many_boxes_of_mixed_sizes():
     assert not bad[safe].any() and bad[violated].all()
 
 
+
+def test_decide_boxes_bounds_each_pair_once_and_decides_as_all_ordered_pairs_would():
+    """The lower bound of ``y_k - y_j`` that decide_boxes takes as minus CROWN's upper bound of ``y_j - y_k`` is
+    the lower bound CROWN gives for ``y_k - y_j`` itself: on 40 boxes and random forbidden sets, the decisions equal
+    those read from all A^2 ordered differences bounded directly, and some boxes are decided each way."""
+    from crop_verify.bounds import decide_boxes
+
+    net = random_network([23, 64, 64, 6], seed=3)
+    rng = np.random.default_rng(3)
+    centre, half = rng.random((40, 23)), rng.random((40, 23)) ** 4 * 0.3
+    forbidden = rng.random((40, 6)) < 0.3
+    lower, upper = centre - half, centre + half
+    safe, violated = decide_boxes(net, lower, upper, forbidden)
+    eye = np.eye(6)
+    bnet = BoundNet.from_network(net, lower.min(0), upper.max(0), (eye[:, None] - eye[None]).reshape(-1, 6))
+    free, width = bnet.free, bnet.width[bnet.free]
+    u_lo = np.clip(np.nextafter((lower[:, free] - bnet.x0[free]) / width, -np.inf), 0, 1)
+    u_hi = np.clip(np.nextafter((upper[:, free] - bnet.x0[free]) / width, np.inf), 0, 1)
+    low = crown(bnet, torch.from_numpy(u_lo), torch.from_numpy(u_hi)).lower.numpy().reshape(40, 6, 6)
+    allowed = ~forbidden
+    want_safe = (((low > 0) | ~forbidden[:, None, :]).all(2) & allowed).any(1)
+    want_violated = (((low >= 0) | ~allowed[:, None, :]).all(2) & forbidden).any(1)
+    assert np.array_equal(safe, want_safe) and np.array_equal(violated, want_violated)
+    assert safe.any() and violated.any() and not (safe | violated).all()
+
 ACAS = Path(__file__).resolve().parents[2] / "shared" / "benchmarks" / "acasxu"
 
 
