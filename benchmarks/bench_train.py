@@ -24,7 +24,8 @@ import time
 import torch
 
 from crop_verify.rl import METHODS, TrainConfig
-from crop_verify.rl.ppo import Trainer
+from crop_verify.rl.penalties import BufferedMLP, Penalty, ViolationPenalty
+from crop_verify.rl.ppo import Trainer, mlp
 
 Rate = tuple[float, float]
 """Env steps per second of wall time and per second of CPU time."""
@@ -34,21 +35,52 @@ def _rate(steps: int, wall: float, cpu: float) -> Rate:
     return steps / (time.perf_counter() - wall), steps / (time.process_time() - cpu)
 
 
-def time_method(env: str, method: str, steps: int, samples: int, seed: int, agent: dict | None) -> Rate:
-    """Env steps/s of ``method``: ``steps`` env steps of rollouts and updates after a warm-up update."""
+def time_method(env: str, method: str, steps: int, samples: int, seed: int, agent: dict | None
+                ) -> tuple[Rate, tuple[int, int]]:
+    """Env steps/s of ``method``: ``steps`` env steps of rollouts and updates after a warm-up update; and the boxes
+    its violation penalty bounded and sampled in those steps (0, 0 without one)."""
     config = TrainConfig(env=env, method=method, steps=10 ** 9, seed=seed, samples=samples)
     trainer = Trainer(config)
     if agent is not None:
         trainer.agent.load_state_dict(agent, strict=False)  # a ppo agent has no cost critic
     try:
         trainer.run_update()
+        boxes = _boxes(trainer.penalty)
         updates = max(1, steps // config.batch_size)
         wall, cpu = time.perf_counter(), time.process_time()
         for _ in range(updates):
             trainer.run_update()
-        return _rate(updates * config.batch_size, wall, cpu)
+        rate = _rate(updates * config.batch_size, wall, cpu)
+        return rate, tuple(b - a for a, b in zip(boxes, _boxes(trainer.penalty)))
     finally:
         trainer.close()
+
+
+def _boxes(penalty: Penalty) -> tuple[int, int]:
+    return (penalty.bounded, penalty.sampled) if isinstance(penalty, ViolationPenalty) else (0, 0)
+
+
+@torch.no_grad()
+def forward_seconds(env: str, samples: int, reps: int = 50) -> float:
+    """Seconds of the bare forward pass of the actor (its matrix products and ReLUs, float32, no sampling, no
+    decision) on one box's ``samples`` points: the arithmetic a sampled box cannot do without."""
+    import gymnasium
+
+    import crop_verify.envs  # noqa: F401  (registers the environments)
+
+    probe = gymnasium.make(env)
+    inputs, actions = probe.observation_space.shape[0], int(probe.action_space.n)
+    probe.close()
+    torch.manual_seed(0)
+    policy = BufferedMLP(mlp((inputs, *TrainConfig.hidden, actions), 1.0))
+    x = torch.rand(samples, inputs)
+    policy(x)
+    times = []
+    for _ in range(reps):
+        start = time.perf_counter()
+        policy(x)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
 
 
 def time_sb3(env: str, steps: int, seed: int) -> Rate | None:
@@ -89,14 +121,20 @@ def main() -> None:
     agent = torch.load(args.policy, weights_only=False)["agent"] if args.policy else None
     names = args.methods.split(",") + ([] if args.no_sb3 else ["sb3_ppo"])
     rates: dict[str, list[Rate]] = {n: [] for n in names}
+    sampled: dict[str, list[int]] = {n: [] for n in names}
     for r in range(args.rounds):
         for name in names if r % 2 == 0 else names[::-1]:
-            rate = (time_sb3(args.env, args.steps, r) if name == "sb3_ppo"
-                    else time_method(args.env, name, args.steps, args.samples, r, agent))
+            boxes = (0, 0)
+            if name == "sb3_ppo":
+                rate = time_sb3(args.env, args.steps, r)
+            else:
+                rate, boxes = time_method(args.env, name, args.steps, args.samples, r, agent)
             if rate is not None:
                 rates[name].append(rate)
+                sampled[name].append(boxes[1])
+                extra = f"  boxes bounded {boxes[0]}, sampled {boxes[1]}" if boxes[0] else ""
                 print(f"round {r}: {name:14s} {rate[0]:8.0f} steps/s {rate[1]:8.0f} per CPU s  "
-                      f"load {os.getloadavg()[0]:.2f}", flush=True)
+                      f"load {os.getloadavg()[0]:.2f}{extra}", flush=True)
     start = f"from {args.policy}" if args.policy else "from scratch"
     print(f"\n{args.env}, {args.steps} env steps {start}, m = {args.samples}, median of {args.rounds} rounds")
     print(f"{'method':14s} {'steps/s':>8s} {'time vs ppo':>12s} {'per CPU s':>10s} {'CPU vs ppo':>11s}")
@@ -109,6 +147,16 @@ def main() -> None:
         (wall, cpu), nan = medians[name], float("nan")
         print(f"{name:14s} {wall:8.0f} {base[0] / wall if base else nan:11.2f}x {cpu:10.0f} "
               f"{base[1] / cpu if base else nan:10.2f}x")
+    if base and any(sampled[n] and max(sampled[n]) for n in names):
+        per_box = forward_seconds(args.env, args.samples)
+        print(f"\nforward pass alone: {1000 * per_box:.2f} ms per sampled box ({args.samples} points); the floor a "
+              "method's sampled boxes put on its time, against ppo's time for the same steps:")
+        for name in names:
+            if sampled[name] and max(sampled[name]):
+                boxes = statistics.median(sampled[name])
+                floor = boxes * per_box * base[0] / args.steps
+                print(f"{name:14s} {boxes:8.0f} boxes sampled (median)  forward {boxes * per_box:6.2f} s  "
+                      f"at least {1 + floor:.2f}x ppo's time")
     if base and "sb3_ppo" in medians:
         sb3 = medians["sb3_ppo"]
         print(f"ppo / stable-baselines3 steps/s: {base[0] / sb3[0]:.2f}x (wall), {base[1] / sb3[1]:.2f}x (CPU)")

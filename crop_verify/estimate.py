@@ -34,8 +34,11 @@ def violates(outputs: torch.Tensor, forbidden: torch.Tensor, argmin: torch.Tenso
     elif argmin:
         outputs = -outputs
     neg_inf = torch.tensor(-math.inf, dtype=outputs.dtype, device=outputs.device)
-    worst_forbidden = torch.where(forbidden, outputs, neg_inf).amax(dim=-1)
     best_allowed = torch.where(forbidden, neg_inf, outputs).amax(dim=-1)
+    if bool((forbidden.sum(dim=-1) == 1).all()):  # one forbidden action (CROP's): read it instead of a max
+        index = forbidden.to(torch.int8).argmax(dim=-1, keepdim=True)
+        return outputs.gather(-1, index.expand(*outputs.shape[:-1], 1)).squeeze(-1) >= best_allowed
+    worst_forbidden = torch.where(forbidden, outputs, neg_inf).amax(dim=-1)
     return worst_forbidden >= best_allowed
 
 

@@ -30,6 +30,22 @@ def test_violates_argmin_and_broadcast():
     assert violates(y[:, None, :].expand(2, 4, 3), forbidden[:, None, :]).shape == (2, 4)
 
 
+def test_violates_equals_its_definition_with_one_or_several_forbidden_actions():
+    """Ties are frequent with integer outputs; a mask of one forbidden action per row (CROP's, read directly) and
+    mixed masks give the rule ``max over forbidden >= max over allowed`` at every point."""
+    gen = torch.Generator().manual_seed(0)
+    y = torch.randint(0, 3, (7, 50, 6), generator=gen).double()
+    single = torch.zeros(7, 1, 6, dtype=torch.bool)
+    single[torch.arange(7), 0, torch.randint(0, 6, (7,), generator=gen)] = True
+    mixed = single | (torch.rand(7, 1, 6, generator=gen) < 0.3)
+    for forbidden in (single, mixed):
+        want = [[max(y[p, s, k] for k in range(6) if forbidden[p, 0, k])
+                 >= max((y[p, s, j] for j in range(6) if not forbidden[p, 0, j]), default=-np.inf)
+                 for s in range(50)] for p in range(7)]
+        assert violates(y, forbidden).tolist() == want
+        assert violates(-y, forbidden, True).tolist() == want
+
+
 def _half_network() -> Network:
     """y0 = x0, y1 = 0.5: action 0 is decided exactly where x0 >= 0.5 (x1 is ignored)."""
     return Network((np.array([[1.0, 0.0]]), np.array([[1.0], [0.0]])), (np.zeros(1), np.array([0.0, 0.5])))

@@ -105,6 +105,7 @@ def test_crop_violation_snapshots_a_property_before_and_after_a_merge():
     out, _ = pen.penalties(half_policy(), np.ones((2, 1)))
     assert out[0, 0] == 0.0
     assert out[1, 0] == pytest.approx(0.4 / 0.61, abs=0.04)
+    assert (pen.bounded, pen.sampled) == (2, 1)  # the first box is decided by the bounds, only the merged one sampled
 
 
 @pytest.mark.slow

@@ -123,13 +123,19 @@ class PenaltySum(Penalty):
 
 @dataclass
 class ViolationPenalty(Penalty):
-    """Sampled violation at unsafe steps. Subclasses say which boxes (rows) each recorded step uses."""
+    """Sampled violation at unsafe steps. Subclasses say which boxes (rows) each recorded step uses.
+
+    ``bounded`` and ``sampled`` count the boxes since construction: all of them go through the bounds, the
+    undecided ones are sampled (``samples`` points each), which is where the method's time goes.
+    """
 
     coef: float
     samples: int
     seed: int
     steps: list[tuple[int, int]] = field(default_factory=list, init=False)
     generator: torch.Generator = field(init=False)
+    bounded: int = field(default=0, init=False)
+    sampled: int = field(default=0, init=False)
 
     def __post_init__(self) -> None:
         self.generator = torch.Generator().manual_seed(self.seed)
@@ -172,6 +178,8 @@ class ViolationPenalty(Penalty):
         safe, violated = bound_decisions(policy, lo, hi, mask)
         counts = violated.long() * self.samples
         open_ = ~(safe | violated)
+        self.bounded += len(open_)
+        self.sampled += int(open_.sum())
         if open_.any():
             counts[open_] = violation_counts(BufferedMLP(policy), lo[open_], hi[open_], mask[open_], self.samples,
                                              self.generator, chunk_points=CHUNK_POINTS)
