@@ -147,16 +147,21 @@ def main() -> None:
         (wall, cpu), nan = medians[name], float("nan")
         print(f"{name:14s} {wall:8.0f} {base[0] / wall if base else nan:11.2f}x {cpu:10.0f} "
               f"{base[1] / cpu if base else nan:10.2f}x")
-    if base and any(sampled[n] and max(sampled[n]) for n in names):
+    if base and any(any(sampled[n]) for n in names):
         per_box = forward_seconds(args.env, args.samples)
-        print(f"\nforward pass alone: {1000 * per_box:.2f} ms per sampled box ({args.samples} points); the floor a "
-              "method's sampled boxes put on its time, against ppo's time for the same steps:")
+        batch = TrainConfig(env=args.env).batch_size
+        timed = max(1, args.steps // batch) * batch  # the env steps each rate is measured on
+        print(f"\nforward pass alone: {1000 * per_box:.2f} ms per sampled box ({args.samples} points). Per round, a "
+              "method's time vs ppo's, and the floor its sampled boxes' forward passes alone put on that ratio:")
         for name in names:
-            if sampled[name] and max(sampled[name]):
-                boxes = statistics.median(sampled[name])
-                floor = boxes * per_box * base[0] / args.steps
-                print(f"{name:14s} {boxes:8.0f} boxes sampled (median)  forward {boxes * per_box:6.2f} s  "
-                      f"at least {1 + floor:.2f}x ppo's time")
+            if not any(sampled[name]) or len(rates[name]) != len(rates["ppo"]):
+                continue
+            ratios = [p[0] / m[0] for p, m in zip(rates["ppo"], rates[name])]
+            floors = [1 + b * per_box * p[0] / timed for p, b in zip(rates["ppo"], sampled[name])]
+            rounds = ", ".join(f"{b} boxes {r:.2f}x (floor {f:.2f}x)"
+                               for b, r, f in zip(sampled[name], ratios, floors))
+            print(f"{name:14s} {rounds}; median {statistics.median(ratios):.2f}x "
+                  f"(floor {statistics.median(floors):.2f}x)")
     if base and "sb3_ppo" in medians:
         sb3 = medians["sb3_ppo"]
         print(f"ppo / stable-baselines3 steps/s: {base[0] / sb3[0]:.2f}x (wall), {base[1] / sb3[1]:.2f}x (CPU)")
