@@ -1,11 +1,12 @@
 """Training throughput of every method in env steps/s, ppo_crop / ppo, and stable-baselines3's PPO as the peer.
 
 Every trainer runs the same number of env steps with the same PPO hyper-parameters (the TrainConfig defaults: 4 envs
-x 128 steps, 4 epochs x 4 minibatches, actor and critic 64-64 ReLU), in rounds whose order alternates, so that a
-ratio compares runs measured side by side on this shared machine. A method's rate is env steps / wall time of its
-rollouts (penalties included) and updates, after one warm-up update; the rate per CPU second of the process (user +
-system time, single-threaded: one torch thread) is printed beside it, since on a loaded machine it varies far less
-than the wall-clock rate. ``--policy CHECKPOINT`` starts every trainer from
+x 128 steps, 4 epochs x 4 minibatches, actor and critic 64-64 ReLU). In each round (seed = round number) our
+trainers run interleaved, one update each in turn, so that a ratio between them compares updates measured within
+a second of each other on this shared machine, whose speed drifts by a third over minutes; the peer runs whole,
+after ours in even rounds and before them in odd ones. A method's rate is env steps / wall time of its rollouts
+(penalties included) and updates, after one warm-up update; the rate per CPU second of the process (user + system
+time, single-threaded: one torch thread) is printed beside it. ``--policy CHECKPOINT`` starts every trainer from
 a trained agent (e.g. a plain-ppo run's checkpoint.pt): the steady state of a run, where collisions are rarer than in
 the first updates from scratch. stable-baselines3 is optional (``pip install -e ".[bench]"``); without it the peer
 is skipped; it always starts from scratch.
@@ -35,25 +36,40 @@ def _rate(steps: int, wall: float, cpu: float) -> Rate:
     return steps / (time.perf_counter() - wall), steps / (time.process_time() - cpu)
 
 
-def time_method(env: str, method: str, steps: int, samples: int, seed: int, agent: dict | None
-                ) -> tuple[Rate, tuple[int, int]]:
-    """Env steps/s of ``method``: ``steps`` env steps of rollouts and updates after a warm-up update; and the boxes
-    its violation penalty bounded and sampled in those steps (0, 0 without one)."""
-    config = TrainConfig(env=env, method=method, steps=10 ** 9, seed=seed, samples=samples)
-    trainer = Trainer(config)
-    if agent is not None:
-        trainer.agent.load_state_dict(agent, strict=False)  # a ppo agent has no cost critic
+def time_methods(env: str, methods: list[str], steps: int, samples: int, seed: int, agent: dict | None
+                 ) -> dict[str, tuple[Rate, tuple[int, int]]]:
+    """Env steps/s of each method over ``steps`` env steps after a warm-up update, its trainers interleaved update
+    by update (the order reversed every update), and the boxes its violation penalty bounded and sampled (0, 0
+    without one). Interleaving puts every method under the same drift of this shared machine's speed, which a
+    method run after another for 10 s does not see; each trainer keeps its own torch RNG state, so it computes what
+    it would alone."""
+    trainers, states = {}, {}
+    for method in methods:
+        trainers[method] = Trainer(TrainConfig(env=env, method=method, steps=10 ** 9, seed=seed, samples=samples))
+        if agent is not None:
+            trainers[method].agent.load_state_dict(agent, strict=False)  # a ppo agent has no cost critic
+        states[method] = torch.get_rng_state()
     try:
-        trainer.run_update()
-        boxes = _boxes(trainer.penalty)
-        updates = max(1, steps // config.batch_size)
-        wall, cpu = time.perf_counter(), time.process_time()
-        for _ in range(updates):
-            trainer.run_update()
-        rate = _rate(updates * config.batch_size, wall, cpu)
-        return rate, tuple(b - a for a, b in zip(boxes, _boxes(trainer.penalty)))
+        clocks = {m: [0.0, 0.0] for m in methods}
+        first = {}
+        updates = max(1, steps // trainers[methods[0]].config.batch_size)
+        for u in range(updates + 1):  # update 0 is the warm-up
+            for method in methods if u % 2 == 0 else methods[::-1]:
+                torch.set_rng_state(states[method])
+                wall, cpu = time.perf_counter(), time.process_time()
+                trainers[method].run_update()
+                if u:
+                    clocks[method][0] += time.perf_counter() - wall
+                    clocks[method][1] += time.process_time() - cpu
+                else:
+                    first[method] = _boxes(trainers[method].penalty)
+                states[method] = torch.get_rng_state()
+        timed = updates * trainers[methods[0]].config.batch_size
+        return {m: ((timed / clocks[m][0], timed / clocks[m][1]),
+                    tuple(b - a for a, b in zip(first[m], _boxes(trainers[m].penalty)))) for m in methods}
     finally:
-        trainer.close()
+        for trainer in trainers.values():
+            trainer.close()
 
 
 def _boxes(penalty: Penalty) -> tuple[int, int]:
@@ -119,16 +135,18 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     agent = torch.load(args.policy, weights_only=False)["agent"] if args.policy else None
-    names = args.methods.split(",") + ([] if args.no_sb3 else ["sb3_ppo"])
+    methods = args.methods.split(",")
+    names = methods + ([] if args.no_sb3 else ["sb3_ppo"])
     rates: dict[str, list[Rate]] = {n: [] for n in names}
     sampled: dict[str, list[int]] = {n: [] for n in names}
     for r in range(args.rounds):
-        for name in names if r % 2 == 0 else names[::-1]:
-            boxes = (0, 0)
-            if name == "sb3_ppo":
-                rate = time_sb3(args.env, args.steps, r)
-            else:
-                rate, boxes = time_method(args.env, name, args.steps, args.samples, r, agent)
+        peer = None if args.no_sb3 or r % 2 == 0 else time_sb3(args.env, args.steps, r)  # before ours, odd rounds
+        measured = time_methods(args.env, methods if r % 2 == 0 else methods[::-1], args.steps, args.samples, r,
+                                agent)
+        if not args.no_sb3:
+            measured["sb3_ppo"] = (peer if r % 2 else time_sb3(args.env, args.steps, r), (0, 0))
+        for name in names:
+            rate, boxes = measured[name]
             if rate is not None:
                 rates[name].append(rate)
                 sampled[name].append(boxes[1])
