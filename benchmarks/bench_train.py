@@ -79,7 +79,8 @@ def _boxes(penalty: Penalty) -> tuple[int, int]:
 @torch.no_grad()
 def forward_seconds(env: str, samples: int, reps: int = 50) -> float:
     """Seconds of the bare forward pass of the actor (its matrix products and ReLUs, float32, no sampling, no
-    decision) on one box's ``samples`` points: the arithmetic a sampled box cannot do without."""
+    decision) on one box's ``samples`` points, the fastest of ``reps``: the arithmetic a sampled box cannot do
+    without."""
     import gymnasium
 
     import crop_verify.envs  # noqa: F401  (registers the environments)
@@ -96,7 +97,7 @@ def forward_seconds(env: str, samples: int, reps: int = 50) -> float:
         start = time.perf_counter()
         policy(x)
         times.append(time.perf_counter() - start)
-    return statistics.median(times)
+    return min(times)
 
 
 def time_sb3(env: str, steps: int, seed: int) -> Rate | None:
