@@ -533,17 +533,29 @@ def decide_boxes(net: Network, lower: np.ndarray, upper: np.ndarray, forbidden: 
     # unit coordinates of each box inside the hull, rounded outwards so each unit box covers its box
     u_lo = np.clip(np.nextafter((lower[:, free] - bnet.x0[free]) / width, -np.inf), 0, 1)
     u_hi = np.clip(np.nextafter((upper[:, free] - bnet.x0[free]) / width, np.inf), 0, 1)
-    low = np.zeros((count, actions, actions))  # low[r, j, k] <= y_j - y_k on box r (0 on the diagonal)
+    low = np.full((count, actions, actions), -np.inf)  # low[r, j, k] <= y_j - y_k on box r (0 on the diagonal)
+    low[:, np.arange(actions), np.arange(actions)] = 0.0
+
+    def put(rows: np.ndarray, bounds: IntervalBounds) -> None:
+        rows = rows[:, None]
+        low[rows, first, second] = np.maximum(low[rows, first, second], bounds.lower.numpy())
+        low[rows, second, first] = np.maximum(low[rows, second, first], -bounds.upper.numpy())
+
     with torch.inference_mode():
-        for i in range(0, count, DECIDE_CHUNK):
-            b = crown(bnet, torch.from_numpy(u_lo[i:i + DECIDE_CHUNK]), torch.from_numpy(u_hi[i:i + DECIDE_CHUNK]))
-            low[i:i + DECIDE_CHUNK, first, second] = b.lower.numpy()
-            low[i:i + DECIDE_CHUNK, second, first] = -b.upper.numpy()
+        put(np.arange(count), ibp(bnet, torch.from_numpy(u_lo), torch.from_numpy(u_hi)))
+        open_ = np.flatnonzero(~np.logical_or(*_decisions(low, forbidden)))
+        for i in range(0, len(open_), DECIDE_CHUNK):  # CROWN only where the intervals (a fifth of its cost) fail
+            rows = open_[i:i + DECIDE_CHUNK]
+            put(rows, crown(bnet, torch.from_numpy(u_lo[rows]), torch.from_numpy(u_hi[rows])))
+    return _decisions(low, forbidden)
+
+
+def _decisions(low: np.ndarray, forbidden: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``safe`` and ``violated`` (R,) from lower bounds ``low`` (R, A, A) of ``y_j - y_k`` (see ``decide_boxes``)."""
     allowed = ~forbidden
-    beats = low > 0
-    safe = ((beats | ~forbidden[:, None, :]).all(2) & allowed).any(1)
-    violated = ((low >= 0) | ~allowed[:, None, :]).all(2) & forbidden
-    return safe, violated.any(1)
+    safe = (((low > 0) | ~forbidden[:, None, :]).all(2) & allowed).any(1)
+    violated = (((low >= 0) | ~allowed[:, None, :]).all(2) & forbidden).any(1)
+    return safe, violated
 
 
 def sensitivity(net: BoundNet, pre_upper: tuple[Tensor, ...]) -> Tensor:
