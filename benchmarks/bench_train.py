@@ -1,15 +1,14 @@
 """Training throughput of every method in env steps/s, ppo_crop / ppo, and stable-baselines3's PPO as the peer.
 
 Every trainer runs the same number of env steps with the same PPO hyper-parameters (the TrainConfig defaults: 4 envs
-x 128 steps, 4 epochs x 4 minibatches, actor and critic 64-64 ReLU). In each round (seed = round number) our
-trainers run interleaved, one update each in turn, so that a ratio between them compares updates measured within
-a second of each other on this shared machine, whose speed drifts by a third over minutes; the peer runs whole,
-after ours in even rounds and before them in odd ones. A method's rate is env steps / wall time of its rollouts
-(penalties included) and updates, after one warm-up update; the rate per CPU second of the process (user + system
-time, single-threaded: one torch thread) is printed beside it. ``--policy CHECKPOINT`` starts every trainer from
-a trained agent (e.g. a plain-ppo run's checkpoint.pt): the steady state of a run, where collisions are rarer than in
-the first updates from scratch. stable-baselines3 is optional (``pip install -e ".[bench]"``); without it the peer
-is skipped; it always starts from scratch.
+x 128 steps, 4 epochs x 4 minibatches, actor and critic 64-64 ReLU, constant learning rate). In each round (seed =
+round number) all trainers, the peer's included, run interleaved, one update each in turn, so that a ratio compares
+updates measured within a second of each other on this shared machine, whose speed drifts by a third over minutes.
+A method's rate is env steps / wall time of its rollouts (penalties included) and updates, after one warm-up
+update; the rate per CPU second of the process (user + system time, single-threaded: one torch thread) is printed
+beside it. ``--policy CHECKPOINT`` starts our trainers from a trained agent (e.g. a plain-ppo run's checkpoint.pt):
+the steady state of a run, where collisions are rarer than in the first updates from scratch. stable-baselines3 is
+optional (``pip install -e ".[bench]"``); without it the peer is skipped; it always starts from scratch.
 
     python benchmarks/bench_train.py [--env crop_verify/FixedObstacles-v0] [--steps 20480] [--rounds 3]
                                      [--policy runs/learn/ppo_default_s0/checkpoint.pt]
@@ -22,58 +21,101 @@ import os
 import statistics
 import time
 
+import numpy as np
 import torch
 
 from crop_verify.rl import METHODS, TrainConfig
-from crop_verify.rl.penalties import BufferedMLP, Penalty, ViolationPenalty
+from crop_verify.rl.penalties import BufferedMLP, ViolationPenalty
 from crop_verify.rl.ppo import Trainer, mlp
 
 Rate = tuple[float, float]
 """Env steps per second of wall time and per second of CPU time."""
 
 
-def _rate(steps: int, wall: float, cpu: float) -> Rate:
-    return steps / (time.perf_counter() - wall), steps / (time.process_time() - cpu)
+class Ours:
+    """One of our trainers, one PPO update (a rollout of ``batch_size`` env steps and its epochs) per ``update``."""
 
-
-def time_methods(env: str, methods: list[str], steps: int, samples: int, seed: int, agent: dict | None
-                 ) -> dict[str, tuple[Rate, tuple[int, int]]]:
-    """Env steps/s of each method over ``steps`` env steps after a warm-up update, its trainers interleaved update
-    by update (the order reversed every update), and the boxes its violation penalty bounded and sampled (0, 0
-    without one). Interleaving puts every method under the same drift of this shared machine's speed, which a
-    method run after another for 10 s does not see; each trainer keeps its own torch RNG state, so it computes what
-    it would alone."""
-    trainers, states = {}, {}
-    for method in methods:
-        trainers[method] = Trainer(TrainConfig(env=env, method=method, steps=10 ** 9, seed=seed, samples=samples))
+    def __init__(self, env: str, method: str, samples: int, seed: int, agent: dict | None) -> None:
+        self.trainer = Trainer(TrainConfig(env=env, method=method, steps=10 ** 9, seed=seed, samples=samples))
         if agent is not None:
-            trainers[method].agent.load_state_dict(agent, strict=False)  # a ppo agent has no cost critic
-        states[method] = torch.get_rng_state()
-    try:
-        clocks = {m: [0.0, 0.0] for m in methods}
-        first = {}
-        updates = max(1, steps // trainers[methods[0]].config.batch_size)
-        for u in range(updates + 1):  # update 0 is the warm-up
-            for method in methods if u % 2 == 0 else methods[::-1]:
-                torch.set_rng_state(states[method])
-                wall, cpu = time.perf_counter(), time.process_time()
-                trainers[method].run_update()
-                if u:
-                    clocks[method][0] += time.perf_counter() - wall
-                    clocks[method][1] += time.process_time() - cpu
-                else:
-                    first[method] = _boxes(trainers[method].penalty)
-                states[method] = torch.get_rng_state()
-        timed = updates * trainers[methods[0]].config.batch_size
-        return {m: ((timed / clocks[m][0], timed / clocks[m][1]),
-                    tuple(b - a for a, b in zip(first[m], _boxes(trainers[m].penalty)))) for m in methods}
-    finally:
-        for trainer in trainers.values():
-            trainer.close()
+            self.trainer.agent.load_state_dict(agent, strict=False)  # a ppo agent has no cost critic
+        self.batch = self.trainer.config.batch_size
+
+    def update(self) -> None:
+        self.trainer.run_update()
+
+    def boxes(self) -> tuple[int, int]:
+        """Boxes its violation penalty bounded and sampled so far (0, 0 without one)."""
+        penalty = self.trainer.penalty
+        return (penalty.bounded, penalty.sampled) if isinstance(penalty, ViolationPenalty) else (0, 0)
+
+    def close(self) -> None:
+        self.trainer.close()
 
 
-def _boxes(penalty: Penalty) -> tuple[int, int]:
-    return (penalty.bounded, penalty.sampled) if isinstance(penalty, ViolationPenalty) else (0, 0)
+class Peer:
+    """stable-baselines3's PPO with the same hyper-parameters, one iteration of its ``learn`` loop (rollout, log,
+    train) per ``update``, from scratch."""
+
+    def __init__(self, env: str, seed: int) -> None:
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.env_util import make_vec_env
+
+        import crop_verify.envs  # noqa: F401  (registers the environments)
+
+        c = TrainConfig(env=env)
+        self.model = PPO("MlpPolicy", make_vec_env(env, n_envs=c.num_envs, seed=seed), n_steps=c.num_steps,
+                         batch_size=c.batch_size // c.num_minibatches, n_epochs=c.update_epochs,
+                         learning_rate=c.learning_rate, gamma=c.gamma, gae_lambda=c.gae_lambda,
+                         clip_range=c.clip_coef, ent_coef=c.ent_coef, vf_coef=c.vf_coef,
+                         max_grad_norm=c.max_grad_norm, seed=seed, device="cpu",
+                         policy_kwargs={"net_arch": {"pi": list(c.hidden), "vf": list(c.hidden)},
+                                        "activation_fn": torch.nn.ReLU})
+        self.total, self.callback = self.model._setup_learn(10 ** 9, None)
+        self.callback.on_training_start(locals(), globals())
+        self.iteration, self.batch = 0, c.batch_size
+
+    def update(self) -> None:
+        m = self.model
+        m.collect_rollouts(m.env, self.callback, m.rollout_buffer, n_rollout_steps=m.n_steps)
+        self.iteration += 1
+        m._update_current_progress_remaining(m.num_timesteps, self.total)
+        m.dump_logs(self.iteration)
+        m.train()
+
+    def boxes(self) -> tuple[int, int]:
+        return 0, 0
+
+    def close(self) -> None:
+        self.model.env.close()
+
+
+def interleaved(runners: dict[str, Ours | Peer], steps: int) -> dict[str, tuple[Rate, tuple[int, int]]]:
+    """Env steps/s of each runner over ``steps`` env steps after a warm-up update, all of them interleaved update
+    by update (the order reversed every update), and the boxes bounded and sampled in those steps. Interleaving
+    puts every runner under the same drift of this shared machine's speed, which a runner timed after another for
+    10 s does not see; each keeps its own torch and numpy RNG states, so it computes what it would alone."""
+    names = list(runners)
+    states = {n: (torch.get_rng_state(), np.random.get_state()) for n in names}
+    clocks = {n: [0.0, 0.0] for n in names}
+    first = {}
+    batch = runners[names[0]].batch
+    updates = max(1, steps // batch)
+    for u in range(updates + 1):  # update 0 is the warm-up
+        for name in names if u % 2 == 0 else names[::-1]:
+            torch.set_rng_state(states[name][0])
+            np.random.set_state(states[name][1])
+            wall, cpu = time.perf_counter(), time.process_time()
+            runners[name].update()
+            if u:
+                clocks[name][0] += time.perf_counter() - wall
+                clocks[name][1] += time.process_time() - cpu
+            else:
+                first[name] = runners[name].boxes()
+            states[name] = torch.get_rng_state(), np.random.get_state()
+    timed = updates * batch
+    return {n: ((timed / clocks[n][0], timed / clocks[n][1]),
+                tuple(b - a for a, b in zip(first[n], runners[n].boxes()))) for n in names}
 
 
 @torch.no_grad()
@@ -100,28 +142,12 @@ def forward_seconds(env: str, samples: int, reps: int = 50) -> float:
     return min(times)
 
 
-def time_sb3(env: str, steps: int, seed: int) -> Rate | None:
-    """Env steps/s of stable-baselines3's PPO with the same hyper-parameters, or None when it is not installed."""
+def _has_sb3() -> bool:
     try:
-        from stable_baselines3 import PPO
-        from stable_baselines3.common.env_util import make_vec_env
+        import stable_baselines3  # noqa: F401
     except ImportError:
-        return None
-    import crop_verify.envs  # noqa: F401  (registers the environments)
-
-    c = TrainConfig(env=env)
-    venv = make_vec_env(env, n_envs=c.num_envs, seed=seed)
-    model = PPO("MlpPolicy", venv, n_steps=c.num_steps, batch_size=c.batch_size // c.num_minibatches,
-                n_epochs=c.update_epochs, learning_rate=lambda progress: c.learning_rate * progress, gamma=c.gamma,
-                gae_lambda=c.gae_lambda, clip_range=c.clip_coef, ent_coef=c.ent_coef, vf_coef=c.vf_coef,
-                max_grad_norm=c.max_grad_norm, seed=seed, device="cpu",
-                policy_kwargs={"net_arch": {"pi": list(c.hidden), "vf": list(c.hidden)},
-                               "activation_fn": torch.nn.ReLU})
-    wall, cpu = time.perf_counter(), time.process_time()
-    model.learn(total_timesteps=steps)
-    rate = _rate(model.num_timesteps, wall, cpu)
-    venv.close()
-    return rate
+        return False
+    return True
 
 
 def main() -> None:
@@ -137,32 +163,35 @@ def main() -> None:
     torch.set_num_threads(1)
     agent = torch.load(args.policy, weights_only=False)["agent"] if args.policy else None
     methods = args.methods.split(",")
-    names = methods + ([] if args.no_sb3 else ["sb3_ppo"])
+    peer = not args.no_sb3 and _has_sb3()
+    if not args.no_sb3 and not peer:
+        print("stable-baselines3 is not installed: the peer is skipped (pip install -e \".[bench]\")")
+    names = methods + (["sb3_ppo"] if peer else [])
     rates: dict[str, list[Rate]] = {n: [] for n in names}
     sampled: dict[str, list[int]] = {n: [] for n in names}
     for r in range(args.rounds):
-        peer = None if args.no_sb3 or r % 2 == 0 else time_sb3(args.env, args.steps, r)  # before ours, odd rounds
-        measured = time_methods(args.env, methods if r % 2 == 0 else methods[::-1], args.steps, args.samples, r,
-                                agent)
-        if not args.no_sb3:
-            measured["sb3_ppo"] = (peer if r % 2 else time_sb3(args.env, args.steps, r), (0, 0))
+        runners: dict[str, Ours | Peer] = {}
+        try:
+            for name in names if r % 2 == 0 else names[::-1]:
+                runners[name] = Peer(args.env, r) if name == "sb3_ppo" else \
+                    Ours(args.env, name, args.samples, r, agent)
+            measured = interleaved(runners, args.steps)
+        finally:
+            for runner in runners.values():
+                runner.close()
         for name in names:
             rate, boxes = measured[name]
-            if rate is not None:
-                rates[name].append(rate)
-                sampled[name].append(boxes[1])
-                extra = f"  boxes bounded {boxes[0]}, sampled {boxes[1]}" if boxes[0] else ""
-                print(f"round {r}: {name:14s} {rate[0]:8.0f} steps/s {rate[1]:8.0f} per CPU s  "
-                      f"load {os.getloadavg()[0]:.2f}{extra}", flush=True)
+            rates[name].append(rate)
+            sampled[name].append(boxes[1])
+            extra = f"  boxes bounded {boxes[0]}, sampled {boxes[1]}" if boxes[0] else ""
+            print(f"round {r}: {name:14s} {rate[0]:8.0f} steps/s {rate[1]:8.0f} per CPU s  "
+                  f"load {os.getloadavg()[0]:.2f}{extra}", flush=True)
     start = f"from {args.policy}" if args.policy else "from scratch"
     print(f"\n{args.env}, {args.steps} env steps {start}, m = {args.samples}, median of {args.rounds} rounds")
     print(f"{'method':14s} {'steps/s':>8s} {'time vs ppo':>12s} {'per CPU s':>10s} {'CPU vs ppo':>11s}")
     medians = {n: tuple(statistics.median(r[k] for r in v) for k in (0, 1)) for n, v in rates.items() if v}
     base = medians.get("ppo")
     for name in names:
-        if name not in medians:
-            print(f"{name:14s} {'skipped (not installed)' if name == 'sb3_ppo' else 'not run'}")
-            continue
         (wall, cpu), nan = medians[name], float("nan")
         print(f"{name:14s} {wall:8.0f} {base[0] / wall if base else nan:11.2f}x {cpu:10.0f} "
               f"{base[1] / cpu if base else nan:10.2f}x")
@@ -181,9 +210,11 @@ def main() -> None:
                                for b, r, f in zip(sampled[name], ratios, floors))
             print(f"{name:14s} {rounds}; median {statistics.median(ratios):.2f}x "
                   f"(floor {statistics.median(floors):.2f}x)")
-    if base and "sb3_ppo" in medians:
-        sb3 = medians["sb3_ppo"]
-        print(f"ppo / stable-baselines3 steps/s: {base[0] / sb3[0]:.2f}x (wall), {base[1] / sb3[1]:.2f}x (CPU)")
+    if base and peer:
+        ratios = [(p[0] / q[0], p[1] / q[1]) for p, q in zip(rates["ppo"], rates["sb3_ppo"])]
+        print("ppo / stable-baselines3 steps/s, per round: " + ", ".join(f"{w:.2f}x" for w, _ in ratios)
+              + f"; median {statistics.median(w for w, _ in ratios):.2f}x (wall), "
+              f"{statistics.median(c for _, c in ratios):.2f}x (CPU)")
 
 
 if __name__ == "__main__":
