@@ -509,16 +509,18 @@ RULES = {
 }
 
 
-DECIDE_CHUNK = 256  # boxes per CROWN call in decide_boxes
+DECIDE_CHUNK = 256  # boxes per CROWN call in decide_boxes (its interval pass takes them all at once)
 
 
 def decide_boxes(net: Network, lower: np.ndarray, upper: np.ndarray, forbidden: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Boxes (R, n) on which the argmax is certainly never (``safe``) or always (``violated``) a forbidden action
-    (``forbidden`` (R, A) bool), ties unsafe: the same sound CROWN bounds as the verifier, on every pairwise
-    difference ``y_j - y_k`` at once, for a batch of boxes of one network (one ``BoundNet`` over their hull).
+    (``forbidden`` (R, A) bool), ties unsafe: the verifier's sound bounds on every pairwise difference ``y_j - y_k``
+    at once, for a batch of boxes of one network (one ``BoundNet`` over their hull). Interval bounds go first, on
+    every box; CROWN (never looser: it intersects its own bounds with the intervals) only on the boxes they leave
+    undecided.
 
-    Only the ``A (A - 1) / 2`` differences with ``j < k`` are bounded: CROWN bounds each spec row from below and
+    Only the ``A (A - 1) / 2`` differences with ``j < k`` are bounded: each rule bounds a spec row from below and
     above, and the lower bound of ``y_k - y_j`` is minus the upper bound of ``y_j - y_k`` (the same float
     operations on the negated row), so the other half would be the same bounds at twice the cost."""
     lower, upper = np.atleast_2d(np.asarray(lower, np.float64)), np.atleast_2d(np.asarray(upper, np.float64))
