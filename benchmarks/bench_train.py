@@ -189,7 +189,7 @@ def main() -> None:
     start = f"from {args.policy}" if args.policy else "from scratch"
     print(f"\n{args.env}, {args.steps} env steps {start}, m = {args.samples}, median of {args.rounds} rounds")
     print(f"{'method':14s} {'steps/s':>8s} {'time vs ppo':>12s} {'per CPU s':>10s} {'CPU vs ppo':>11s}")
-    medians = {n: tuple(statistics.median(r[k] for r in v) for k in (0, 1)) for n, v in rates.items() if v}
+    medians = {n: tuple(statistics.median(r[k] for r in v) for k in (0, 1)) for n, v in rates.items()}
     base = medians.get("ppo")
     for name in names:
         (wall, cpu), nan = medians[name], float("nan")
@@ -202,7 +202,7 @@ def main() -> None:
         print(f"\nforward pass alone: {1000 * per_box:.2f} ms per sampled box ({args.samples} points). Per round, a "
               "method's time vs ppo's, and the floor its sampled boxes' forward passes alone put on that ratio:")
         for name in names:
-            if not any(sampled[name]) or len(rates[name]) != len(rates["ppo"]):
+            if not any(sampled[name]):
                 continue
             ratios = [p[0] / m[0] for p, m in zip(rates["ppo"], rates[name])]
             floors = [1 + b * per_box * p[0] / timed for p, b in zip(rates["ppo"], sampled[name])]
