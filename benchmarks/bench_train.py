@@ -26,7 +26,7 @@ import torch
 
 from crop_verify.rl import METHODS, TrainConfig
 from crop_verify.rl.penalties import BufferedMLP, ViolationPenalty
-from crop_verify.rl.ppo import Trainer, mlp
+from crop_verify.rl.ppo import Trainer
 
 Rate = tuple[float, float]
 """Env steps per second of wall time and per second of CPU time."""
@@ -119,20 +119,11 @@ def interleaved(runners: dict[str, Ours | Peer], steps: int) -> dict[str, tuple[
 
 
 @torch.no_grad()
-def forward_seconds(env: str, samples: int, reps: int = 50) -> float:
-    """Seconds of the bare forward pass of the actor (its matrix products and ReLUs, float32, no sampling, no
-    decision) on one box's ``samples`` points, the fastest of ``reps``: the arithmetic a sampled box cannot do
-    without."""
-    import gymnasium
-
-    import crop_verify.envs  # noqa: F401  (registers the environments)
-
-    probe = gymnasium.make(env)
-    inputs, actions = probe.observation_space.shape[0], int(probe.action_space.n)
-    probe.close()
-    torch.manual_seed(0)
-    policy = BufferedMLP(mlp((inputs, *TrainConfig.hidden, actions), 1.0))
-    x = torch.rand(samples, inputs)
+def forward_seconds(actor: torch.nn.Sequential, samples: int, reps: int = 50) -> float:
+    """Seconds of the bare forward pass of ``actor`` (its matrix products and ReLUs, no sampling, no decision) on
+    one box's ``samples`` points, the fastest of ``reps``: the arithmetic a sampled box cannot do without."""
+    policy = BufferedMLP(actor)
+    x = torch.rand(samples, actor[0].in_features)
     policy(x)
     times = []
     for _ in range(reps):
@@ -176,6 +167,7 @@ def main() -> None:
                 runners[name] = Peer(args.env, r) if name == "sb3_ppo" else \
                     Ours(args.env, name, args.samples, r, agent)
             measured = interleaved(runners, args.steps)
+            actor = next(r.trainer.agent.actor for r in runners.values() if isinstance(r, Ours))
         finally:
             for runner in runners.values():
                 runner.close()
@@ -196,7 +188,7 @@ def main() -> None:
         print(f"{name:14s} {wall:8.0f} {base[0] / wall if base else nan:11.2f}x {cpu:10.0f} "
               f"{base[1] / cpu if base else nan:10.2f}x")
     if base and any(any(sampled[n]) for n in names):
-        per_box = forward_seconds(args.env, args.samples)
+        per_box = forward_seconds(actor, args.samples)
         batch = TrainConfig(env=args.env).batch_size
         timed = max(1, args.steps // batch) * batch  # the env steps each rate is measured on
         print(f"\nforward pass alone: {1000 * per_box:.2f} ms per sampled box ({args.samples} points). Per round, a "
