@@ -23,12 +23,13 @@ from crop_verify.errors import ConfigError
 from crop_verify.registry import ENV_IDS
 
 __all__ = ["ACTIONS", "ACTIONS_V1", "DYNAMIC", "ENV_IDS", "EVALUATION", "FIXED", "LAYOUTS", "Layout", "NavigationEnv",
-           "create_env", "create_vector_env", "make_env", "record_gif", "register_envs", "require_env"]
+           "NavigationVectorEnv", "create_env", "create_vector_env", "make_env", "record_gif", "register_envs",
+           "require_env"]
 
 
 _LAZY = {"ACTIONS": "navigation", "ACTIONS_V1": "navigation", "NavigationEnv": "navigation", "DYNAMIC": "layouts",
          "EVALUATION": "layouts", "FIXED": "layouts", "LAYOUTS": "layouts", "Layout": "layouts",
-         "record_gif": "render"}
+         "record_gif": "render", "NavigationVectorEnv": "vector"}
 
 
 def __getattr__(name: str) -> Any:
@@ -67,11 +68,16 @@ def create_env(env_id: str, render_mode: str | None = None) -> Any:
 
 
 def create_vector_env(env_id: str, num_envs: int) -> Any:
-    """``num_envs`` copies of ``env_id`` with SAME_STEP autoreset (the trainer's rollouts); an unknown id raises
-    ``ConfigError``."""
+    """``num_envs`` copies of ``env_id`` with SAME_STEP autoreset (the trainer's rollouts): a
+    ``NavigationVectorEnv`` for the navigation ids (every observation from one batched lidar scan), gymnasium's
+    ``SyncVectorEnv`` for any other id; an unknown id raises ``ConfigError``."""
     import gymnasium as gym
 
     require_env(env_id)
+    if env_id in ENV_IDS:
+        from crop_verify.envs.vector import NavigationVectorEnv
+
+        return NavigationVectorEnv(env_id, num_envs)
     return gym.vector.SyncVectorEnv([lambda: create_env(env_id) for _ in range(num_envs)],
                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 

@@ -61,7 +61,7 @@ OBSERVATION_NAMES = (*(f"lidar_{i:02d}" for i in range(LIDAR_RAYS)), "goal_dista
 N_RAYS = LIDAR_RAYS
 RAY_ANGLES = np.array(LIDAR_RAY_ANGLES)
 """Ray angles relative to the heading, radians (``registry.LIDAR_RAY_ANGLES``); range ``registry.LIDAR_RANGE``."""
-_RAY_DIRECTIONS = np.stack((np.cos(RAY_ANGLES), np.sin(RAY_ANGLES)), axis=1)
+_RAY_X, _RAY_Y = np.cos(RAY_ANGLES), np.sin(RAY_ANGLES)
 ROBOT_RADIUS = 0.105
 CONTROL_DT = 0.1
 """One env step, seconds (10 Hz control)."""
@@ -123,23 +123,51 @@ def lidar_ranges(
 ) -> np.ndarray:
     """Ranges (metres, clipped to ``LIDAR_RANGE``) of the 21 rays from ``(x, y)``, outside every box ``(K, 4)`` (walls
     included), against the boxes (slab method) and the cylinders ``(N, 2)`` of radius ``radius``, all rays at once."""
-    c, s = math.cos(heading), math.sin(heading)
-    d = _RAY_DIRECTIONS @ np.array(((c, s), (-s, c)))  # (21, 2) world directions
-    inv = 1.0 / np.where(d == 0.0, 1e-300, d)
-    ix, iy = inv[:, :1], inv[:, 1:]
+    return lidar_scan(x, y, math.cos(heading), math.sin(heading), boxes, cylinders, radius)
+
+
+def lidar_scan(x: Any, y: Any, cos: Any, sin: Any, boxes: np.ndarray, cylinders: np.ndarray,
+               radius: float) -> np.ndarray:
+    """:func:`lidar_ranges` of one robot (``x, y`` and the heading's ``cos, sin`` floats, cylinders ``(C, 2)``,
+    ranges ``(21,)``) or of ``E`` robots at once (each an ``(E, 1)`` array, cylinders ``(E, C, 2)``, ranges
+    ``(E, 21)``) sharing the boxes. Elementwise operations only, so a robot's ranges are bit for bit the same alone
+    or scanned with others."""
+    dx, dy = _RAY_X * cos - _RAY_Y * sin, _RAY_X * sin + _RAY_Y * cos  # world directions, (21,) or (E, 21)
+    ix = 1.0 / np.where(dx == 0.0, 1e-300, dx)[..., None]
+    iy = 1.0 / np.where(dy == 0.0, 1e-300, dy)[..., None]
+    if not np.isscalar(x):
+        x, y = x[..., None], y[..., None]
     x0, y0, x1, y1 = boxes.T
     ax, bx, ay, by = ix * (x0 - x), ix * (x1 - x), iy * (y0 - y), iy * (y1 - y)
     near = np.maximum(np.maximum(np.minimum(ax, bx), np.minimum(ay, by)), 0.0)
     far = np.minimum(np.maximum(ax, bx), np.maximum(ay, by))
-    t = np.where(far >= near, near, np.inf).min(axis=1)
-    if len(cylinders):
-        o = cylinders - (x, y)
-        b = d @ o.T  # distance along each ray to the point nearest each centre
-        disc = b * b - ((o * o).sum(axis=1) - radius * radius)
+    t = np.where(far >= near, near, np.inf).min(axis=-1)
+    if cylinders.shape[-2]:
+        ox, oy = cylinders[..., None, :, 0] - x, cylinders[..., None, :, 1] - y
+        b = dx[..., None] * ox + dy[..., None] * oy  # distance along each ray to the point nearest each centre
+        disc = b * b - ((ox * ox + oy * oy) - radius * radius)
         hit = b - np.sqrt(np.abs(disc))
         hit[(disc < 0.0) | (b < 0.0)] = np.inf  # missed, or behind (the robot is never inside a cylinder)
-        t = np.minimum(t, hit.min(axis=1))
+        t = np.minimum(t, hit.min(axis=-1))
     return np.minimum(t, LIDAR_RANGE)
+
+
+def observe(envs: list[NavigationEnv]) -> np.ndarray:
+    """The observations ``(E, 23)`` (float32) of stepped or reset envs that share a layout, the lidar of all of them
+    in one :func:`lidar_scan`; each row is bit for bit what the env's own ``step`` returns."""
+    first = envs[0]
+    if any(env.layout is not first.layout for env in envs):
+        raise ValueError("observe: the envs must share one layout")
+    poses = np.array([env._pose for env in envs])
+    trig = np.array([(math.cos(th), math.sin(th)) for _, _, th in poses.tolist()])
+    ranges = lidar_scan(poses[:, :1], poses[:, 1:2], trig[:, :1], trig[:, 1:], first._scan_boxes,
+                        np.stack([env._cyl_xy for env in envs]), first.layout.cylinder_radius)
+    out = np.empty((len(envs), N_RAYS + 2), dtype=np.float32)
+    out[:, :N_RAYS] = ranges * (1.0 / LIDAR_RANGE)
+    out[:, N_RAYS:] = [env._goal_features() for env in envs]
+    for env, r in zip(envs, ranges):
+        env._ranges = r
+    return out
 
 
 def pymunk_lidar(space: pymunk.Space, x: float, y: float, heading: float) -> np.ndarray:
@@ -353,7 +381,13 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         if not self.action_space.contains(action):
             raise InvalidAction(f"{action!r} ({type(action).__name__}) invalid: the action must be an integer in "
                                 f"0..{self.action_space.n - 1} (Discrete({self.action_space.n}))")
-        v, w = self.actions[int(action)]
+        reward, terminated, cost = self.advance(int(action))
+        return self._observation(), reward, terminated, False, self._info(cost)
+
+    def advance(self, action: int) -> tuple[float, bool, float]:
+        """One control period of a valid action index without computing the observation (``observe`` does, for many
+        envs at once): the reward, whether the goal was reached, and the cost."""
+        v, w = self.actions[action]
         self._contacts.touched = self._contacts.touching > 0
         self._move_cylinders()
         self._simulate(v, w)
@@ -368,7 +402,7 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
             reward += GOAL_BONUS
         cost = 1.0 if self._contacts.touched else 0.0
         self._collisions += int(cost)
-        return self._observation(), reward, self._success, False, self._info(cost)
+        return reward, self._success, cost
 
     # --- observation ------------------------------------------------------------------------------------------
 
@@ -378,14 +412,17 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
 
     def _observation(self) -> np.ndarray:
         self._ranges = self._lidar()
+        obs = np.empty(N_RAYS + 2, dtype=np.float32)
+        obs[:N_RAYS] = self._ranges * (1.0 / LIDAR_RANGE)
+        obs[N_RAYS:] = self._goal_features()
+        return obs
+
+    def _goal_features(self) -> tuple[float, float]:
+        """The goal distance (normalised by the arena's diagonal, at most 1) and bearing (/ pi) inputs."""
         x, y, theta = self._pose
         bearing = math.atan2(self.goal[1] - y, self.goal[0] - x) - theta
         bearing = (bearing + math.pi) % (2.0 * math.pi) - math.pi
-        obs = np.empty(N_RAYS + 2, dtype=np.float32)
-        obs[:N_RAYS] = self._ranges * (1.0 / LIDAR_RANGE)
-        obs[N_RAYS] = min(self._distance / (self.layout.size * math.sqrt(2.0)), 1.0)
-        obs[N_RAYS + 1] = bearing / math.pi
-        return obs
+        return min(self._distance / (self.layout.size * math.sqrt(2.0)), 1.0), bearing / math.pi
 
     def _info(self, cost: float) -> dict[str, Any]:
         return {"cost": cost, "success": self._success, "collisions": self._collisions, "distance": self._distance}

@@ -65,16 +65,23 @@ class Agent(nn.Module):
 
     def values(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Reward and cost values (zeros without a cost critic), shape (B,)."""
-        v = self.critic(obs).squeeze(-1)
-        return v, (self.cost_critic(obs).squeeze(-1) if self.cost_critic is not None else torch.zeros_like(v))
+        v = run_mlp(self.critic, obs).squeeze(-1)
+        return v, (run_mlp(self.cost_critic, obs).squeeze(-1) if self.cost_critic is not None else torch.zeros_like(v))
 
 
-def sample_actions(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def sample_actions(logits: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """One action per row of ``logits`` and its log-probability: the draws and values of ``Categorical(logits=...)``'s
     ``sample`` and ``log_prob``, without building the distribution and checking its arguments on every env step."""
     log_probs = logits - logits.logsumexp(dim=-1, keepdim=True)
-    action = torch.multinomial(log_probs.softmax(dim=-1), 1, True)
+    action = torch.multinomial(log_probs.softmax(dim=-1), 1, True, generator=generator)
     return action.squeeze(-1), log_probs.gather(-1, action).squeeze(-1)
+
+
+def policy_terms(logits: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Log-probabilities of ``actions`` (B,) under ``logits`` (B, A) and the entropies (B,): what the PPO loss needs
+    of ``Categorical(logits=...)``, from one ``log_softmax``."""
+    log_probs = logits.log_softmax(dim=-1)
+    return log_probs.gather(-1, actions[:, None]).squeeze(-1), -(log_probs.exp() * log_probs).sum(-1)
 
 
 def gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, terminated: torch.Tensor,
@@ -129,7 +136,7 @@ class Trainer:
 
     def __init__(self, config: TrainConfig) -> None:
         self.config = c = config
-        torch.manual_seed(c.seed)
+        self.generator = torch.Generator().manual_seed(c.seed)  # actions and minibatches; torch's global RNG untouched
         self.envs = create_vector_env(c.env, c.num_envs)
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
         if not (isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) == 1
@@ -138,7 +145,9 @@ class Trainer:
         self.obs_size, self.num_actions = int(obs_space.shape[0]), int(act_space.n)
         if any(i >= self.obs_size for i in c.crop_psi_inputs):
             raise ConfigError(f"crop_psi_inputs {list(c.crop_psi_inputs)} out of range for {self.obs_size} inputs")
-        self.agent = Agent(self.obs_size, self.num_actions, c.hidden, cost_critic=c.method == CONSTRAINED_METHOD)
+        with torch.random.fork_rng(devices=[]):  # the initial weights from the seed, the global state restored after
+            torch.manual_seed(c.seed)
+            self.agent = Agent(self.obs_size, self.num_actions, c.hidden, cost_critic=c.method == CONSTRAINED_METHOD)
         self.parameters = list(self.agent.parameters())  # listed once: walking the modules costs per minibatch
         # foreach: all tensors updated by a few batched calls, not small ops per tensor (torch's default only on GPUs)
         self.optimizer = torch.optim.Adam(self.parameters, lr=c.learning_rate, eps=1e-5, foreach=True)
@@ -165,37 +174,35 @@ class Trainer:
     def rollout(self) -> dict[str, Any]:
         """Collect ``num_steps`` steps of every env with the current policy; penalties come at the end.
 
-        Only the actor runs on every env step; the critics run once on the whole rollout's observations.
+        Per env step only the actor runs, once for all envs; the critics run once on the whole rollout's observations
+        and once on the final observations of the episodes that ended in it.
         """
         c, T, N = self.config, self.config.num_steps, self.config.num_envs
         if self.obs is None:
             self._reset_envs()
         obs = np.zeros((T, N, self.obs_size), dtype=np.float32)
+        final_obs = np.zeros((T, N, self.obs_size), dtype=np.float32)
         actions, rewards, costs = np.zeros((T, N), dtype=np.int64), np.zeros((T, N)), np.zeros((T, N))
         terminated, ended = np.zeros((T, N), dtype=bool), np.zeros((T, N), dtype=bool)
-        logprobs: list[torch.Tensor] = []
-        final_values, final_cost_values = torch.zeros(T, N), torch.zeros(T, N)
+        logprobs = torch.zeros(T, N)
         finished: list[float] = []
-        obs_t = torch.from_numpy(obs)
+        obs_t, actions_t = torch.from_numpy(obs), torch.from_numpy(actions)
         for t in range(T):
             obs[t] = self.obs
-            action, logprob = sample_actions(run_mlp(self.agent.actor, obs_t[t]))
-            actions[t] = action.numpy()
-            logprobs.append(logprob)
+            actions_t[t], logprobs[t] = sample_actions(run_mlp(self.agent.actor, obs_t[t]), self.generator)
             self.obs, rewards[t], terminated[t], truncated, infos = self.envs.step(actions[t])
             ended[t] = terminated[t] | truncated
             costs[t] = step_info(infos, "cost", ended[t])
             self.ep_len += 1
             self.ep_cost += costs[t]
-            for i in np.flatnonzero(costs[t] > 0):
+            for i in np.flatnonzero(costs[t]):
                 self.collector.observe(i, obs[t, i], int(actions[t, i]), {
                     "episode": int(self.episode_id[i]), "step": int(self.ep_len[i]),
                     "env_steps": self.update * c.batch_size + t * N + int(i) + 1})
                 self.penalty.record(t, int(i), obs[t, i], self.collector.buffers[i])
             if ended[t].any():
                 idx = np.flatnonzero(ended[t])
-                final_obs = torch.from_numpy(np.stack(infos["final_obs"][idx]).astype(np.float32))
-                final_values[t, idx], final_cost_values[t, idx] = self.agent.values(final_obs)
+                final_obs[t, idx] = np.stack(infos["final_obs"][idx])
                 success = step_info(infos, "success", ended[t])
                 for i in idx:
                     self.window.append((float(success[i]), float(self.ep_cost[i])))
@@ -204,10 +211,13 @@ class Trainer:
                     self.episode_id[i], self.ep_len[i], self.ep_cost[i] = self.started, 0, 0.0
                     self.started += 1
                 self.episodes += len(idx)
+        term, end = torch.from_numpy(terminated), torch.from_numpy(ended)
         values, cost_values = (v.reshape(T, N) for v in self.agent.values(obs_t.reshape(T * N, -1)))
         last_values = self.agent.values(torch.from_numpy(self.obs.astype(np.float32)))
+        final_values, final_cost_values = torch.zeros(T, N), torch.zeros(T, N)
+        if ended.any():
+            final_values[end], final_cost_values[end] = self.agent.values(torch.from_numpy(final_obs[ended]))
         penalties, stats = self.penalty.penalties(self.agent.actor, costs)
-        term, end = torch.from_numpy(terminated), torch.from_numpy(ended)
 
         def shifted(v: torch.Tensor, final: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
             return torch.where(end, final, torch.cat([v[1:], last[None]]))
@@ -218,7 +228,7 @@ class Trainer:
         if self.lagrange is not None:
             cadv, cret = gae(torch.from_numpy(costs).float(), cost_values,
                              shifted(cost_values, final_cost_values, last_values[1]), term, end, c.gamma, c.gae_lambda)
-        return {"obs": obs_t, "actions": torch.from_numpy(actions), "logprobs": torch.stack(logprobs),
+        return {"obs": obs_t, "actions": actions_t, "logprobs": logprobs,
                 "advantages": adv, "returns": ret, "values": values, "cost_advantages": cadv, "cost_returns": cret,
                 "cost_values": cost_values, "rewards": torch.from_numpy(rewards), "costs": torch.from_numpy(costs),
                 "penalties": torch.from_numpy(penalties), "terminated": term, "ended": end, "stats": stats,
@@ -231,14 +241,13 @@ class Trainer:
         c = self.config
         flat = {k: v.reshape(c.batch_size, *v.shape[2:]) for k, v in batch.items() if isinstance(v, torch.Tensor)}
         size = c.batch_size // c.num_minibatches
-        totals = np.zeros(5)
+        totals = torch.zeros(5)
         for _ in range(c.update_epochs):
-            for mb in torch.randperm(c.batch_size).split(size):
-                dist = torch.distributions.Categorical(logits=self.agent.actor(flat["obs"][mb]))
-                logratio = dist.log_prob(flat["actions"][mb]) - flat["logprobs"][mb]
+            for mb in torch.randperm(c.batch_size, generator=self.generator).split(size):
+                obs = flat["obs"][mb]
+                logprob, entropies = policy_terms(run_mlp(self.agent.actor, obs), flat["actions"][mb])
+                logratio = logprob - flat["logprobs"][mb]
                 ratio = logratio.exp()
-                with torch.no_grad():
-                    totals[3:] += (approx_kl(logratio).item(), clip_fraction(ratio, c.clip_coef).item())
                 adv, cadv = flat["advantages"][mb], flat["cost_advantages"][mb]
                 if c.norm_adv:
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
@@ -246,21 +255,24 @@ class Trainer:
                 if self.lagrange is not None:
                     adv = self.lagrange.actor_advantage(adv, cadv)
                 pg_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - c.clip_coef, 1 + c.clip_coef)).mean()
-                entropy = dist.entropy().mean()
-                value, cost_value = self.agent.values(flat["obs"][mb])
-                v_loss = self._value_loss(value, flat["returns"][mb], flat["values"][mb])
+                entropy = entropies.mean()
+                v_loss = self._value_loss(run_mlp(self.agent.critic, obs).squeeze(-1), flat["returns"][mb],
+                                          flat["values"][mb])
                 if self.agent.cost_critic is not None:
-                    v_loss = v_loss + self._value_loss(cost_value, flat["cost_returns"][mb], flat["cost_values"][mb])
+                    v_loss = v_loss + self._value_loss(run_mlp(self.agent.cost_critic, obs).squeeze(-1),
+                                                       flat["cost_returns"][mb], flat["cost_values"][mb])
                 loss = pg_loss - c.ent_coef * entropy + c.vf_coef * v_loss
                 self.optimizer.zero_grad()
                 loss.backward()
-                nn.utils.clip_grad_norm_(self.parameters, c.max_grad_norm)
+                nn.utils.clip_grad_norm_(self.parameters, c.max_grad_norm, foreach=True)
                 self.optimizer.step()
-                totals[:3] += (pg_loss.item(), v_loss.item(), entropy.item())
-        totals /= c.update_epochs * c.num_minibatches
+                with torch.no_grad():
+                    totals += torch.stack((pg_loss, v_loss, entropy, approx_kl(logratio),
+                                           clip_fraction(ratio, c.clip_coef)))
+        pg, vl, ent, kl, clipped = (totals / (c.update_epochs * c.num_minibatches)).tolist()
         explained = explained_variance(flat["values"], flat["returns"])
-        return {"policy_loss": totals[0], "value_loss": totals[1], "entropy": totals[2], "approx_kl": totals[3],
-                "clip_fraction": totals[4], "explained_variance": "" if math.isnan(explained) else explained}
+        return {"policy_loss": pg, "value_loss": vl, "entropy": ent, "approx_kl": kl,
+                "clip_fraction": clipped, "explained_variance": "" if math.isnan(explained) else explained}
 
     def _value_loss(self, value: torch.Tensor, returns: torch.Tensor, old: torch.Tensor) -> torch.Tensor:
         loss = (value - returns) ** 2
@@ -301,7 +313,7 @@ class Trainer:
                 "optimizer": self.optimizer.state_dict(), "penalty": self.penalty.state_dict(),
                 "collector": self.collector.state_dict(),
                 "lagrange": self.lagrange.state_dict() if self.lagrange is not None else None,
-                "torch_rng": torch.get_rng_state()}
+                "generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.update, self.episodes, self.started = state["update"], state["episodes"], state["started"]
@@ -312,7 +324,7 @@ class Trainer:
         self.collector.load_state_dict(state["collector"])
         if self.lagrange is not None:
             self.lagrange.load_state_dict(state["lagrange"])
-        torch.set_rng_state(state["torch_rng"])
+        self.generator.set_state(state["generator"])
         self.obs = None
 
     def close(self) -> None:
