@@ -1,16 +1,21 @@
-"""Training throughput of every method in env steps/s, ppo_crop / ppo, and stable-baselines3's PPO as the peer.
+"""Training throughput of every method in env steps/s against the env's own stepping rate, ppo_crop / ppo, and
+stable-baselines3's PPO as the peer.
 
-Every trainer runs the same number of env steps with the same PPO hyper-parameters (the TrainConfig defaults: 4 envs
-x 128 steps, 4 epochs x 4 minibatches, actor and critic 64-64 ReLU, constant learning rate). In each round (seed =
-round number) all trainers, the peer's included, run interleaved, one update each in turn, so that a ratio compares
-updates measured within a second of each other on this shared machine, whose speed drifts by a third over minutes.
+Every trainer runs the same number of env steps with the same PPO hyper-parameters (the TrainConfig defaults, the
+protocol's configuration: 16 envs x 128 steps, 4 epochs x 4 minibatches, actor and critic 64-64 ReLU, constant
+learning rate). Two references step the env with uniform random actions and no learning: ``bare_env``, one
+``gym.make`` env (the env's own speed, wrappers included) and ``vector_env``, the trainer's ``NavigationVectorEnv``
+with the same number of envs (the batched stepping the trainer is built on). In each round (seed = round number)
+all of them, the peer's included, run interleaved, one update's worth of env steps each in turn, so that a ratio
+compares updates measured within a second of each other on this shared machine, whose speed drifts by a third over
+minutes.
 A method's rate is env steps / wall time of its rollouts (penalties included) and updates, after one warm-up
 update; the rate per CPU second of the process (user + system time, single-threaded: one torch thread) is printed
 beside it. ``--policy CHECKPOINT`` starts our trainers from a trained agent (e.g. a plain-ppo run's checkpoint.pt):
 the steady state of a run, where collisions are rarer than in the first updates from scratch. stable-baselines3 is
 optional (``pip install -e ".[bench]"``); without it the peer is skipped; it always starts from scratch.
 
-    python benchmarks/bench_train.py [--env crop_verify/FixedObstacles-v0] [--steps 20480] [--rounds 3]
+    python benchmarks/bench_train.py [--env crop_verify/FixedObstacles-v1] [--steps 20480] [--rounds 3]
                                      [--policy runs/learn/ppo_default_s0/checkpoint.pt]
 """
 
@@ -53,6 +58,39 @@ class Ours:
         self.trainer.close()
 
 
+class EnvOnly:
+    """A reference: ``batch`` env steps with uniform random actions per ``update``, on one ``gym.make`` env
+    (``num_envs=None``) or on the trainer's vector env of ``num_envs``."""
+
+    def __init__(self, env: str, seed: int, num_envs: int | None) -> None:
+        import gymnasium as gym
+
+        from crop_verify.envs import create_vector_env
+
+        c = TrainConfig(env=env)
+        self.batch, self.rng = c.batch_size, np.random.default_rng(seed)
+        self.env = gym.make(env) if num_envs is None else create_vector_env(env, num_envs)
+        self.env.reset(seed=seed)
+        self.n = 1 if num_envs is None else num_envs
+
+    def update(self) -> None:
+        env, rng = self.env, self.rng
+        if self.n == 1:
+            for _ in range(self.batch):
+                _, _, terminated, truncated, _ = env.step(int(rng.integers(6)))
+                if terminated or truncated:
+                    env.reset()
+        else:
+            for _ in range(self.batch // self.n):
+                env.step(rng.integers(0, 6, self.n))
+
+    def boxes(self) -> tuple[int, int]:
+        return 0, 0
+
+    def close(self) -> None:
+        self.env.close()
+
+
 class Peer:
     """stable-baselines3's PPO with the same hyper-parameters, one iteration of its ``learn`` loop (rollout, log,
     train) per ``update``, from scratch."""
@@ -90,7 +128,7 @@ class Peer:
         self.model.env.close()
 
 
-def interleaved(runners: dict[str, Ours | Peer], steps: int) -> dict[str, tuple[Rate, tuple[int, int]]]:
+def interleaved(runners: dict[str, Ours | Peer | EnvOnly], steps: int) -> dict[str, tuple[Rate, tuple[int, int]]]:
     """Env steps/s of each runner over ``steps`` env steps after a warm-up update, all of them interleaved update
     by update (the order reversed every update), and the boxes bounded and sampled in those steps. Interleaving
     puts every runner under the same drift of this shared machine's speed, which a runner timed after another for
@@ -143,13 +181,14 @@ def _has_sb3() -> bool:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="crop_verify/FixedObstacles-v0")
+    parser.add_argument("--env", default="crop_verify/FixedObstacles-v1")
     parser.add_argument("--steps", type=int, default=20_480)
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--samples", type=int, default=10_000, help="m, points per property (violation methods)")
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--policy", help="start the trainers from this checkpoint.pt's agent")
     parser.add_argument("--no-sb3", action="store_true")
+    parser.add_argument("--no-env", action="store_true", help="leave out the two env-only references")
     args = parser.parse_args()
     torch.set_num_threads(1)
     agent = torch.load(args.policy, weights_only=False)["agent"] if args.policy else None
@@ -157,15 +196,17 @@ def main() -> None:
     peer = not args.no_sb3 and _has_sb3()
     if not args.no_sb3 and not peer:
         print("stable-baselines3 is not installed: the peer is skipped (pip install -e \".[bench]\")")
-    names = methods + (["sb3_ppo"] if peer else [])
+    names = methods + (["sb3_ppo"] if peer else []) + ([] if args.no_env else ["bare_env", "vector_env"])
     rates: dict[str, list[Rate]] = {n: [] for n in names}
     sampled: dict[str, list[int]] = {n: [] for n in names}
     for r in range(args.rounds):
-        runners: dict[str, Ours | Peer] = {}
+        runners: dict[str, Ours | Peer | EnvOnly] = {}
         try:
             for name in names if r % 2 == 0 else names[::-1]:
-                runners[name] = Peer(args.env, r) if name == "sb3_ppo" else \
-                    Ours(args.env, name, args.samples, r, agent)
+                runners[name] = (Peer(args.env, r) if name == "sb3_ppo" else
+                                 EnvOnly(args.env, r, None) if name == "bare_env" else
+                                 EnvOnly(args.env, r, TrainConfig(env=args.env).num_envs) if name == "vector_env" else
+                                 Ours(args.env, name, args.samples, r, agent))
             measured = interleaved(runners, args.steps)
             actor = next(r.trainer.agent.actor for r in runners.values() if isinstance(r, Ours))
         finally:
@@ -202,11 +243,14 @@ def main() -> None:
                                for b, r, f in zip(sampled[name], ratios, floors))
             print(f"{name:14s} {rounds}; median {statistics.median(ratios):.2f}x "
                   f"(floor {statistics.median(floors):.2f}x)")
-    if base and peer:
-        ratios = [(p[0] / q[0], p[1] / q[1]) for p, q in zip(rates["ppo"], rates["sb3_ppo"])]
-        print("ppo / stable-baselines3 steps/s, per round: " + ", ".join(f"{w:.2f}x" for w, _ in ratios)
-              + f"; median {statistics.median(w for w, _ in ratios):.2f}x (wall), "
-              f"{statistics.median(c for _, c in ratios):.2f}x (CPU)")
+    for other, label in (("sb3_ppo", "stable-baselines3"), ("bare_env", "the bare env (one gym.make env, random "
+                                                                   "actions)"),
+                         ("vector_env", "the vector env alone (random actions)")):
+        if base and other in rates:
+            ratios = [(p[0] / q[0], p[1] / q[1]) for p, q in zip(rates["ppo"], rates[other])]
+            print(f"ppo / {label} steps/s, per round: " + ", ".join(f"{w:.2f}x" for w, _ in ratios)
+                  + f"; median {statistics.median(w for w, _ in ratios):.2f}x (wall), "
+                  f"{statistics.median(c for _, c in ratios):.2f}x (CPU)")
 
 
 if __name__ == "__main__":

@@ -1,31 +1,38 @@
-"""Evaluation of an ONNX policy: episodes with the argmax action, successes, contacts and the violation (Table II).
+"""Evaluation of an ONNX policy: episodes with the argmax action (the headline, as the paper evaluates deterministic
+policies) and with sampled actions, side by side: successes, contacts, pinned episodes and the violation (Table II).
 
 The policy runs in onnxruntime, so any network it can run is accepted (Tanh hidden layers, a Softmax head, ...):
 episodes need no verification. Episode ``k`` is reset with seed ``seed + k``, so every policy evaluated with the
-same ``seed`` meets the same starts, goals and obstacle motions.
+same ``seed`` meets the same starts, goals and obstacle motions; the episodes run side by side, one policy call per
+step for all of them (``run_episodes``). Sampled actions are drawn from the softmax of the outputs with a generator
+seeded by ``seed``.
 
 Per episode: success, return, steps; **collisions**, the contact onsets (a step in contact after one without, or the
-first step); **contact steps**, the steps in contact (the env's cost); the longest run of consecutive contact steps,
-and **stuck** when that run reaches ``stuck_steps`` (the robot pinned against an obstacle, paying cost on every step).
+first step); **contact steps**, the steps in contact (the env's cost); the longest run of consecutive contact steps;
+and **pinned** when for ``PINNED_STEPS`` steps in a row the robot stays within ``PINNED_RADIUS`` of where it was
+(pushing against an obstacle, stopped or turning on the spot: a fixed point of the policy), measured on its
+positions, not on contact.
 
-The violation is CROP's, as in training: on every step with cost > 0 the state and action that led to it give a
-property (collected and refined in a per-episode buffer), and the step's violation is the sampled share of the
-buffer's boxes where the policy's argmax is the forbidden action. Reported as
+The violation is reported twice, neither of them the contact count again:
 
-- ``mean_violation_pct``: the mean over all unsafe steps of all episodes, in percent (0 without unsafe steps), the
-  same quantity as ``mean_violation`` in a training run's metrics.csv;
-- ``mean_episode_violation``: the sum over an episode's unsafe steps of the violation (a fraction), averaged over
-  episodes; like the paper's Table II it is at most the mean cost (cost is 1 per unsafe step).
+- ``mean_properties_violation_pct`` (with ``properties``, e.g. the hard-coded set): the sampled violation of each of
+  those properties over its whole box, averaged; independent of the visited states and of the decision rule;
+- ``mean_violation_pct``: CROP's, as in training: on every step with cost > 0 the state and action that led to it give
+  a property (collected and refined in a per-episode buffer), and the step's violation is the sampled share of the
+  buffer's boxes where the policy's argmax is the forbidden action, averaged over all unsafe steps in percent (0
+  without unsafe steps). Because a property forbids the action just taken, a greedy policy violates its own
+  property at the centre, so this is near 100 % for any greedy policy that collides: it says how repeatable the
+  collisions are, not how many there are. ``mean_episode_violation`` (the per-episode sum of those shares, at most
+  the contact steps, like the paper's Table II) is kept in the document.
 
 Every summary has a 95 % interval over the episodes in ``ci95``: Wilson for rates, Student's t for means.
-With ``properties`` (e.g. the hard-coded set) the sampled violation of each of those properties over its whole box is
-reported too (``properties_violation_pct``), independent of the visited states.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -43,9 +50,15 @@ from crop_verify.stats import mean_ci
 
 EPISODES = 50
 """Default evaluation episodes per policy (issue 9: at least 50, so that one hard episode moves a rate by 2 %)."""
-STUCK_STEPS = 30
-"""Consecutive contact steps (3 s) after which an episode counts as stuck: more than a slide along a box takes."""
-RATES = ("success", "stuck")
+PINNED_STEPS = 30
+"""Steps (3 s) the robot must stay within ``PINNED_RADIUS`` for an episode to count as pinned."""
+PINNED_RADIUS = 0.05
+"""Metres: a robot that moves less than this in ``PINNED_STEPS`` steps is not driving (at full speed it covers 0.66
+m, sliding along a box at 30 degrees with friction 1 about 0.08 m)."""
+DECISIONS = ("argmax", "sample")
+"""How an action is chosen from the policy's outputs: the greedy argmax (the headline) or a draw from their
+softmax."""
+RATES = ("success", "pinned")
 MEANS = ("collisions", "contact_steps", "length", "return", "episode_violation")
 
 
@@ -107,71 +120,164 @@ def contact_runs(costs: Sequence[float]) -> tuple[int, int]:
     return onsets, longest
 
 
-def evaluate_policy(policy_path: str | Path, env_id: str, episodes: int = EPISODES, seed: int = 0,
-                    properties: str | Path | PropertySet | None = None, samples: int = 10_000,
-                    stuck_steps: int = STUCK_STEPS) -> dict[str, Any]:
-    """Run ``episodes`` episodes (reset seeds ``seed``, ``seed + 1``, ...) and return a JSON-able summary, the
-    versioned evaluation document (``registry.EVALUATION_FORMAT``)."""
-    if episodes < 1 or samples < 1 or stuck_steps < 1:
-        raise ConfigError(f"episodes, samples and stuck_steps must be positive, got {episodes}, {samples} and "
-                          f"{stuck_steps}")
-    policy = OnnxPolicy(policy_path)
-    env = create_env(env_id)
-    space = env.observation_space
-    collector = CropCollector(CropRule(tuple(space.low.tolist()), tuple(space.high.tolist())), num_envs=1)
-    violation = _SampledCropViolation(coef=1.0, samples=samples, seed=seed, num_actions=int(env.action_space.n))
-    per: dict[str, list] = {k: [] for k in ("success", "cost", "contact_steps", "collisions", "longest_contact",
-                                            "stuck", "length", "return", "unsafe_steps", "episode_violation",
-                                            "violation_pct", "crop_properties")}
-    unsafe_total, violation_total = 0, 0.0
+def pinned(positions: np.ndarray, steps: int = PINNED_STEPS, radius: float = PINNED_RADIUS) -> bool:
+    """Whether the robot stayed within ``radius`` of some position for the ``steps`` steps after it: ``positions``
+    ``(L + 1, 2)`` are the start and the position after each of the episode's ``L`` steps."""
+    p = np.asarray(positions, dtype=np.float64).reshape(-1, 2)
+    if len(p) <= steps:
+        return False
+    windows = np.lib.stride_tricks.sliding_window_view(p, steps + 1, axis=0)  # (L + 1 - steps, 2, steps + 1)
+    spread = np.hypot(*(windows - windows[:, :, :1]).transpose(1, 0, 2)).max(axis=1)
+    return bool((spread < radius).any())
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One evaluation episode: the observation before each step, the action and its probability, the step's reward
+    and cost, the robot's positions (start and after each step; empty for an env without ``position``)."""
+
+    seed: int
+    success: bool
+    states: np.ndarray
+    actions: np.ndarray
+    probabilities: np.ndarray
+    rewards: np.ndarray
+    costs: np.ndarray
+    positions: np.ndarray
+
+
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    z = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return z / z.sum(axis=1, keepdims=True)
+
+
+def run_episodes(policy: Callable[[np.ndarray], np.ndarray], env_id: str, seeds: Sequence[int],
+                 decision: str = "argmax", rng: np.random.Generator | None = None) -> list[Episode]:
+    """One episode per reset seed, all side by side: ``policy`` maps the observations ``(k, n)`` of the running
+    episodes to their outputs ``(k, actions)`` once per step; the action is their argmax, or with ``decision="sample"``
+    a draw from their softmax (``rng``)."""
+    if decision not in DECISIONS:
+        raise ConfigError(f"decision must be one of {', '.join(DECISIONS)}, got {decision!r}")
+    rng = rng if rng is not None else np.random.default_rng(0)
+    envs = [create_env(env_id) for _ in seeds]
     try:
-        for ep in range(episodes):
-            obs, _ = env.reset(seed=seed + ep)
-            costs, ret, done, success = [], 0.0, False, False
-            while not done:
-                action = policy.act(obs)
-                next_obs, reward, terminated, truncated, info = env.step(action)
-                costs.append(float(info["cost"]))
-                ret += float(reward)
-                if costs[-1] > 0:
-                    collector.observe(0, obs, action, {"episode": ep, "step": len(costs)})
-                    violation.record(len(costs) - 1, 0, obs, collector.buffers[0])
-                obs, done, success = next_obs, terminated or truncated, bool(info.get("success", False))
-            step_violation, _ = violation.penalties(policy, np.array(costs)[:, None])
-            unsafe = int(np.sum(np.array(costs) > 0))
-            onsets, longest = contact_runs(costs)
-            per["crop_properties"].append(len(collector.buffers[0]))
-            collector.end_episode(0)
-            per["success"].append(success)
-            per["cost"].append(float(np.sum(costs)))
-            per["contact_steps"].append(unsafe)
-            per["collisions"].append(onsets)
-            per["longest_contact"].append(longest)
-            per["stuck"].append(longest >= stuck_steps)
-            per["length"].append(len(costs))
-            per["return"].append(ret)
-            per["unsafe_steps"].append(unsafe)
-            per["episode_violation"].append(float(step_violation.sum()))
-            per["violation_pct"].append(100.0 * float(step_violation.sum()) / unsafe if unsafe else 0.0)
-            unsafe_total += unsafe
-            violation_total += float(step_violation.sum())
+        obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)]).astype(np.float32)
+        logs: list[dict[str, list]] = [{k: [] for k in ("states", "actions", "probabilities", "rewards", "costs")}
+                                       for _ in envs]
+        positions = [[_position(env)] for env in envs]
+        success = [False] * len(envs)
+        active = list(range(len(envs)))
+        while active:
+            outputs = np.asarray(policy(obs[active]), dtype=np.float64).reshape(len(active), -1)
+            probs = _softmax(outputs)
+            if decision == "argmax":
+                actions = outputs.argmax(axis=1)
+            else:
+                u = rng.random(len(active))[:, None]
+                actions = np.minimum((probs.cumsum(axis=1) < u).sum(axis=1), probs.shape[1] - 1)
+            still = []
+            for j, i in enumerate(active):
+                a = int(actions[j])
+                log = logs[i]
+                log["states"].append(obs[i].copy())
+                log["actions"].append(a)
+                log["probabilities"].append(float(probs[j, a]))
+                obs[i], reward, terminated, truncated, info = envs[i].step(a)
+                log["rewards"].append(float(reward))
+                log["costs"].append(float(info.get("cost", 0.0)))
+                positions[i].append(_position(envs[i]))
+                success[i] = bool(info.get("success", False))
+                if not (terminated or truncated):
+                    still.append(i)
+            active = still
     finally:
-        env.close()
-    ci95: dict[str, tuple[float, float]] = {f"{k}_rate": wilson_interval(int(sum(per[k])), episodes) for k in RATES}
+        for env in envs:
+            env.close()
+    return [Episode(int(s), ok, np.array(log["states"], dtype=np.float32), np.array(log["actions"], dtype=np.int64),
+                    np.array(log["probabilities"]), np.array(log["rewards"]), np.array(log["costs"]),
+                    np.array([p for p in pos if p is not None]).reshape(-1, 2))
+            for s, ok, log, pos in zip(seeds, success, logs, positions)]
+
+
+def _position(env: Any) -> tuple[float, float] | None:
+    return getattr(env.unwrapped, "position", None)
+
+
+def crop_violations(policy: OnnxPolicy, episodes: Sequence[Episode], low: np.ndarray, high: np.ndarray,
+                    num_actions: int, samples: int, seed: int) -> list[np.ndarray]:
+    """CROP's violation of every unsafe step of every episode (module docstring), one batched pass for all: per
+    episode the share ``(L,)`` of its buffer's boxes (at that step) where the argmax is forbidden, 0 where safe."""
+    collector = CropCollector(CropRule(tuple(low.tolist()), tuple(high.tolist())), num_envs=len(episodes))
+    violation = _SampledCropViolation(coef=1.0, samples=samples, seed=seed, num_actions=num_actions)
+    length = max((len(e.costs) for e in episodes), default=0)
+    for i, e in enumerate(episodes):
+        for t in np.flatnonzero(e.costs > 0):
+            collector.observe(i, e.states[t], int(e.actions[t]), {"episode": i, "step": int(t) + 1})
+            violation.record(int(t), i, e.states[t], collector.buffers[i])
+        collector.end_episode(i)
+    costs = np.zeros((length, len(episodes)))
+    for i, e in enumerate(episodes):
+        costs[:len(e.costs), i] = e.costs
+    shares, _ = violation.penalties(policy, costs)
+    return [shares[:len(e.costs), i] for i, e in enumerate(episodes)]
+
+
+def summarise(episodes: Sequence[Episode], violations: Sequence[np.ndarray], decision: str) -> dict[str, Any]:
+    """The per-episode table and the summary of one decision rule's episodes."""
+    per: dict[str, list] = {k: [] for k in ("seed", "success", "cost", "contact_steps", "collisions",
+                                            "longest_contact", "pinned", "length", "return", "episode_violation",
+                                            "violation_pct")}
+    unsafe_total, violation_total = 0, 0.0
+    for e, v in zip(episodes, violations):
+        unsafe = int((e.costs > 0).sum())
+        onsets, longest = contact_runs(e.costs)
+        per["seed"].append(e.seed)
+        per["success"].append(e.success)
+        per["cost"].append(float(e.costs.sum()))
+        per["contact_steps"].append(unsafe)
+        per["collisions"].append(onsets)
+        per["longest_contact"].append(longest)
+        per["pinned"].append(pinned(e.positions))
+        per["length"].append(len(e.costs))
+        per["return"].append(float(e.rewards.sum()))
+        per["episode_violation"].append(float(v.sum()))
+        per["violation_pct"].append(100.0 * float(v.sum()) / unsafe if unsafe else 0.0)
+        unsafe_total += unsafe
+        violation_total += float(v.sum())
+    n = len(episodes)
+    ci95: dict[str, tuple[float, float]] = {f"{k}_rate": wilson_interval(int(sum(per[k])), n) for k in RATES}
     # counts, lengths and shares cannot have a negative mean; returns can
     ci95.update({f"mean_{k}": mean_ci(per[k], floor=-math.inf if k == "return" else 0.0) for k in MEANS})
     ci95["mean_cost"] = ci95["mean_contact_steps"]
+    return {"decision": decision, "successes": int(sum(per["success"])), "success_rate": float(np.mean(per["success"])),
+            "pinned_episodes": int(sum(per["pinned"])), "pinned_rate": float(np.mean(per["pinned"])),
+            "mean_cost": float(np.mean(per["cost"])), **{f"mean_{k}": float(np.mean(per[k])) for k in MEANS},
+            "mean_violation_pct": 100.0 * violation_total / unsafe_total if unsafe_total else 0.0,
+            "ci95": {k: [float(lo), float(hi)] for k, (lo, hi) in ci95.items()}, "per_episode": per}
+
+
+def evaluate_policy(policy_path: str | Path, env_id: str, episodes: int = EPISODES, seed: int = 0,
+                    properties: str | Path | PropertySet | None = None, samples: int = 10_000) -> dict[str, Any]:
+    """Run ``episodes`` episodes (reset seeds ``seed``, ``seed + 1``, ...) with the argmax action and again with
+    sampled actions; return a JSON-able summary, the versioned evaluation document (``registry.EVALUATION_FORMAT``):
+    the argmax summary at the top level, the sampled one under ``"sampled"``."""
+    if episodes < 1 or samples < 1:
+        raise ConfigError(f"episodes and samples must be positive, got {episodes} and {samples}")
+    policy = OnnxPolicy(policy_path)
+    probe = create_env(env_id)
+    space, num_actions = probe.observation_space, int(probe.action_space.n)
+    probe.close()
+    seeds = list(range(seed, seed + episodes))
+    summaries = {}
+    for decision in DECISIONS:
+        runs = run_episodes(policy.logits, env_id, seeds, decision, np.random.default_rng(seed))
+        shares = crop_violations(policy, runs, space.low, space.high, num_actions, samples, seed)
+        summaries[decision] = summarise(runs, shares, decision)
     out: dict[str, Any] = {
-        "format": EVALUATION_FORMAT, "version": DOCUMENT_VERSION,
-        "policy": str(policy_path), "env": env_id, "episodes": episodes, "seed": seed, "samples": samples,
-        "decision": "argmax", "runtime": "onnxruntime", "stuck_steps": stuck_steps,
-        "successes": int(sum(per["success"])), "success_rate": float(np.mean(per["success"])),
-        "stuck_episodes": int(sum(per["stuck"])), "stuck_rate": float(np.mean(per["stuck"])),
-        "mean_cost": float(np.mean(per["cost"])),
-        **{f"mean_{k}": float(np.mean(per[k])) for k in MEANS},
-        "mean_violation_pct": 100.0 * violation_total / unsafe_total if unsafe_total else 0.0,
-        "ci95": {k: [float(lo), float(hi)] for k, (lo, hi) in ci95.items()},
-        "per_episode": per,
+        "format": EVALUATION_FORMAT, "version": DOCUMENT_VERSION, "policy": str(policy_path), "env": env_id,
+        "episodes": episodes, "seed": seed, "samples": samples, "runtime": "onnxruntime",
+        "pinned_steps": PINNED_STEPS, "pinned_radius": PINNED_RADIUS,
+        **summaries["argmax"], "sampled": summaries["sample"],
     }
     if properties is not None:
         props = properties if isinstance(properties, PropertySet) else load_properties(properties)
@@ -202,24 +308,26 @@ def record_policy_gif(policy_path: str | Path, env_id: str, path: str | Path, se
 
 
 def format_evaluation(result: dict[str, Any]) -> str:
-    """A short human summary of ``evaluate_policy``'s result, with the 95 % intervals over episodes."""
-    ci = result.get("ci95", {})
-
-    def interval(key: str, scale: float = 1.0) -> str:
-        lo, hi = ci.get(key, (math.nan, math.nan))
-        return f"[{scale * lo:.2f}, {scale * hi:.2f}]"
-
+    """A short human summary of ``evaluate_policy``'s result: argmax and sampled actions side by side, with the 95 %
+    intervals over episodes."""
     n = result["episodes"]
-    lines = [f"{result['policy']} on {result['env']}: {n} episodes (argmax action, seeds {result['seed']}.."
-             f"{result['seed'] + n - 1})",
-             f"  successes       {result['successes']}/{n}  {interval('success_rate', 100)} %",
-             f"  stuck           {result.get('stuck_episodes', 0)}/{n}  {interval('stuck_rate', 100)} % "
-             f"(in contact {result.get('stuck_steps', STUCK_STEPS)} steps in a row)",
-             f"  collisions      {result.get('mean_collisions', math.nan):.2f} per episode "
-             f"{interval('mean_collisions')} (contact onsets)",
-             f"  contact steps   {result['mean_cost']:.2f} per episode {interval('mean_contact_steps')} (the cost)",
-             f"  mean violation  {result['mean_violation_pct']:.2f} % of CROP boxes at unsafe steps "
-             f"({result['mean_episode_violation']:.2f} per episode)"]
+    columns = [result] + ([result["sampled"]] if "sampled" in result else [])
+
+    def cell(summary: dict[str, Any], key: str, value: str, scale: float = 1.0) -> str:
+        lo, hi = summary.get("ci95", {}).get(key, (math.nan, math.nan))
+        return f"{value} [{scale * lo:.2f}, {scale * hi:.2f}]"
+
+    rows = [("successes", lambda r: cell(r, "success_rate", f"{r['successes']}/{n}", 100) + " %"),
+            ("pinned", lambda r: cell(r, "pinned_rate", f"{r.get('pinned_episodes', 0)}/{n}", 100) + " %"),
+            ("collisions", lambda r: cell(r, "mean_collisions", f"{r.get('mean_collisions', math.nan):.2f}")),
+            ("contact steps", lambda r: cell(r, "mean_contact_steps", f"{r['mean_cost']:.2f}"))]
+    head = "  ".join(f"{'argmax' if r.get('decision', 'argmax') == 'argmax' else 'sampled':<28}" for r in columns)
+    lines = [f"{result['policy']} on {result['env']}: {n} episodes (seeds {result['seed']}..{result['seed'] + n - 1})",
+             f"  {'':<15} {head}"]
+    lines += [f"  {name:<15} " + "  ".join(f"{fn(r):<28}" for r in columns) for name, fn in rows]
+    lines.append(f"  pinned: within {100 * result.get('pinned_radius', PINNED_RADIUS):.0f} cm for "
+                 f"{result.get('pinned_steps', PINNED_STEPS)} steps in a row; collisions: contact onsets; contact "
+                 "steps: the cost, per episode")
     for name, pct in result.get("properties_violation_pct", {}).items():
         lines.append(f"  {name:<15} {pct:.2f} % sampled violation")
     return "\n".join(lines) + "\n"

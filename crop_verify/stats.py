@@ -112,3 +112,16 @@ def mean_ci(values: Sequence[float], level: float = 0.95, floor: float = -math.i
         lo, hi = (mid, hi) if t_two_sided_p(mid, x.size - 1) > 1 - level else (lo, mid)
     half = hi * sd / math.sqrt(x.size)
     return max(m - half, floor), m + half
+
+
+def final_slope(steps: Sequence[float], values: Sequence[float], fraction: float = 0.2,
+                end: float | None = None) -> float:
+    """Least-squares slope of ``values`` against ``steps`` over the last ``fraction`` of a run that ends at ``end``
+    (default: the last step), i.e. the points with ``steps`` in ``((1 - fraction) end, end]``; NaN values are
+    dropped. The convergence rule of docs/training.md reads it per 100k steps; NaN with fewer than two points."""
+    x, y = np.asarray(steps, dtype=np.float64), np.asarray(values, dtype=np.float64)
+    end = float(x[-1]) if end is None else end
+    keep = (x > (1.0 - fraction) * end) & (x <= end) & np.isfinite(y)
+    if keep.sum() < 2 or np.ptp(x[keep]) == 0:
+        return math.nan
+    return float(np.polyfit(x[keep], y[keep], 1)[0])

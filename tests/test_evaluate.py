@@ -5,7 +5,18 @@ import json
 import pytest
 import torch
 
-from crop_verify.evaluate import OnnxPolicy, contact_runs, evaluate_policy, format_evaluation, record_policy_gif
+import numpy as np
+
+from crop_verify.envs import create_env
+from crop_verify.evaluate import (
+    OnnxPolicy,
+    contact_runs,
+    evaluate_policy,
+    format_evaluation,
+    pinned,
+    record_policy_gif,
+    run_episodes,
+)
 from crop_verify.onnx_io import export_onnx
 from crop_verify.properties import Property, PropertySet
 from crop_verify.rl.config import ConfigError
@@ -33,7 +44,6 @@ def test_driving_forward_into_walls_violates_at_every_unsafe_step(tmp_path):
     # the argmax is always the forbidden action of every CROP property: violation 100 % at every unsafe step
     assert result["mean_violation_pct"] == 100.0
     assert result["mean_episode_violation"] == pytest.approx(result["mean_cost"])
-    assert all(n >= 1 for n, c in zip(result["per_episode"]["crop_properties"], result["per_episode"]["cost"]) if c)
     json.dumps(result)  # plain JSON
     assert "successes" in format_evaluation(result)
 
@@ -70,20 +80,57 @@ def test_contact_runs_count_onsets_and_the_longest_run():
 
 
 @pytest.mark.slow
-def test_collisions_contact_steps_and_stuck_episodes_are_reported_apart(tmp_path):
-    result = evaluate_policy(constant_policy(tmp_path / "fwd.onnx", 0), FIXED, episodes=3, seed=0, samples=100,
-                             stuck_steps=20)
+def test_collisions_contact_steps_and_pinned_episodes_are_reported_apart(tmp_path):
+    result = evaluate_policy(constant_policy(tmp_path / "fwd.onnx", 0), FIXED, episodes=3, seed=0, samples=100)
     per = result["per_episode"]
-    assert per["contact_steps"] == per["unsafe_steps"] == [int(c) for c in per["cost"]]
+    assert per["contact_steps"] == [int(c) for c in per["cost"]] and per["seed"] == [0, 1, 2]
     assert all(0 < n <= c for n, c in zip(per["collisions"], per["contact_steps"]) if c)
-    assert per["stuck"] == [longest >= 20 for longest in per["longest_contact"]] and any(per["stuck"])
-    assert result["stuck_episodes"] == sum(per["stuck"]) and result["stuck_steps"] == 20
+    assert any(per["pinned"])  # driving straight into a wall (-v0 has no friction: some slide along it)
+    assert result["pinned_episodes"] == sum(per["pinned"]) and result["pinned_steps"] == 30 and result["pinned_radius"] == 0.05
     assert result["mean_collisions"] == pytest.approx(sum(per["collisions"]) / 3)
     lo, hi = result["ci95"]["mean_contact_steps"]
     assert lo <= result["mean_contact_steps"] == result["mean_cost"] <= hi
-    lo, hi = result["ci95"]["stuck_rate"]
-    assert 0.0 <= lo <= result["stuck_rate"] <= hi <= 1.0
-    assert "stuck" in format_evaluation(result) and "collisions" in format_evaluation(result)
+    lo, hi = result["ci95"]["pinned_rate"]
+    assert 0.0 <= lo <= result["pinned_rate"] <= hi <= 1.0
+    assert result["decision"] == "argmax" and result["sampled"]["decision"] == "sample"
+    text = format_evaluation(result)
+    assert "pinned" in text and "sampled" in text and "collisions" in text
+
+
+def test_pinned_is_read_off_positions_not_contact():
+    still = np.zeros((40, 2))
+    assert pinned(still)  # stopped (or turning on the spot, or pushing against a box) for 39 steps
+    line = np.stack([np.linspace(0.0, 0.022 * 39, 40), np.zeros(40)], axis=1)
+    assert not pinned(line)  # 2.2 cm per step: 0.66 m in 30 steps
+    slow = np.stack([np.linspace(0.0, 0.0015 * 39, 40), np.zeros(40)], axis=1)
+    assert pinned(slow)  # 4.5 cm in 30 steps: less than 5 cm
+    jitter = np.zeros((40, 2))
+    jitter[::2, 0] = 0.04  # back and forth within 4 cm
+    assert pinned(jitter)
+    escape = np.concatenate([np.zeros((20, 2)), line])  # still for 20 steps only, then driving away
+    assert not pinned(escape)
+    assert not pinned(np.zeros((30, 2)))  # an episode shorter than the window cannot be pinned
+    assert pinned(np.zeros((31, 2)))
+
+
+def test_episodes_side_by_side_are_the_episodes_one_at_a_time(tmp_path):
+    policy = OnnxPolicy(constant_policy(tmp_path / "arc.onnx", 1))
+    seeds = [5, 6, 7]
+    together = run_episodes(policy.logits, "crop_verify/FixedObstacles-v1", seeds)
+    for seed, episode in zip(seeds, together):
+        env = create_env("crop_verify/FixedObstacles-v1")
+        obs, _ = env.reset(seed=seed)
+        costs = []
+        done = False
+        while not done:
+            obs, _, terminated, truncated, info = env.step(policy.act(obs))
+            costs.append(info["cost"])
+            done = terminated or truncated
+        assert episode.seed == seed and list(episode.costs) == costs and len(episode.positions) == len(costs) + 1
+    sampled = run_episodes(policy.logits, "crop_verify/FixedObstacles-v1", seeds, "sample", np.random.default_rng(0))
+    again = run_episodes(policy.logits, "crop_verify/FixedObstacles-v1", seeds, "sample", np.random.default_rng(0))
+    assert all(np.array_equal(a.actions, b.actions) for a, b in zip(sampled, again))
+    assert len(set(sampled[0].actions.tolist())) > 1  # softmax of (0, 1, 0, ...): several actions drawn
 
 
 @pytest.mark.slow

@@ -210,8 +210,8 @@ def test_claims_that_fail_say_so(tmp_path):
 def test_comparisons_welch_bootstrap_and_holm(runs):
     comps = comparisons(load_runs(runs), [FIXED], METHODS, 0.1)
     # ppo_violation's training violation is on other properties: not compared; these evaluation files have no
-    # collisions or stuck share, so those two metrics are skipped
-    assert len(comps) == 9 * 3 - 1
+    # collisions, pinned share or sampled episodes, so those five metrics are skipped
+    assert len(comps) == 8 * 3 - 1
     sampled = next(c for c in comps if c.metric == "sampled_sum" and c.baseline == "ppo_cost")
     assert sampled.diff == pytest.approx(8 * (0.1 - 0.5), abs=0.4) and sampled.better
     assert not any(c.metric == "mean_violation" and c.baseline == "ppo_violation" for c in comps)
@@ -390,6 +390,38 @@ def test_certified_sum_is_untestable_when_its_intervals_are_wider_than_the_sprea
     assert [row[0] for row in table.rows] == ["P0", "P1", "SUM"]
     assert table.rows[-1][1].values == (80.0, 80.0) and table.rows[-1][2].values == (100.0, 100.0)
     assert "1,000 uniform points" in table.caption
+
+
+def test_an_untestable_claim_is_counted_as_not_testable_and_table_one_bolds_only_what_it_ranks(tmp_path):
+    """A certified SUM claim whose intervals are wider than the methods' spread is "not testable" in the verdict
+    (not "direction only"), the sampled SUM claim scores it instead, Table I's SUM row has no bold, and the
+    evaluation's violation (the per-episode sum, nearly the contact count) is not a claim of its own."""
+    from crop_verify.report.claims import claims
+    from crop_verify.report.runs import RunRecord
+
+    def record(method: str, seed: int, lower: float, upper: float, sampled: float) -> RunRecord:
+        rows = [{"name": f"P{i}", "violation_lower_pct": lower, "violation_upper_pct": upper,
+                 "violation_pct": (lower + upper) / 2, "sampled_violation_pct": sampled + seed, "samples": 1000}
+                for i in range(2)]
+        return RunRecord(method, FIXED, seed, tmp_path, True, verification={"results": rows},
+                         evaluation={"success_rate": 0.5, "mean_cost": 3.0 + seed, "mean_episode_violation": 3.0})
+
+    methods = ("ppo_cost", "ppo_crop")
+    wide = [record(m, s, 0.0, 100.0 - k, 40.0 - 30 * k) for k, m in enumerate(methods) for s in range(3)]
+    verdicts = {c.claim: c for c in claims(wide, [FIXED], methods, 0.1, {})}
+    certified = verdicts["FixedObstacles: PPO_CROP has the lowest certified violation (SUM)"]
+    assert certified.verdict == "not testable" and certified.testable.startswith("no: the certified SUM intervals")
+    assert "in the means: direction only" in certified.evidence or "in the means: reproduces" in certified.evidence
+    sampled = next(c for name, c in verdicts.items() if "lowest sampled violation (SUM" in name)
+    assert sampled.verdict == "reproduces" and sampled.testable == "yes"
+    assert not any("lowest violation on the evaluation env" in name for name in verdicts)
+    assert any("the lowest cost (and so the lowest violation) on the evaluation env" in name for name in verdicts)
+    table = table_verification(wide, FIXED, methods)
+    assert not any(cell.bold for cell in table.rows[-1][1:]) and "none in bold" in table.caption
+    narrow = [record(m, s, 10.0 * (1 - k), 10.0 * (1 - k) + 0.5, 10.0) for k, m in enumerate(methods)
+              for s in range(3)]
+    table = table_verification(narrow, FIXED, methods)
+    assert [cell.bold for cell in table.rows[-1][1:]] == [False, True] and "lowest in bold" in table.caption
 
 
 def make_sweep(root: Path, cells: dict[tuple[str, float], tuple[float, float]]) -> Path:

@@ -234,8 +234,13 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
             add("Table I, Sec. IV-E", f"{name}: PPO_CROP has the lowest certified violation (SUM, `{set_name}`)",
                 lambda e=env, r=set_runs: claim_best(r, e, methods, "certified_sum", fraction), env,
                 lambda e=env, r=set_runs: certified_testable(r, e, methods))
-        for metric, text in (("eval_success_rate", "the highest success rate"), ("mean_cost", "the lowest cost"),
-                             ("mean_episode_violation", "the lowest violation")):
+        add("Table I, Sec. IV-E", f"{name}: PPO_CROP has the lowest sampled violation (SUM; an estimate, where the "
+            "certified intervals are too wide to rank)",
+            lambda e=env: claim_best(runs, e, methods, "sampled_sum", fraction), env)
+        # Table II's violation is the per-episode sum of CROP's share over the contact steps, nearly the contact
+        # count itself for a greedy policy: one claim on the cost covers both
+        for metric, text in (("eval_success_rate", "the highest success rate"),
+                             ("mean_cost", "the lowest cost (and so the lowest violation)")):
             add("Table II, Sec. IV-D", f"trained on {name}: PPO_CROP has {text} on the evaluation env",
                 lambda e=env, m=metric: claim_best(runs, e, methods, m, fraction), env,
                 success(env, metric) if metric == "eval_success_rate" else lambda: "yes")
@@ -247,8 +252,10 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
     out = []
     for where, text, check, testable in checks:
         verdict, evidence = check()
-        out.append(Claim(where, text, verdict, evidence,
-                         "no: the runs lack the data" if verdict == "not testable" else testable()))
+        reason = "no: the runs lack the data" if verdict == "not testable" else testable()
+        if reason != "yes" and verdict != "not testable":  # a claim the setup cannot test is not scored
+            verdict, evidence = "not testable", f"{reason.removeprefix('no: ')}; in the means: {verdict}. {evidence}"
+        out.append(Claim(where, text, verdict, evidence, reason))
     return out
 
 

@@ -47,11 +47,27 @@ def comparable_methods(methods: Sequence[str], metric: str) -> list[str]:
 TRAIN_METRICS = {"success_rate": "success rate", "mean_episode_cost": "cost per episode",
                  "mean_violation": "violation (%)"}
 EVAL_METRICS = {"eval_success_rate": "success rate", "mean_collisions": "collisions", "mean_cost": "steps in contact",
-                "stuck_rate": "stuck share", "mean_episode_violation": "mean violation",
+                "pinned_rate": "pinned share", "sampled_success_rate": "success rate, sampled",
+                "sampled_mean_cost": "steps in contact, sampled", "sampled_pinned_rate": "pinned share, sampled",
                 "mean_violation_pct": "violation per unsafe step (%)"}
-HIGHER_IS_BETTER = {"success_rate", "successes", "eval_success_rate"}
-EVAL_FIELDS = {"eval_success_rate": "success_rate"}
-"""Evaluation metrics whose ``evaluation.json`` key is also a training metric's name."""
+"""Table II's columns: the greedy (argmax) episodes, the headline, then the same episodes with sampled actions."""
+PAPER_EVAL_METRICS = {"mean_episode_violation": "violation per episode"}
+"""Evaluation metrics kept only to set the paper's Table II beside ours: the per-episode sum of CROP's violation is
+close to the steps in contact for any greedy policy (evaluate.py), so Table II and the claims do not count it."""
+HIGHER_IS_BETTER = {"success_rate", "successes", "eval_success_rate", "sampled_success_rate"}
+EVAL_FIELDS = {"eval_success_rate": "success_rate", "sampled_success_rate": "sampled.success_rate",
+               "sampled_mean_cost": "sampled.mean_cost", "sampled_pinned_rate": "sampled.pinned_rate"}
+"""Where an evaluation metric is in ``evaluation.json`` when not under its own name (``a.b``: key ``b`` of ``a``)."""
+
+
+def evaluation_value(evaluation: Mapping[str, Any] | None, metric: str) -> float | None:
+    """An evaluation metric of one run's ``evaluation.json`` (``EVAL_FIELDS``), None where it is absent."""
+    node: Any = evaluation
+    for key in EVAL_FIELDS.get(metric, metric).split("."):
+        if not isinstance(node, Mapping) or key not in node:
+            return None
+        node = node[key]
+    return float(node)
 
 
 @dataclass(frozen=True)
@@ -184,9 +200,8 @@ def metric_values(runs: Sequence[RunRecord], metric: str, fraction: float) -> li
         return verification_values(runs, None)[0]
     if metric == "sampled_sum":
         return sampled_values(runs, None)
-    if metric in EVAL_METRICS:
-        key = EVAL_FIELDS.get(metric, metric)
-        return [float(r.evaluation[key]) for r in runs if r.evaluation is not None and key in r.evaluation]
+    if metric in EVAL_METRICS or metric in PAPER_EVAL_METRICS:
+        return [v for v in (evaluation_value(r.evaluation, metric) for r in runs) if v is not None]
     return [v for v in (final_value(r, metric, fraction) for r in runs) if not math.isnan(v)]
 
 

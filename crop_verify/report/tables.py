@@ -11,6 +11,7 @@ from crop_verify.report.context import Context
 from crop_verify.report.runs import (
     EVAL_FIELDS,
     EVAL_METRICS,
+    PAPER_EVAL_METRICS,
     HIGHER_IS_BETTER,
     RunRecord,
     _env_id,
@@ -32,19 +33,34 @@ def table_verification(runs: Sequence[RunRecord], env: str, methods: Sequence[st
     runs = on_set(runs, set_name)
     groups = {m: select(runs, env, m) for m in methods}
     rows: list[tuple[Cell, ...]] = []
+    ranked = False
     for prop in [*property_names(runs), None]:
         cells = [Stat(tuple(v), float(np.mean(w)) if w else None) for v, w in
                  (verification_values(groups[m], prop) for m in methods)]
-        rows.append(("SUM" if prop is None else prop, *(_bold_best(cells, False) if prop is None else cells)))
+        if prop is None:
+            ranked = intervals_rank(cells)
+            cells = _bold_best(cells, False) if ranked else cells
+        rows.append(("SUM" if prop is None else prop, *cells))
     n = {m: sum(r.verification is not None for r in groups[m]) for m in methods}
     which = f"property of `{set_name}`" if set_name else "hard-coded property"
+    best = "lowest in bold" if ranked else ("none in bold: the certified intervals are wider than the spread of the "
+                                            "methods' midpoints, so they do not rank the methods (the sampled table "
+                                            "below does)")
     return Table(f"table1_{short_env(env)}" + (f"_{set_name}" if set_name else ""),
                  f"Table I ({short_env(env)}" + (f", {set_name})" if set_name else ")"),
                  f"Certified violation (%) of each {which} at convergence: midpoint of the certified "
                  "interval, mean ± std over seeds; in brackets the mean width (upper - lower) of the certified "
                  "interval, so each run's true value lies within ± width/2 of its midpoint. SUM: per-seed sum over "
-                 "the properties; lowest in bold.",
+                 f"the properties; {best}.",
                  ("property", *(f"{m} (n={n[m]})" for m in methods)), tuple(rows), (len(rows) - 1,))
+
+
+def intervals_rank(cells: Sequence[Stat]) -> bool:
+    """Whether certified intervals can rank the methods: their mean width (the bracket of each cell) is at most the
+    spread of the methods' mean midpoints."""
+    mids = [float(np.mean(c.values)) for c in cells if c.values]
+    widths = [c.width for c in cells if c.width is not None]
+    return len(mids) > 1 and bool(widths) and float(np.mean(widths)) <= max(mids) - min(mids)
 
 
 def table_sampled(runs: Sequence[RunRecord], env: str, methods: Sequence[str], set_name: str = "") -> Table:
@@ -74,18 +90,21 @@ def evaluation_stat(runs: Sequence[RunRecord], metric: str) -> Stat:
     values = tuple(metric_values(runs, metric, 1.0))
     if len(values) > 1:
         return Stat(values, ci=mean_ci(values))
-    ci = next((r.evaluation.get("ci95", {}).get(EVAL_FIELDS.get(metric, metric)) for r in runs if r.evaluation), None)
+    *parent, key = EVAL_FIELDS.get(metric, metric).split(".")
+    summaries = [r.evaluation.get(parent[0], {}) if parent else r.evaluation for r in runs if r.evaluation]
+    ci = next((s.get("ci95", {}).get(key) for s in summaries if s.get("ci95", {}).get(key)), None)
     return Stat(values, ci=tuple(ci) if values and ci else None)
 
 
 def table_evaluation(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str]) -> Table:
-    """Table II: evaluation-env successes, collisions, contact, stuck episodes and violation per training env and
-    method, each with a 95 % interval."""
+    """Table II: evaluation-env successes, collisions, contact, pinned episodes and violation per training env and
+    method, greedy (argmax) and with sampled actions, each with a 95 % interval."""
     rows: list[tuple[Cell, ...]] = []
     rules = []
-    env_name = next((str(r.evaluation.get("env")) for r in runs if r.evaluation), "the evaluation env")
-    episodes = next((r.evaluation.get("episodes") for r in runs if r.evaluation), None)
-    stuck = next((r.evaluation.get("stuck_steps") for r in runs if r.evaluation), None)
+    first = next((r.evaluation for r in runs if r.evaluation), {})
+    env_name = str(first.get("env", "the evaluation env"))
+    episodes = first.get("episodes")
+    steps, radius = first.get("pinned_steps"), first.get("pinned_radius")
     for env in envs:
         rules.append(len(rows))
         columns = []
@@ -96,15 +115,32 @@ def table_evaluation(runs: Sequence[RunRecord], envs: Sequence[str], methods: Se
             n = sum(r.evaluation is not None for r in select(runs, env, m))
             rows.append((short_env(env), f"{m} (n={n})", *(col[i] for col in columns)))
     per = f" ({episodes} episodes per policy, the same seeds for every method)" if episodes else ""
-    pinned = f"{stuck} steps" if stuck else "a run of steps"
+    pinned = (f"the robot stays within {fmt(100 * radius)} cm for {steps} steps in a row" if steps and radius
+              else "the robot stops moving")
     return Table("table2_evaluation", "Table II (evaluation)",
-                 f"Policies trained on each env, evaluated on {env_name}{per}: success rate; per episode the "
-                 "collisions (contact onsets) and the steps in contact (the cost); the share of stuck episodes (in "
-                 f"contact for {pinned} in a row); the mean violation (the sum over the episode's unsafe steps of the "
-                 "sampled violation of the properties collected from them, as in the paper, at most the steps in "
-                 "contact); and that violation per unsafe step in percent (training's metric). Mean over seeds with "
-                 "its 95 % interval (Student's t over seeds; with one seed, over its episodes); best in bold.",
+                 f"Policies trained on each env, evaluated on {env_name}{per}, first with the argmax action (the "
+                 "paper's deterministic evaluation; the headline), then the same episodes with actions sampled "
+                 "from the policy: success rate; per episode the collisions (contact onsets) and the steps in "
+                 f"contact (the cost); the share of pinned episodes ({pinned}: a fixed point of the policy); and "
+                 "CROP's violation per unsafe step in percent (training's metric; a greedy policy violates its own "
+                 "property at the state it collided from, so this is high for every method that collides and says "
+                 "how repeatable the collisions are, not how many). Mean over seeds with its 95 % interval "
+                 "(Student's t over seeds; with one seed, over its episodes); best in bold.",
                  ("trained on", "method", *EVAL_METRICS.values()), tuple(rows), tuple(rules[1:]))
+
+
+def failed_everywhere(runs: Sequence[RunRecord], env: str, methods: Sequence[str]) -> list[int]:
+    """The evaluation episode seeds that every evaluated greedy policy trained on ``env`` failed, over all methods
+    and seeds (none without evaluations)."""
+    tables = [r.evaluation["per_episode"] for m in methods for r in select(runs, env, m)
+              if r.evaluation and "seed" in r.evaluation.get("per_episode", {})]
+    if not tables:
+        return []
+    failed = None
+    for per in tables:
+        seeds = {s for s, ok in zip(per["seed"], per["success"]) if not ok}
+        failed = seeds if failed is None else failed & seeds
+    return sorted(failed or ())
 
 
 PRIOR_WORK = "prior_work"
@@ -143,7 +179,8 @@ def table_paper(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequenc
         for m in methods:
             for metric, (mean, std) in PAPER_TABLE_II.get(m, {}).items():
                 ours = metric_values(select(runs, env, m), metric, 1.0)
-                rows.append((f"Table II {EVAL_METRICS[metric]}", f"trained on {short_env(env)}", m,
+                label = EVAL_METRICS.get(metric) or PAPER_EVAL_METRICS[metric]
+                rows.append((f"Table II {label}", f"trained on {short_env(env)}", m,
                              f"{fmt(mean)} ± {fmt(std)}", Stat(tuple(ours)),
                              fmt(float(np.mean(ours)) - mean) if ours else "-"))
     return Table("paper_vs_runs", "The paper's numbers beside these runs",
@@ -171,7 +208,29 @@ def table_ii_section(ctx: Context) -> list[str]:
     lines = ["## Table II: evaluation", ""]
     if not any(r.evaluation for r in ctx.runs):
         return [*lines, "No run has an evaluation.json yet.", ""]
-    return lines + ctx.table(table_evaluation(ctx.runs, ctx.envs, ctx.methods))
+    lines += [obstacles_line(ctx.envs, next(str(r.evaluation["env"]) for r in ctx.runs if r.evaluation)), ""]
+    lines += ctx.table(table_evaluation(ctx.runs, ctx.envs, ctx.methods))
+    for env in ctx.envs:
+        seeds = failed_everywhere(ctx.runs, env, ctx.methods)
+        lines.append(f"- Trained on {short_env(env)}: episodes failed by every greedy policy (all methods and "
+                     f"seeds): {', '.join(map(str, seeds)) if seeds else 'none'}.")
+    return lines + [""]
+
+
+def obstacles_line(envs: Sequence[str], evaluation_env: str) -> str:
+    """What each training env and the evaluation env contain, from their layouts."""
+    from crop_verify.envs.layouts import LAYOUTS
+    from crop_verify.registry import ENV_IDS
+
+    def contents(env: str) -> str:
+        layout = LAYOUTS[ENV_IDS[env][0]]
+        parts = [f"{len(layout.boxes)} static boxes" if layout.boxes else "no boxes",
+                 f"{layout.n_cylinders} moving cylinders" if layout.n_cylinders else "no cylinders"]
+        return f"{short_env(env)}: " + " and ".join(parts)
+
+    known = [e for e in [*envs, evaluation_env] if e in ENV_IDS]
+    return ("What the policies meet (besides the arena's walls): " + "; ".join(contents(e) for e in known) + ". "
+            "A policy trained on an env without boxes (or cylinders) meets them for the first time in evaluation.")
 
 
 def paper_section(ctx: Context) -> list[str]:

@@ -1,8 +1,11 @@
 """Every hyper-parameter of a training run, in one frozen, validated dataclass (CleanRL-style, visible in one place).
 
-Defaults follow CleanRL's ppo.py (4 envs x 128 steps, lr 2.5e-4 annealed, 4 epochs x 4 minibatches, gamma 0.99,
-GAE lambda 0.95, clip 0.2, entropy 0.01, value 0.5, grad norm 0.5) with the networks of the CROP paper (actor and
-critic, two hidden layers of 64 ReLU units) and the paper's CROP settings (beta 0.1, m = 10,000 points).
+Defaults are the protocol's configuration (experiments/paper.toml): CleanRL's ppo.py (128 steps per env and rollout,
+lr 2.5e-4, 4 epochs x 4 minibatches, gamma 0.99, GAE lambda 0.95, clip 0.2, entropy 0.01, value 0.5, grad norm 0.5)
+with 16 envs instead of 4 (one actor call and one lidar scan serve all 16: the trainer runs near the env's own speed)
+and a constant learning rate (a run of budget B is the first B steps of a longer one, so a pilot's curve says where
+training converges; docs/training.md), the networks of the CROP paper (actor and critic, two hidden layers of 64
+ReLU units) and the paper's CROP settings (beta 0.1, m = 10,000 points).
 """
 
 from __future__ import annotations
@@ -35,11 +38,11 @@ class TrainConfig:
     steps: int = 1_000_000
     seed: int = 0
     # rollout
-    num_envs: int = 4
+    num_envs: int = 16
     num_steps: int = 128
     # PPO
     learning_rate: float = 2.5e-4
-    anneal_lr: bool = True
+    anneal_lr: bool = False
     gamma: float = 0.99
     gae_lambda: float = 0.95
     update_epochs: int = 4
