@@ -2,10 +2,9 @@
 
 import json
 
+import numpy as np
 import pytest
 import torch
-
-import numpy as np
 
 from crop_verify.envs import create_env
 from crop_verify.evaluate import (
@@ -86,7 +85,8 @@ def test_collisions_contact_steps_and_pinned_episodes_are_reported_apart(tmp_pat
     assert per["contact_steps"] == [int(c) for c in per["cost"]] and per["seed"] == [0, 1, 2]
     assert all(0 < n <= c for n, c in zip(per["collisions"], per["contact_steps"]) if c)
     assert any(per["pinned"])  # driving straight into a wall (-v0 has no friction: some slide along it)
-    assert result["pinned_episodes"] == sum(per["pinned"]) and result["pinned_steps"] == 30 and result["pinned_radius"] == 0.05
+    assert result["pinned_episodes"] == sum(per["pinned"])
+    assert result["pinned_steps"] == 30 and result["pinned_radius"] == 0.05
     assert result["mean_collisions"] == pytest.approx(sum(per["collisions"]) / 3)
     lo, hi = result["ci95"]["mean_contact_steps"]
     assert lo <= result["mean_contact_steps"] == result["mean_cost"] <= hi

@@ -11,8 +11,8 @@ from crop_verify.report.context import Context
 from crop_verify.report.runs import (
     EVAL_FIELDS,
     EVAL_METRICS,
-    PAPER_EVAL_METRICS,
     HIGHER_IS_BETTER,
+    PAPER_EVAL_METRICS,
     RunRecord,
     _env_id,
     metric_values,
