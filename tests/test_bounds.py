@@ -295,7 +295,7 @@ def test_margins_on_acasxu_are_below_1e9_of_the_output_scale(monkeypatch):
     (intermediate layers' margins carried through included): CROWN's at most 1e-9 of the output scale (the largest
     output magnitude on the box), IBP's at most 1e-7 of it (IBP's own widths there are about 1). The old global
     margin was 0.18."""
-    import crop_verify.bounds as bounds
+    import crop_verify.bounds.net as bound_net
     from crop_verify.onnx_io import load_onnx
     from crop_verify.vnnlib import read_vnnlib
 
@@ -314,8 +314,8 @@ def test_margins_on_acasxu_are_below_1e9_of_the_output_scale(monkeypatch):
     box_lo, box_hi = np.array(prop.lower), np.array(prop.upper)
     x = box_lo + (box_hi - box_lo) * np.random.default_rng(0).random((20_000, 5))
     scale = float(np.abs(net.forward(x)).max())
-    monkeypatch.setattr(bounds, "gamma", lambda n: 0.0)
-    monkeypatch.setattr(bounds, "UNIT", 0.0)
+    monkeypatch.setattr(bound_net, "gamma", lambda n: 0.0)
+    monkeypatch.setattr(bound_net, "UNIT", 0.0)
     _, ib0, cr0 = bound_all()
     for with_margin, without, share in ((ib, ib0, 1e-7), (cr, cr0, 1e-9)):
         change = max(float((without.lower - with_margin.lower).max()), float((with_margin.upper - without.upper).max()))

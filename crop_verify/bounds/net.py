@@ -1,0 +1,190 @@
+"""``BoundNet``: a network prepared for bounding, with a spec folded into its last layer, the input box mapped onto
+the unit cube of its free dimensions, and the rounding margins of every layer (docs/verifier.md)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from crop_verify.bounds.activations import ACTIVATIONS
+from crop_verify.bounds.rounding import DTYPE, UNIT, gamma
+from crop_verify.network import Network
+
+MAGNITUDE_SLACK = 2.0 ** -40
+"""Relative slack on the activation magnitudes the margins are computed from: far above the float64 rounding of the
+bounds they come from (a few units of 2^-53), so the magnitudes stay upper bounds."""
+
+
+@dataclass(frozen=True)
+class BoundNet:
+    """A network over unit coordinates ``u`` in [0, 1]^d: ``x = x0 + P u`` folded into the first layer.
+
+    ``free`` are the input dimensions that ``u`` spans (width > 0 and used by the first layer); the others are
+    fixed at ``x0``. The last layer computes the spec rows ``spec @ y + offset``.
+
+    Soundness in float64: ``root_lower``/``root_upper`` are sound bounds of every layer's pre-activations on the
+    whole unit cube, and every bound on a sub-box is clipped to them, so the magnitudes entering any computation
+    are known in advance. From them, ``interval_error[k]`` (n_k,) bounds the rounding of one interval pass of layer
+    ``k`` (input and spec folds included), and ``crown_scale[k]`` (n_k,) weighs the magnitude of a CROWN
+    back-substitution coefficient on hidden layer ``k`` into that bound's margin (``gamma`` times the sum);
+    ``last_fold`` (m,) is the rounding of the spec fold. ``interval_clip`` holds the root bounds twice over, to
+    clip the (lower | upper) halves of an interval pass in one operation.
+    """
+
+    weights: tuple[Tensor, ...]
+    biases: tuple[Tensor, ...]
+    activations: tuple[str, ...]
+    abs_weights: tuple[Tensor, ...]
+    interval_weights: tuple[Tensor, ...]
+    interval_biases: tuple[Tensor, ...]
+    free: np.ndarray
+    x0: np.ndarray
+    width: np.ndarray
+    root_lower: tuple[Tensor, ...]
+    root_upper: tuple[Tensor, ...]
+    interval_error: tuple[Tensor, ...]
+    crown_scale: tuple[Tensor, ...]
+    interval_clip: tuple[tuple[Tensor, Tensor], ...]
+    last_fold: Tensor
+    gamma: float
+
+    @classmethod
+    def from_network(cls, net: Network, lower: np.ndarray, upper: np.ndarray,
+                     spec: np.ndarray | None = None, offset: np.ndarray | None = None) -> BoundNet:
+        """Fold the box ``[lower, upper]`` (input space) and the spec rows ``spec @ y + offset`` into ``net``."""
+        lower = np.asarray(lower, dtype=np.float64).reshape(-1)
+        upper = np.asarray(upper, dtype=np.float64).reshape(-1)
+        if lower.shape != upper.shape or lower.shape[0] != net.input_size or np.any(lower > upper):
+            raise ValueError(f"box of {lower.shape[0]} inputs does not fit a network of {net.input_size} inputs")
+        width = upper - lower
+        free = np.flatnonzero((width > 0) & np.any(net.weights[0] != 0, axis=0))
+        weights = [np.array(w) for w in net.weights]
+        biases = [np.array(b) for b in net.biases]
+        biases[0] = biases[0] + weights[0] @ lower
+        weights[0] = weights[0][:, free] * width[free]
+        layers = len(weights)
+        g = gamma(2 * (max(max(w.shape) for w in weights) + len(free) + layers + (0 if spec is None else
+                                                                                  net.output_size)) + 16)
+        # the rounding of the box fold: |W0 (x0 + width u) + b0 - (W0' u + b0')| on the unit cube
+        folds = [np.zeros(w.shape[0]) for w in weights]
+        folds[0] = 2 * (2 * UNIT * np.abs(weights[0]).sum(1)
+                        + g * (np.abs(net.biases[0]) + np.abs(net.weights[0]) @ np.abs(lower)))
+        spec_abs = None
+        if spec is not None:
+            spec = np.asarray(spec, dtype=np.float64).reshape(-1, net.output_size)
+            offset = np.zeros(spec.shape[0]) if offset is None else np.asarray(offset, dtype=np.float64).reshape(-1)
+            if offset.shape[0] != spec.shape[0]:
+                raise ValueError(f"{offset.shape[0]} offsets for {spec.shape[0]} spec rows")
+            spec_abs = (np.abs(spec), np.abs(weights[-1]), np.abs(biases[-1]), np.abs(offset), folds[-1])
+            biases[-1] = spec @ biases[-1] + offset
+            weights[-1] = spec @ weights[-1]
+        ws = tuple(torch.from_numpy(np.ascontiguousarray(w)) for w in weights)
+        bs = tuple(torch.from_numpy(b) for b in biases)
+        interval = tuple(torch.cat([torch.cat([w.clamp(min=0).T, w.clamp(max=0).T], 1),
+                                    torch.cat([w.clamp(max=0).T, w.clamp(min=0).T], 1)]) for w in ws)
+        base = dict(weights=ws, biases=bs, activations=net.activations, abs_weights=tuple(w.abs() for w in ws),
+                    interval_weights=interval, free=free, x0=lower, width=width, gamma=g)
+
+        def build(lo: list[Tensor], hi: list[Tensor]) -> BoundNet:
+            errors, scales, last_fold = _margins(ws, bs, net.activations, lo, hi, folds, spec_abs, g)
+            return cls(**base, interval_biases=tuple(torch.cat([b - e, b + e]) for b, e in zip(bs, errors)),
+                       root_lower=tuple(lo), root_upper=tuple(hi), interval_error=errors, crown_scale=scales,
+                       interval_clip=tuple((torch.cat([a, a]), torch.cat([b, b])) for a, b in zip(lo, hi)),
+                       last_fold=last_fold)
+
+        # Margins from a sound interval pass on the root box; CROWN on the root tightens the root bounds, and the
+        # margins are recomputed from the tighter magnitudes (every later bound is clipped to these root bounds).
+        bnet = build(*_root_interval(ws, bs, net.activations, folds, spec_abs, g))
+        from crop_verify.bounds.linear import crown  # the rule tightens the net it is defined on
+
+        if len(free):
+            with torch.inference_mode():
+                ones = torch.ones(1, len(free), dtype=DTYPE)
+                root = crown(bnet, torch.zeros_like(ones), ones)
+            bnet = build([*(p[0] for p in root.pre_lower), root.lower[0]],
+                         [*(p[0] for p in root.pre_upper), root.upper[0]])
+        return bnet
+
+    @property
+    def input_size(self) -> int:
+        return self.weights[0].shape[1]
+
+    @property
+    def output_size(self) -> int:
+        return self.weights[-1].shape[0]
+
+    def to_input(self, u: np.ndarray) -> np.ndarray:
+        """Input-space points (..., n) of unit coordinates ``u`` (..., d); fixed dimensions at ``x0``."""
+        u = np.asarray(u, dtype=np.float64)
+        x = np.broadcast_to(self.x0, (*u.shape[:-1], self.x0.shape[0])).copy()
+        x[..., self.free] = self.x0[self.free] + self.width[self.free] * u
+        return x
+
+    @property
+    def piecewise_linear(self) -> bool:
+        """Whether every activation is a ReLU, so the network is affine on a box where every neuron is stable."""
+        return all(ACTIVATIONS[a].piecewise_linear for a in self.activations)
+
+    def forward(self, u: Tensor) -> Tensor:
+        """Spec rows at unit points ``u`` (N, d): the plain float64 forward pass, for tests."""
+        h = u
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            h = h @ w.T + b
+            if i < len(self.weights) - 1:
+                h = ACTIVATIONS[self.activations[i]].value(h)
+        return h
+
+
+def _last_fold(spec_abs: tuple[np.ndarray, ...] | None, folds: list[np.ndarray], a_prev: np.ndarray,
+               g: float) -> np.ndarray:
+    """Fold error of the last layer: that of the spec ``S (W a + b) + o`` folded in, for activations of magnitude
+    ``a_prev``, plus the box fold's error carried through ``S`` when the network has one layer."""
+    if spec_abs is None:
+        return folds[-1]
+    s, w, b, o, fold = spec_abs
+    return 2 * g * (s @ (w @ a_prev + b) + o) + s @ fold
+
+
+def _root_interval(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], activations: tuple[str, ...],
+                   folds: list[np.ndarray], spec_abs: tuple[np.ndarray, ...] | None, g: float
+                   ) -> tuple[list[Tensor], list[Tensor]]:
+    """Sound interval bounds of every layer on the whole unit cube, each layer widened by its rounding bound."""
+    lo_in, hi_in = np.zeros(ws[0].shape[1]), np.ones(ws[0].shape[1])
+    lows, highs = [], []
+    for k, (w, b) in enumerate(zip(ws, bs)):
+        w, b = w.numpy(), b.numpy()
+        a = np.maximum(np.abs(lo_in), np.abs(hi_in))
+        fold = _last_fold(spec_abs, folds, a, g) if k == len(ws) - 1 else folds[k]
+        err = 4 * g * (np.abs(w) @ a + np.abs(b)) + fold
+        centre, radius = w @ ((lo_in + hi_in) / 2) + b, np.abs(w) @ ((hi_in - lo_in) / 2)
+        lo, hi = centre - radius - err, centre + radius + err
+        lows.append(torch.from_numpy(lo))
+        highs.append(torch.from_numpy(hi))
+        if k < len(ws) - 1:
+            lo_in, hi_in = (t.numpy() for t in ACTIVATIONS[activations[k]].interval(lows[-1], highs[-1]))
+    return lows, highs
+
+
+def _margins(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], activations: tuple[str, ...], lo: list[Tensor],
+             hi: list[Tensor], folds: list[np.ndarray], spec_abs: tuple[np.ndarray, ...] | None, g: float
+             ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...], Tensor]:
+    """Per-layer rounding bounds from the root magnitudes (see ``BoundNet``): interval errors, CROWN scales and
+    the spec-fold error of the last layer."""
+    errors, scales = [], []
+    a_prev = torch.ones(ws[0].shape[1], dtype=DTYPE)
+    last = len(ws) - 1
+    for k, (w, b) in enumerate(zip(ws, bs)):
+        terms = w.abs() @ a_prev + b.abs()
+        fold = torch.from_numpy(_last_fold(spec_abs, folds, a_prev.numpy(), g) if k == last else folds[k])
+        errors.append(4 * g * terms + fold)
+        if k < last:
+            act = ACTIVATIONS[activations[k]]
+            scales.append(terms + 6 * torch.maximum(lo[k].abs(), hi[k].abs()) + fold + act.intercept_scale)
+            a_lo, a_hi = act.interval(lo[k], hi[k])
+            a_prev = torch.maximum(a_lo.abs(), a_hi.abs()) * (1 + MAGNITUDE_SLACK)
+    return tuple(errors), tuple(scales), fold
+
+
