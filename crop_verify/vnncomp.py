@@ -85,31 +85,44 @@ class _Confirmer:
         return x[unsafe[0]].astype(np.float64), y[unsafe[0]]
 
 
-def _check_values(net: Network, confirmer: _Confirmer, prop: Property, path: Path) -> None:
-    """Refuse a model whose outputs are not the extracted network's: a dropped Softmax keeps the decision but
-    not the values that VNN-LIB constraints compare."""
+CHECK_POINTS = 64
+"""Points per input box at which the extracted network is checked against onnxruntime (as the verify pipeline)."""
+
+
+def _check_values(net: Network, confirmer: _Confirmer, props: Sequence[Property], path: Path) -> None:
+    """Refuse a model whose outputs are not the extracted network's, on ``CHECK_POINTS`` points of every input
+    box (corners and centre among them): a dropped Softmax keeps the decision but not the values that VNN-LIB
+    constraints compare, and an ``unsat`` is a proof about the extracted network."""
     rng = np.random.default_rng(0)
-    lower, upper = np.array(prop.lower), np.array(prop.upper)
-    x = (lower + (upper - lower) * rng.random((8, len(lower)))).astype(np.float32).astype(np.float64)
-    expected = net.forward(x)
-    got = np.asarray(confirmer.run(x), dtype=np.float64).reshape(expected.shape)
-    scale = max(1.0, float(np.abs(expected).max()))
-    if float(np.abs(got - expected).max()) > 1e-4 * scale:
-        raise InstanceError(f"{path}: the model's outputs are not its last affine layer's (a Softmax or similar "
-                            f"tail?), and VNN-LIB constraints refer to the outputs' values")
+    for prop in props:
+        lower, upper = np.array(prop.lower), np.array(prop.upper)
+        corners = rng.integers(0, 2, (CHECK_POINTS // 2, len(lower))).astype(np.float64)
+        unit = np.concatenate([[np.full(len(lower), 0.5)], corners, rng.random((CHECK_POINTS // 2 - 1, len(lower)))])
+        x = (lower + (upper - lower) * unit).astype(np.float32).astype(np.float64)
+        expected = net.forward(x)
+        got = np.asarray(confirmer.run(x), dtype=np.float64).reshape(expected.shape)
+        scale = max(1.0, float(np.abs(expected).max()))
+        if float(np.abs(got - expected).max()) > 1e-4 * scale:
+            raise InstanceError(f"{path}: the model's outputs are not its last affine layer's (a Softmax or similar "
+                                f"tail?), and VNN-LIB constraints refer to the outputs' values")
 
 
-QUICK_SEARCH = SearchOptions(samples=8192, steps=40, starts=32)
-DEEP_SEARCH = SearchOptions(samples=200_000, steps=200, starts=256, seed=1)
-DEEP_SHARE = 0.2  # of the timeout (at most DEEP_SECONDS) kept for the deep search when verification runs out
-DEEP_SECONDS = 25.0
+QUICK_SEARCH = SearchOptions(samples=8192, steps=20, starts=64)
+ATTACK = SearchOptions(samples=4096, steps=20, starts=1024, rounds=1000, seed=1)
+"""The gradient attack between verification slices: many starts per clause, PGD rounds until its time is up."""
+ATTACK_SECONDS = 3.0
+FIRST_SLICE = 2.0  # seconds of verification before the first attack
+RESERVE_SHARE, RESERVE_SECONDS = 0.2, 25.0  # of the timeout, at most, kept for the last attack
+NEURON_SPLIT_DIMS = 12
+"""Free input dimensions above which a ReLU network is searched by splitting neurons, not inputs."""
 
 
 def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
-          quick: SearchOptions = QUICK_SEARCH, deep: SearchOptions = DEEP_SEARCH,
+          quick: SearchOptions = QUICK_SEARCH, attack: SearchOptions = ATTACK,
           bounds: str = DEFAULT_BOUNDS) -> Answer:
-    """Answer one instance within ``timeout`` seconds (wall time from the call): a quick counterexample search,
-    then verification, and if that runs out of time a deeper search in the time kept back for it."""
+    """Answer one instance within ``timeout`` seconds (wall time from the call): a quick counterexample search on
+    every input box, then per box a short verification slice, a gradient attack, and verification with the rest of
+    the time (input splitting in few dimensions, neuron splitting in many: ``decide_property``)."""
     start = time.perf_counter()
     onnx_path, vnnlib_path = Path(onnx_path), Path(vnnlib_path)
     net = load_onnx(onnx_path)
@@ -118,32 +131,77 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
         raise InstanceError(f"{vnnlib_path}: declares {spec.input_size} inputs and {spec.output_size} outputs, "
                             f"{onnx_path} has {net.input_size} and {net.output_size}")
     confirmer = _Confirmer(onnx_path)
-    _check_values(net, confirmer, spec.properties[0], onnx_path)
+    _check_values(net, confirmer, spec.properties, onnx_path)
+
+    def left() -> float:
+        return timeout - (time.perf_counter() - start) - OVERHEAD
+
+    def found(prop: Property, candidates: np.ndarray, how: str) -> Answer | None:
+        witness = confirmer.confirm(prop, candidates, net.output_size) if len(candidates) else None
+        return None if witness is None else Answer("sat", time.perf_counter() - start, how, *witness)
+
     for prop in spec.properties:
-        witness = confirmer.confirm(prop, find_counterexamples(net, prop, quick), net.output_size)
-        if witness is not None:
-            return Answer("sat", time.perf_counter() - start, "counterexample search", *witness)
+        answer = found(prop, find_counterexamples(net, prop, quick), "counterexample search")
+        if answer is not None:
+            return answer
+    reserve = min(RESERVE_SHARE * timeout, RESERVE_SECONDS)
     for prop in spec.properties:
-        left = timeout - (time.perf_counter() - start) - OVERHEAD - min(DEEP_SHARE * timeout, DEEP_SECONDS)
-        if left <= 0:
-            return Answer("timeout", time.perf_counter() - start, "time limit")
-        # runs until decided (upper exactly 0 proves the property) or the first box certified violating
-        options = VerifyOptions(bounds=bounds, tolerance_pct=0.0, time_limit=left, witnesses=True,
+        outcome = "unknown"
+        # a short verification slice and an attack; verification with the rest but a reserve, then a last attack
+        for stage in (0, 1):
+            seconds = min(FIRST_SLICE, left()) if stage == 0 else left() - reserve
+            if seconds > 0:
+                outcome, candidates = decide_property(net, prop, seconds, bounds)
+                if outcome == "unsat":
+                    break
+                answer = found(prop, candidates, "certified violating box")
+                if answer is not None:
+                    return answer
+                if len(candidates):
+                    return Answer("timeout", time.perf_counter() - start, "violating box, no float32 witness")
+            budget = min(ATTACK_SECONDS, left()) if stage == 0 else left()
+            if budget > 0:
+                answer = found(prop, find_counterexamples(net, prop, attack, time_limit=budget), "gradient attack")
+                if answer is not None:
+                    return answer
+        if outcome != "unsat":
+            return Answer("timeout", time.perf_counter() - start, "verification stopped")
+    return Answer("unsat", time.perf_counter() - start, "verified")
+
+
+def decide_property(net: Network, prop: Property, seconds: float, bounds: str = DEFAULT_BOUNDS
+                    ) -> tuple[str, np.ndarray]:
+    """Whether ``prop``'s unsafe region is unreachable (``"unsat"``) within ``seconds``, else ``"unknown"`` with
+    the centres of boxes certified violating (to confirm as witnesses; empty if none). Input splitting where few
+    inputs are free or the network is not piecewise linear; else alpha-CROWN at the root and neuron splitting."""
+    from crop_verify import neuron_split
+    from crop_verify.bounds import BoundNet, alpha_crown, crown
+    from crop_verify.verify import Spec, _spec
+
+    spec = _spec(net, prop)
+    if not isinstance(spec, Spec):
+        return ("unknown" if spec else "unsat"), (np.array([prop.lower]) if spec else np.zeros((0, net.input_size)))
+    bnet = BoundNet.from_network(net, np.array(prop.lower), np.array(prop.upper), spec.matrix, spec.offset)
+    if len(bnet.free) <= NEURON_SPLIT_DIMS or not bnet.piecewise_linear:
+        options = VerifyOptions(bounds=bounds, tolerance_pct=0.0, time_limit=seconds, witnesses=True,
                                 stop_at_violation=True)
         result = verify_property(net, prop, options)
         boxes = result.violating_boxes
         if boxes is not None and len(boxes):
-            witness = confirmer.confirm(prop, (boxes[:64, 0] + boxes[:64, 1]) / 2, net.output_size)
-            if witness is not None:
-                return Answer("sat", time.perf_counter() - start, "certified violating box", *witness)
-            return Answer("timeout", time.perf_counter() - start, "violating box, no float32 witness")
-        if not (result.upper_pct == 0.0 and result.status == "exact"):
-            left = timeout - (time.perf_counter() - start) - OVERHEAD
-            witness = confirmer.confirm(prop, find_counterexamples(net, prop, deep, time_limit=left), net.output_size)
-            if witness is not None:
-                return Answer("sat", time.perf_counter() - start, "deep counterexample search", *witness)
-            return Answer("timeout", time.perf_counter() - start, f"verification stopped ({result.stop})")
-    return Answer("unsat", time.perf_counter() - start, "verified")
+            return "unknown", (boxes[:64, 0] + boxes[:64, 1]) / 2
+        return ("unsat" if result.upper_pct == 0.0 and result.status == "exact" else "unknown"), boxes[:0, 0]
+    import torch
+
+    start = time.perf_counter()
+    ones = torch.ones(1, bnet.input_size, dtype=torch.float64)
+    with torch.inference_mode():
+        root = crown(bnet, torch.zeros_like(ones), ones)
+        if bool(neuron_split.assess(root, spec.groups, spec.rows)[0].all()):
+            return "unsat", np.zeros((0, net.input_size))
+        root = alpha_crown(bnet, torch.zeros_like(ones), ones)
+    left = seconds - (time.perf_counter() - start)
+    result = neuron_split.prove(bnet, spec.groups, spec.rows, left, root=root) if left > 0 else None
+    return ("unsat" if result is not None and result.proved else "unknown"), np.zeros((0, net.input_size))
 
 
 @dataclass(frozen=True)

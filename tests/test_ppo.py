@@ -318,4 +318,4 @@ def test_config_round_trips_and_resolves_the_cost_limit():
     assert c.to_dict()["cost_limit"] == 5.0
     assert TrainConfig(env="crop_verify/DynamicObstacles-v0").resolved_cost_limit == 12.0
     assert TrainConfig.from_dict(c.to_dict()).to_dict() == c.to_dict()
-    assert c.num_updates == -(-1_000_000 // 512)
+    assert c.num_updates == -(-1_000_000 // (16 * 128))

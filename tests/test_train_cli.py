@@ -68,7 +68,7 @@ def test_evaluate_reports_and_writes_json(tmp_path):
     result = run("evaluate", out / "policy.onnx", "--env", "crop_verify/Evaluation-v0", "--episodes", 1,
                  "--samples", 100, "--json", report, "--properties", HARDCODED)
     assert result.exit_code == 0, result.output
-    assert "successes" in result.output and "mean violation" in result.output
+    assert "successes" in result.output and "pinned" in result.output and "sampled" in result.output
     data = json.loads(report.read_text())
     assert data["episodes"] == 1 and "mean_violation_pct" in data and "P_forward" in data["properties_violation_pct"]
     missing = run("evaluate", tmp_path / "nope.onnx", "--env", FIXED)

@@ -18,11 +18,11 @@ The branch-and-bound drivers live in ``verify.py`` (input splitting).
 from crop_verify.bounds.activations import ACTIVATIONS, Activation, Relaxation, relaxation, relaxation_gap
 from crop_verify.bounds.halfspace import exact_share_possible, halfspace_share
 from crop_verify.bounds.interval import IntervalBounds, ibp, sensitivity
-from crop_verify.bounds.linear import LinearBounds, crown
+from crop_verify.bounds.linear import LinearBounds, alpha_crown, crown
 from crop_verify.bounds.net import BoundNet
 from crop_verify.bounds.rounding import DTYPE, UNIT, gamma
 from crop_verify.bounds.rules import RULES, BoundRule, decide_boxes
 
 __all__ = ["ACTIVATIONS", "DTYPE", "RULES", "UNIT", "Activation", "BoundNet", "BoundRule", "IntervalBounds",
-           "LinearBounds", "Relaxation", "crown", "decide_boxes", "exact_share_possible", "gamma", "halfspace_share",
-           "ibp", "relaxation", "relaxation_gap", "sensitivity"]
+           "LinearBounds", "Relaxation", "alpha_crown", "crown", "decide_boxes", "exact_share_possible", "gamma",
+           "halfspace_share", "ibp", "relaxation", "relaxation_gap", "sensitivity"]

@@ -11,6 +11,7 @@ from torch import Tensor
 from crop_verify.bounds.activations import ACTIVATIONS, Relaxation, relaxation_gap
 from crop_verify.bounds.interval import IntervalBounds, clip, interval_layer
 from crop_verify.bounds.net import BoundNet
+from crop_verify.bounds.rounding import DTYPE
 
 
 @dataclass(frozen=True)
@@ -69,11 +70,13 @@ def _first_layer_rows(net: BoundNet, relax: Relaxation, zc0: Tensor, radius: Ten
 
 
 def _substitute(net: BoundNet, coef: Tensor, offset: Tensor, magnitude: Tensor, relax: list[Relaxation], top: int,
-                relu_coefs: list[Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
+                relu_coefs: list[Tensor] | None = None, beta: tuple[Tensor | None, ...] | None = None
+                ) -> tuple[Tensor, Tensor, Tensor]:
     """Back-substitute linear lower bounds ``coef . a_top + offset`` ((R, B, n), (R, B)) through the relaxed
     ReLUs of layers ``top .. 0``; returns the coefficient on the pre-activations of layer 0, the offset (without
     layer 0's bias) and ``magnitude`` (R, B) plus each layer's ``|coef| . crown_scale`` (for the margin). Appends
-    the coefficient met at each ReLU to ``relu_coefs`` (deepest first)."""
+    the coefficient met at each ReLU to ``relu_coefs`` (deepest first). ``beta[j]`` (R, B, n_j), where given, is
+    added to the coefficient on layer ``j``'s pre-activations (beta-CROWN's split terms, see ``_split_terms``)."""
     for j in range(top, -1, -1):
         alpha, s, t, t_low = relax[j]
         if relu_coefs is not None:
@@ -85,6 +88,9 @@ def _substitute(net: BoundNet, coef: Tensor, offset: Tensor, magnitude: Tensor, 
             pos = coef.clamp(min=0)
             offset = offset + torch.bmm(pos.transpose(0, 1), t_low.unsqueeze(-1)).squeeze(-1).T
         coef = torch.addcmul(coef * alpha, neg, s - alpha)
+        if beta is not None and beta[j] is not None:
+            coef = coef + beta[j]
+            magnitude = magnitude + (beta[j].abs() * net.crown_scale[j]).sum(-1)
         if j:
             offset = offset + coef @ net.biases[j]
             coef = (coef.reshape(-1, coef.shape[-1]) @ net.weights[j]).view(coef.shape[0], coef.shape[1], -1)
@@ -123,23 +129,26 @@ def _unstable_rows(net: BoundNet, k: int, relax: list[Relaxation], lo: Tensor, h
     return lo, hi, spread
 
 
-def crown(net: BoundNet, lower: Tensor, upper: Tensor,
-          known: tuple[tuple[Tensor, Tensor], ...] | None = None) -> LinearBounds:
-    """CROWN bounds on a batch of boxes, with every intermediate layer bounded by CROWN too (and by IBP).
+@dataclass(frozen=True)
+class _Layers:
+    """What the output bound of a batch of boxes is built on: the boxes, the first layer at their centres, every
+    hidden layer's pre-activation bounds, spreads and relaxation."""
 
-    ``known`` optionally gives sound pre-activation bounds (B, n_k) of each hidden layer on each box, e.g. those
-    of the box it was split from: they are intersected in first, so a neuron already stable there costs nothing.
-    """
+    center: Tensor
+    radius: Tensor
+    pre_lower: tuple[Tensor, ...]
+    pre_upper: tuple[Tensor, ...]
+    spreads: tuple[Tensor | None, ...]
+    relax: tuple[Relaxation, ...]
+
+
+def _hidden_layers(net: BoundNet, lower: Tensor, upper: Tensor,
+                   known: tuple[tuple[Tensor, Tensor], ...] | None) -> _Layers:
+    """Pre-activation bounds of every hidden layer by IBP and CROWN (see ``crown``)."""
     center, radius = (lower + upper) / 2, (upper - lower) / 2
-    batch, d = lower.shape
     last = len(net.weights) - 1
     w0, b0 = net.weights[0], net.biases[0]
     zc0, zr0 = torch.addmm(b0, center, w0.T), radius @ net.abs_weights[0].T + net.interval_error[0]
-    if last == 0:
-        lo0, hi0 = clip(net, 0, zc0 - zr0, zc0 + zr0)
-        c_lo, c_hi = b0 - net.interval_error[0], b0 + net.interval_error[0]
-        return LinearBounds(lo0, hi0, (), (), w0.expand(batch, -1, -1), c_lo.expand(batch, -1),
-                            w0.expand(batch, -1, -1), c_hi.expand(batch, -1), (), (), ())
     lo0, hi0 = clip(net, 0, zc0 - zr0, zc0 + zr0)
     if known is not None:
         lo0, hi0 = torch.maximum(lo0, known[0][0]), torch.minimum(hi0, known[0][1])
@@ -160,32 +169,246 @@ def crown(net: BoundNet, lower: Tensor, upper: Tensor,
         pre_upper.append(hi)
         spreads.append(spread)
         relax.append(ACTIVATIONS[net.activations[k]].relaxation(lo, hi))
-    w, b = net.weights[last], net.biases[last]
+    return _Layers(center, radius, tuple(pre_lower), tuple(pre_upper), tuple(spreads), tuple(relax))
+
+
+def _output_bound(net: BoundNet, layers: _Layers, slopes: tuple[Tensor | None, ...] | None = None,
+                  beta: tuple[Tensor | None, ...] | None = None) -> tuple[Tensor, Tensor, Tensor, list[Tensor]]:
+    """Lower bounds (2m, B) of the spec rows and of their negations by back-substitution, with their coefficients
+    on the unit input (2m, B, d), offsets (2m, B) and the coefficient met at each ReLU (deepest first).
+
+    ``slopes[j]`` (2m, B, n_j), where given, replaces the lower slope of layer ``j``'s unstable ReLUs for each row:
+    any slope in [0, 1] gives a sound bound (alpha-CROWN optimises them). ``beta`` adds beta-CROWN's split terms
+    (``_split_terms``)."""
+    relax = list(layers.relax)
+    if slopes is not None:
+        for j, slope in enumerate(slopes):
+            if slope is not None:
+                alpha, s, t, t_low = relax[j]
+                unstable = (layers.pre_lower[j] < 0) & (layers.pre_upper[j] > 0)
+                relax[j] = (torch.where(unstable, slope, alpha), s, t, t_low)
+    batch, d = layers.center.shape
+    last = len(net.weights) - 1
+    w, b, w0, b0 = net.weights[last], net.biases[last], net.weights[0], net.biases[0]
     alpha, s, t, t_low = relax[last - 1]
     rows = torch.cat([w, -w]).unsqueeze(1)
     relu_coef = [rows.expand(-1, batch, -1)]
     magnitude = (rows.squeeze(1).abs() @ net.crown_scale[last - 1]).unsqueeze(1).expand(-1, batch)
     coef = rows * torch.where(rows >= 0, alpha, s)
+    if beta is not None and beta[last - 1] is not None:
+        coef = coef + beta[last - 1]
+        magnitude = magnitude + (beta[last - 1].abs() * net.crown_scale[last - 1]).sum(-1)
     offset = torch.cat([b, -b]).unsqueeze(1) + rows.squeeze(1).clamp(max=0) @ t.T
     if t_low is not None:
         offset = offset + rows.squeeze(1).clamp(min=0) @ t_low.T
     if last > 1:
         offset = offset + coef @ net.biases[last - 1]
         coef = coef @ net.weights[last - 1]
-        coef, offset, magnitude = _substitute(net, coef, offset, magnitude, relax, last - 2, relu_coef)
+        coef, offset, magnitude = _substitute(net, coef, offset, magnitude, relax, last - 2, relu_coef, beta)
     offset = offset + coef @ b0
     offset = offset - _margin(net, magnitude, torch.cat([b, b]).unsqueeze(1), torch.cat([net.last_fold] * 2)
                               .unsqueeze(1))
     coef = (coef.reshape(-1, coef.shape[-1]) @ w0).view(coef.shape[0], batch, d)
-    bound = offset + torch.einsum("rbd,bd->rb", coef, center) - torch.einsum("rbd,bd->rb", coef.abs(), radius)
-    m = w.shape[0]
-    ilo, ihi = interval_layer(net, last, pre_lower[-1], pre_upper[-1])
+    bound = (offset + torch.einsum("rbd,bd->rb", coef, layers.center)
+             - torch.einsum("rbd,bd->rb", coef.abs(), layers.radius))
+    return bound, coef, offset, relu_coef
+
+
+def _assemble(net: BoundNet, layers: _Layers, bound: Tensor, coef: Tensor, offset: Tensor,
+              relu_coef: list[Tensor]) -> LinearBounds:
+    m = net.weights[-1].shape[0]
+    ilo, ihi = interval_layer(net, len(net.weights) - 1, layers.pre_lower[-1], layers.pre_upper[-1])
     return LinearBounds(
         lower=torch.maximum(bound[:m].T, ilo), upper=torch.minimum(-bound[m:].T, ihi),
-        pre_lower=tuple(pre_lower), pre_upper=tuple(pre_upper),
+        pre_lower=layers.pre_lower, pre_upper=layers.pre_upper,
         lower_A=coef[:m].transpose(0, 1), lower_c=offset[:m].T,
         upper_A=-coef[m:].transpose(0, 1), upper_c=-offset[m:].T,
-        pre_spread=tuple(spreads), relu_coef=tuple(c.transpose(0, 1) for c in relu_coef[::-1]),
-        gap=tuple(relaxation_gap(r, lo, hi) for r, lo, hi in zip(relax, pre_lower, pre_upper)))
+        pre_spread=layers.spreads, relu_coef=tuple(c.transpose(0, 1) for c in relu_coef[::-1]),
+        gap=tuple(relaxation_gap(r, lo, hi) for r, lo, hi in zip(layers.relax, layers.pre_lower, layers.pre_upper)))
 
 
+def crown(net: BoundNet, lower: Tensor, upper: Tensor,
+          known: tuple[tuple[Tensor, Tensor], ...] | None = None) -> LinearBounds:
+    """CROWN bounds on a batch of boxes, with every intermediate layer bounded by CROWN too (and by IBP).
+
+    ``known`` optionally gives sound pre-activation bounds (B, n_k) of each hidden layer on each box, e.g. those
+    of the box it was split from: they are intersected in first, so a neuron already stable there costs nothing.
+    """
+    batch, d = lower.shape
+    if len(net.weights) == 1:
+        w0, b0 = net.weights[0], net.biases[0]
+        center, radius = (lower + upper) / 2, (upper - lower) / 2
+        zc0, zr0 = torch.addmm(b0, center, w0.T), radius @ net.abs_weights[0].T + net.interval_error[0]
+        lo0, hi0 = clip(net, 0, zc0 - zr0, zc0 + zr0)
+        c_lo, c_hi = b0 - net.interval_error[0], b0 + net.interval_error[0]
+        return LinearBounds(lo0, hi0, (), (), w0.expand(batch, -1, -1), c_lo.expand(batch, -1),
+                            w0.expand(batch, -1, -1), c_hi.expand(batch, -1), (), (), ())
+    layers = _hidden_layers(net, lower, upper, known)
+    return _assemble(net, layers, *_output_bound(net, layers))
+
+
+ALPHA_ITERATIONS = 20
+ALPHA_LR = 0.1
+"""alpha-CROWN's projected Adam on the ReLU lower slopes: steps and rate (alpha-beta-CROWN's defaults)."""
+
+
+def _with_slopes(layers: _Layers, j: int, slope: Tensor | None, relax: Relaxation | None = None) -> Relaxation:
+    """Layer ``j``'s relaxation with ``slope`` (rows, B, n_j) as the lower slope of its unstable ReLUs."""
+    alpha, s, t, t_low = relax if relax is not None else layers.relax[j]
+    if slope is None:
+        return alpha, s, t, t_low
+    unstable = (layers.pre_lower[j] < 0) & (layers.pre_upper[j] > 0)
+    return torch.where(unstable, slope, alpha), s, t, t_low
+
+
+def _rows_bound(net: BoundNet, k: int, relax: list[Relaxation], idx: Tensor, zc0: Tensor, radius: Tensor
+                ) -> tuple[Tensor, Tensor]:
+    """CROWN lower and upper bounds (B, c) of the pre-activations ``idx`` (B, c) of layer ``k``, back-substituted
+    through ``relax`` (per-row slopes allowed); out of place, so gradients flow to the slopes and the bounds."""
+    batch, d = radius.shape
+    count = idx.shape[1]
+    rows = net.weights[k][idx].transpose(0, 1)
+    bias = net.biases[k][idx].T
+    zero = torch.zeros(2 * count, batch, dtype=zc0.dtype)
+    coef, offset, magnitude = _substitute(net, torch.cat([rows, -rows]), torch.cat([bias, -bias]), zero, relax,
+                                          k - 1)
+    x = (coef.reshape(-1, coef.shape[-1]) @ net.weights[0]).view(coef.shape[0], batch, d) * radius
+    bound = offset + torch.bmm(coef.transpose(0, 1), zc0.unsqueeze(-1)).squeeze(-1).T
+    bound = bound - _margin(net, magnitude, torch.cat([bias, bias]))
+    spread = x.abs().sum(-1)
+    return (bound[:count] - spread[:count]).T, (spread[count:] - bound[count:]).T
+
+
+class _Adam:
+    """Adam on a few tensors, written out: ``torch.optim.Adam`` imports torch's compiler on first use (5-7 s here),
+    a cost every verifier process would pay for a dozen lines of arithmetic."""
+
+    def __init__(self, params: list[Tensor], lr: float, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8) -> None:
+        self.params, self.lr, self.betas, self.eps, self.t = params, lr, betas, eps, 0
+        self.m = [torch.zeros_like(p) for p in params]
+        self.v = [torch.zeros_like(p) for p in params]
+
+    @torch.no_grad()
+    def step(self, grads: list[Tensor]) -> None:
+        self.t += 1
+        b1, b2 = self.betas
+        for p, g, m, v in zip(self.params, grads, self.m, self.v):
+            m.mul_(b1).add_(g, alpha=1 - b1)
+            v.mul_(b2).addcmul_(g, g, value=1 - b2)
+            p.sub_(self.lr / (1 - b1 ** self.t) * m / ((v / (1 - b2 ** self.t)).sqrt() + self.eps))
+
+
+class _Slopes:
+    """The free lower slopes of alpha-CROWN: for the output rows at every ReLU layer, and for the unstable neurons
+    of every hidden layer ``k`` at the ReLU layers below it; initialised to CROWN's adaptive slopes."""
+
+    def __init__(self, net: BoundNet, layers: _Layers, hidden: bool = True) -> None:
+        relu = [ACTIVATIONS[a].piecewise_linear for a in net.activations]
+        unstable = [(lo < 0) & (hi > 0) for lo, hi in zip(layers.pre_lower, layers.pre_upper)]
+        self.active = [ok and bool(u.any()) for ok, u in zip(relu, unstable)]
+        self.idx: list[Tensor | None] = [None]
+        for k in range(1, len(unstable)):
+            inexact = ACTIVATIONS[net.activations[k]].inexact(layers.pre_lower[k], layers.pre_upper[k])
+            count = int(inexact.sum(-1).max()) if hidden else 0
+            self.idx.append(torch.sort((~inexact).to(torch.int8), dim=-1, stable=True).indices[:, :count]
+                            if count else None)
+
+        def start(rows: int, j: int) -> torch.nn.Parameter | None:
+            return torch.nn.Parameter(layers.relax[j][0].expand(rows, -1, -1).clone()) if self.active[j] else None
+
+        out_rows = 2 * net.weights[-1].shape[0]
+        self.output = [start(out_rows, j) for j in range(len(unstable))]
+        self.hidden = [[start(2 * idx.shape[1], j) for j in range(k)] if idx is not None else []
+                       for k, idx in enumerate(self.idx)]
+
+    def parameters(self) -> list[torch.nn.Parameter]:
+        return [p for p in [*self.output, *(p for row in self.hidden for p in row)] if p is not None]
+
+    def project(self) -> None:
+        with torch.no_grad():
+            for p in self.parameters():
+                p.clamp_(0.0, 1.0)
+
+
+def _optimised_layers(net: BoundNet, layers: _Layers, slopes: _Slopes) -> _Layers:
+    """The hidden layers' bounds recomputed with ``slopes`` for their unstable neurons, each intersected with
+    ``layers``' (sound bounds of the same boxes)."""
+    w0, b0 = net.weights[0], net.biases[0]
+    zc0 = torch.addmm(b0, layers.center, w0.T)
+    pre_lower, pre_upper = [layers.pre_lower[0]], [layers.pre_upper[0]]
+    relax = [layers.relax[0]]
+    for k in range(1, len(layers.pre_lower)):
+        lo, hi = interval_layer(net, k, pre_lower[-1], pre_upper[-1])
+        lo, hi = torch.maximum(lo, layers.pre_lower[k]), torch.minimum(hi, layers.pre_upper[k])
+        idx = slopes.idx[k]
+        if idx is not None:
+            current = _Layers(layers.center, layers.radius, tuple(pre_lower), tuple(pre_upper), (), tuple(relax))
+            rows_relax = [_with_slopes(current, j, slopes.hidden[k][j], relax[j]) for j in range(k)]
+            c_lo, c_hi = _rows_bound(net, k, rows_relax, idx, zc0, layers.radius)
+            lo = lo.scatter(1, idx, torch.maximum(c_lo, lo.gather(1, idx)))
+            hi = hi.scatter(1, idx, torch.minimum(c_hi, hi.gather(1, idx)))
+        pre_lower.append(lo)
+        pre_upper.append(hi)
+        relax.append(ACTIVATIONS[net.activations[k]].relaxation(lo, hi))
+    return _Layers(layers.center, layers.radius, tuple(pre_lower), tuple(pre_upper), layers.spreads, tuple(relax))
+
+
+def _split_terms(phases: tuple[Tensor, ...] | None, betas: list[torch.nn.Parameter | None]
+                 ) -> tuple[Tensor | None, ...] | None:
+    """beta-CROWN's terms for a domain's fixed ReLUs, per hidden layer (R, B, n_j): ``-beta`` on an active neuron
+    (pre-activation >= 0 on the domain), ``+beta`` on an inactive one (<= 0), 0 on the others, ``beta >= 0``. On
+    the domain each added term ``+-beta z`` is <= 0, so the bound of the row plus them, taken over the whole box,
+    still bounds the row on the domain from below (Lagrangian relaxation of the split constraints)."""
+    if phases is None:
+        return None
+    return tuple(None if b is None else b.clamp(min=0) * (-p.to(b.dtype)) for p, b in zip(phases, betas))
+
+
+def alpha_crown(net: BoundNet, lower: Tensor, upper: Tensor, known: tuple[tuple[Tensor, Tensor], ...] | None = None,
+                iterations: int = ALPHA_ITERATIONS, lr: float = ALPHA_LR,
+                phases: tuple[Tensor, ...] | None = None, hidden: bool = True) -> LinearBounds:
+    """CROWN bounds with the lower slope of every unstable ReLU a free parameter in [0, 1], per bound row, box and
+    neuron, for the output rows and for every intermediate layer's bounds, optimised jointly by projected Adam on
+    the sum of the output rows' bounds (alpha-CROWN). With ``phases`` (per hidden layer (B, n_k): +1 for a ReLU
+    fixed active on the box's domain, -1 inactive, 0 free; ``known`` must then clamp their bounds at 0) the output
+    rows also get beta-CROWN's split terms (``_split_terms``), optimised with the slopes. Any slope in [0, 1] and any
+    beta >= 0 give sound bounds, and the bounds are recomputed with the final parameters and every margin, then
+    intersected with CROWN's: soundness never depends on the optimisation having converged. ``hidden=False``
+    keeps the intermediate layers' CROWN bounds and optimises the output rows' parameters only (cheaper: for the
+    children of a branch and bound, whose ``known`` bounds come from their parent)."""
+    base = crown(net, lower, upper, known)
+    if len(net.weights) == 1 or not any(ACTIVATIONS[a].piecewise_linear for a in net.activations):
+        return base
+    with torch.inference_mode(False), torch.enable_grad():
+        lower, upper = lower.clone(), upper.clone()
+        known = None if known is None else tuple((lo.clone(), hi.clone()) for lo, hi in known)
+        phases = None if phases is None else tuple(p.clone() for p in phases)
+        with torch.no_grad():
+            layers = _hidden_layers(net, lower, upper, known)
+        slopes = _Slopes(net, layers, hidden)
+        rows = 2 * net.weights[-1].shape[0]
+        betas = [] if phases is None else [
+            torch.nn.Parameter(torch.zeros(rows, *p.shape, dtype=DTYPE)) if bool((p != 0).any()) else None
+            for p in phases]
+        params = slopes.parameters() + [b for b in betas if b is not None]
+        if not params:
+            return base
+        opt = _Adam(params, lr)
+
+        def bound_with(current: _Layers) -> tuple[Tensor, Tensor, Tensor, list[Tensor]]:
+            out = tuple(None if p is None else _with_slopes(current, j, p)[0] for j, p in enumerate(slopes.output))
+            return _output_bound(net, current, out, _split_terms(phases, betas))
+
+        def hidden_layers() -> _Layers:
+            return _optimised_layers(net, layers, slopes) if hidden else layers
+
+        for _ in range(iterations):
+            bound = bound_with(hidden_layers())[0]
+            opt.step(list(torch.autograd.grad(-bound.sum(), params)))
+            slopes.project()
+        with torch.no_grad():
+            current = hidden_layers()
+            optimised = _assemble(net, current, *bound_with(current))
+    return LinearBounds(**{**optimised.__dict__, "lower": torch.maximum(optimised.lower, base.lower),
+                           "upper": torch.minimum(optimised.upper, base.upper)})

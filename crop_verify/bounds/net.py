@@ -104,8 +104,9 @@ class BoundNet:
             with torch.inference_mode():
                 ones = torch.ones(1, len(free), dtype=DTYPE)
                 root = crown(bnet, torch.zeros_like(ones), ones)
-            bnet = build([*(p[0] for p in root.pre_lower), root.lower[0]],
-                         [*(p[0] for p in root.pre_upper), root.upper[0]])
+            # clones are ordinary tensors, which alpha-CROWN's autograd may use (inference tensors may not)
+            bnet = build([*(p[0].clone() for p in root.pre_lower), root.lower[0].clone()],
+                         [*(p[0].clone() for p in root.pre_upper), root.upper[0].clone()])
         return bnet
 
     @property

@@ -1,0 +1,90 @@
+"""Neuron-splitting branch and bound against exhaustive evaluation of small networks on a fine grid."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from crop_verify import neuron_split
+from crop_verify.bounds import BoundNet, alpha_crown, crown
+from crop_verify.network import Network
+
+
+def small_net(seed: int, width: int = 10) -> Network:
+    rng = np.random.default_rng(seed)
+    sizes = [2, width, width, 2]
+    return Network([rng.normal(size=(o, i)) / np.sqrt(i) for i, o in zip(sizes[:-1], sizes[1:])],
+                   [rng.normal(size=o) * 0.3 for o in sizes[1:]])
+
+
+def grid_max(net: Network, n: int = 401) -> tuple[float, float]:
+    """The largest ``y0 - y1`` on an n x n grid of [-1, 1]^2 and a bound on how far the true maximum can be above
+    it (a Lipschitz bound of the difference times half the grid's diagonal spacing)."""
+    t = np.linspace(-1.0, 1.0, n)
+    x = np.stack(np.meshgrid(t, t), -1).reshape(-1, 2)
+    y = net.forward(x)
+    lipschitz = np.abs(net.weights[-1][0] - net.weights[-1][1])
+    for w in net.weights[-2::-1]:
+        lipschitz = lipschitz @ np.abs(w)
+    return float((y[:, 0] - y[:, 1]).max()), float(lipschitz.sum() * (t[1] - t[0]))
+
+
+def bound_net(net: Network, threshold: float) -> BoundNet:
+    """The property "y0 - y1 >= threshold is reachable" on [-1, 1]^2 (one clause, one row)."""
+    return BoundNet.from_network(net, -np.ones(2), np.ones(2), np.array([[1.0, -1.0]]), np.array([-threshold]))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(12))
+def test_never_proves_a_property_that_the_grid_violates(seed):
+    net = small_net(seed)
+    top, _ = grid_max(net)
+    result = neuron_split.prove(bound_net(net, top - 1e-6), 1, 1, time_limit=math.inf, max_domains=100)
+    assert not result.proved
+
+
+@pytest.mark.slow
+def test_proves_properties_that_hold_with_room_to_spare_and_never_wrongly():
+    proved = 0
+    for seed in range(12):
+        net = small_net(seed)
+        top, slack = grid_max(net)
+        holds = top + slack + 1e-6  # above the true maximum: the property holds
+        result = neuron_split.prove(bound_net(net, holds), 1, 1, time_limit=math.inf, max_domains=150)
+        proved += result.proved
+        assert result.stop in ("proved", "stuck", "domains")
+    assert proved >= 3  # not complete (affine domains need the split terms optimised to the LP optimum)
+
+
+def test_an_empty_domain_counts_as_safe():
+    """A domain whose fixed phase contradicts its bounds holds no input: it is safe whatever the output rows say."""
+    net = small_net(3)
+    bnet = bound_net(net, -1e9)  # every point is unsafe
+    ones = torch.ones(2, 2, dtype=torch.float64)
+    with torch.inference_mode():
+        free = crown(bnet, torch.zeros_like(ones), ones)
+        lo = free.pre_lower[0][0]
+        dead = int(torch.argmin(free.pre_upper[0][0]))
+        states = torch.zeros(2, sum(w.shape[0] for w in net.weights[:-1]), dtype=torch.int8)
+        states[0, dead] = 1  # active, but ...
+        b = crown(bnet, torch.zeros_like(ones), ones, neuron_split._known(bnet, states))
+    safe, _, _ = neuron_split.assess(b, 1, 1)
+    assert float(free.pre_upper[0][0, dead]) < 0 or not bool(safe[0])  # ... only empty if its upper bound is < 0
+    assert not bool(safe[1]) and bool(lo.numel())
+
+
+def test_alpha_crown_is_sound_and_at_least_as_tight_as_crown():
+    gen = torch.Generator().manual_seed(0)
+    for seed in range(6):
+        net = small_net(seed, width=16)
+        bnet = BoundNet.from_network(net, -np.ones(2), np.ones(2), np.array([[1.0, -1.0], [0.0, 1.0]]), np.zeros(2))
+        lo = torch.rand(8, 2, generator=gen, dtype=torch.float64) * 0.5
+        hi = lo + 0.5
+        with torch.inference_mode():
+            plain, optimised = crown(bnet, lo, hi), alpha_crown(bnet, lo, hi, iterations=10)
+        assert bool((optimised.lower >= plain.lower).all()) and bool((optimised.upper <= plain.upper).all())
+        u = lo[:, None, :] + (hi - lo)[:, None, :] * torch.rand(8, 4000, 2, generator=gen, dtype=torch.float64)
+        f = bnet.forward(u.reshape(-1, 2)).reshape(8, 4000, 2)
+        assert bool((f >= optimised.lower[:, None, :]).all()) and bool((f <= optimised.upper[:, None, :]).all())
+        assert float((optimised.upper - optimised.lower).sum()) < float((plain.upper - plain.lower).sum())
