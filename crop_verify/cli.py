@@ -81,24 +81,36 @@ def cli() -> None:
 
 
 class _SetProgress:
-    """Progress of a property set on stderr: a bar (terminal) or timed lines (pipe, log) over the properties,
-    the current property's certified interval as its description, and one line per finished property."""
+    """Progress of a property set on stderr: a bar (terminal) or timed lines (pipe, log) counting the properties
+    done, with the current property's name and live certified interval beside it, and one line per finished
+    property, rounded as the table rounds it."""
 
     def __init__(self, props: PropertySet) -> None:
         from crop_verify.progress import Progress
 
-        self.bar = Progress(len(props), "verify", "properties")
+        self.bar = Progress(len(props), "verify", "properties done")
+        self.names = [p.name for p in props]
         self.done: set[int] = set()
 
     def interval(self, lower: float, upper: float) -> None:
-        self.bar.set_description(f"certified [{lower:.4f}, {upper:.4f}] %")
+        from crop_verify.results import certified_cells
+
+        # verify_properties runs the open properties in order, then (--total-time) refines the widest again
+        left = [name for i, name in enumerate(self.names) if i not in self.done]
+        low, high = certified_cells(lower, upper, "bounded")
+        self.bar.set_postfix({"current": f"{left[0] if left else 'refining the widest'} [{low}, {high}] %"})
 
     def finished(self, index: int, result: VerificationResult) -> None:
-        self.bar.write(f"{result.name}: [{result.lower_pct:.4f}, {result.upper_pct:.4f}] % {result.status} "
-                       f"({result.stop}, {result.seconds:.1f} s)")
+        from crop_verify.results import certified_cells
+
+        low, high = certified_cells(result.lower_pct, result.upper_pct, result.status)
+        value = low if result.status == "exact" else f"[{low}, {high}]"
+        self.bar.write(f"{result.name}: {value} % {result.status} ({result.stop}, {result.seconds:.1f} s)")
         if index not in self.done:
             self.done.add(index)
             self.bar.update(1)
+        if len(self.done) == len(self.names):
+            self.bar.set_postfix({})
 
 
 @cli.command()

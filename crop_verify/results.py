@@ -170,15 +170,34 @@ def _up(x: float, digits: int = 4) -> str:
 HEADERS = ("property", "lower %", "upper %", "status", "sampled %", "95% CI", "boxes", "seconds")
 
 
+def _exact(x: float, digits: int = 4) -> str:
+    """An exact value at ``digits`` decimals, or with two significant digits of its distance from 0 or 100 where
+    those decimals would round it to 0 or 100: only an exact 0 prints as 0.0000 (a proof of no violation)."""
+    distance = min(x, 100.0 - x)
+    if distance > 0 and float(f"{x:.{digits}f}") in (0.0, 100.0):
+        digits = 1 - math.floor(math.log10(distance))
+    return f"{x:.{digits}f}"
+
+
+def certified_cells(lower: float, upper: float, status: str) -> tuple[str, str]:
+    """The printed lower and upper bounds of a certified interval: a bounded one rounded outwards; an exact one
+    (known to within 1e-4 points) as its midpoint twice, so it never reads like [0.0000, 0.0001]."""
+    if status == "exact":
+        mid = _exact((lower + upper) / 2)
+        return mid, mid
+    return _down(lower), _up(upper)
+
+
+def status_text(row: Mapping[str, Any]) -> str:
+    """``exact``, or ``bounded (STOP)`` with the stop rule that ended the run."""
+    return row["status"] if row["status"] == "exact" else f"bounded ({row['stop']})"
+
+
 def _cells(row: Mapping[str, Any]) -> list[str]:
-    """Table cells of one result: a bounded interval rounded outwards; an exact one (known to within 1e-4 points)
-    as its midpoint twice, so it never reads like [0.0000, 0.0001]."""
-    status = row["status"] if row["status"] == "exact" else f"bounded ({row['stop']})"
+    """Table cells of one result (``certified_cells``; the sampled interval rounded outwards too)."""
     low, high = row["sampled_ci95_pct"]
-    lower, upper = _down(row["violation_lower_pct"]), _up(row["violation_upper_pct"])
-    if row["status"] == "exact":
-        lower = upper = f"{(row['violation_lower_pct'] + row['violation_upper_pct']) / 2:.4f}"
-    return [row["name"], lower, upper, status,
+    lower, upper = certified_cells(row["violation_lower_pct"], row["violation_upper_pct"], row["status"])
+    return [row["name"], lower, upper, status_text(row),
             f"{row['sampled_violation_pct']:.2f}", f"[{_down(low, 2)}, {_up(high, 2)}]", str(row["boxes"]),
             f"{row['seconds']:.2f}"]
 

@@ -75,3 +75,28 @@ def test_verify_in_a_pipe_prints_a_plain_line_per_finished_property(capsys):
     names = [line.split(":")[0] for line in lines if "% bounded" in line]
     assert names == [p.name for p in props] + [props.properties[0].name]
     assert lines[0] == f"{props.properties[0].name}: [0.0000, 50.0000] % bounded (time, 1.0 s)"
+
+
+def test_verify_progress_counts_properties_done_and_names_the_current_one(capsys):
+    from crop_verify import cli as cli_module
+    from crop_verify.properties import load_properties
+    from crop_verify.verify import VerificationResult
+
+    props = load_properties("contact")
+    names = [p.name for p in props]
+    shown = cli_module._SetProgress(props)
+    shown.interval(0.02249, 100.0)
+    assert shown.bar.format_line(0.0) == f"verify: 0/{len(props)} properties done (0 %), 00:00, " \
+                                         f"current={names[0]} [0.0224, 100.0000] %"
+    shown.finished(0, VerificationResult(names[0], 0.02249, 100.0, "bounded", "time", 10, 1.0, "crown"))
+    shown.interval(0.0, 50.0)
+    assert shown.bar.format_line(0.0).endswith(f"1/{len(props)} properties done (12 %), 00:00, "
+                                               f"current={names[1]} [0.0000, 50.0000] %")
+    for k in range(1, len(props)):
+        shown.finished(k, VerificationResult(names[k], 0.00001, 0.00002, "exact", "decided", 1, 0.5, "crown"))
+    # the last line is a count, not the last property's interval read as a total
+    assert shown.bar.format_line(0.0) == f"verify: {len(props)}/{len(props)} properties done (100 %), 00:00"
+    shown.bar.close()
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0] == f"{names[0]}: [0.0224, 100.0000] % bounded (time, 1.0 s)"  # as the table rounds it
+    assert lines[1] == f"{names[1]}: 0.000015 % exact (decided, 0.5 s)"

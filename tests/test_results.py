@@ -140,12 +140,15 @@ def test_witnesses_document():
     json.dumps(doc)
 
 
-def test_an_exact_result_never_reads_like_an_interval_of_one_digit():
+def test_an_exact_result_never_reads_like_an_interval_of_one_digit_nor_like_zero_when_it_is_not():
     from crop_verify.results import _cells
 
     row = {"name": "p", "status": "exact", "stop": "decided", "violation_lower_pct": 0.00001,
            "violation_upper_pct": 0.00002, "sampled_ci95_pct": [0.0, 0.1], "sampled_violation_pct": 0.0,
            "boxes": 3, "seconds": 0.1}
-    assert _cells(row)[1:3] == ["0.0000", "0.0000"]
+    assert _cells(row)[1:3] == ["0.000015", "0.000015"]  # a certified nonzero violation, not a proof of 0
     bounded = {**row, "status": "bounded", "stop": "time"}
     assert _cells(bounded)[1:4] == ["0.0000", "0.0001", "bounded (time)"]
+    for low, high, shown in ((0.0, 0.0, "0.0000"), (100.0, 100.0, "100.0000"), (12.5, 12.50004, "12.5000"),
+                             (99.99998, 99.99999, "99.999985")):
+        assert _cells({**row, "violation_lower_pct": low, "violation_upper_pct": high})[1:3] == [shown, shown]
