@@ -152,7 +152,7 @@ def verify(model: Path, props_path: Path, time_limit: float, total_time: float |
 
     from crop_verify.estimate import counterexamples, property_tensors
     from crop_verify.pipeline import verify_model
-    from crop_verify.results import render, witnesses_document
+    from crop_verify.results import render, wide_notes, witnesses_document
     from crop_verify.verify import VerifyOptions
 
     options = VerifyOptions(bounds=bounds, branching=branching, tolerance_pct=tolerance, time_limit=time_limit,
@@ -181,6 +181,8 @@ def verify(model: Path, props_path: Path, time_limit: float, total_time: float |
         if json_path is not None:
             atomic_write_json(json_path, doc)
         click.echo(render(doc, fmt), nl=False)
+        if fmt == "table":
+            click.echo(wide_notes(doc, props), nl=False)
     if any(v.stop == "interrupt" for v in verified):
         sys.exit(EXIT_INTERRUPTED)
 

@@ -188,17 +188,17 @@ def certified_cells(lower: float, upper: float, status: str) -> tuple[str, str]:
     return _down(lower), _up(upper)
 
 
-def status_text(row: Mapping[str, Any]) -> str:
-    """``exact``, or ``bounded (STOP)`` with the stop rule that ended the run."""
-    return row["status"] if row["status"] == "exact" else f"bounded ({row['stop']})"
+def _sampled_cells(row: Mapping[str, Any]) -> tuple[str, str]:
+    """The sampled estimate and its 95 % interval (rounded outwards) as printed."""
+    low, high = row["sampled_ci95_pct"]
+    return f"{row['sampled_violation_pct']:.2f}", f"[{_down(low, 2)}, {_up(high, 2)}]"
 
 
 def _cells(row: Mapping[str, Any]) -> list[str]:
-    """Table cells of one result (``certified_cells``; the sampled interval rounded outwards too)."""
-    low, high = row["sampled_ci95_pct"]
+    """Table cells of one result (``certified_cells``, ``_sampled_cells``)."""
+    status = row["status"] if row["status"] == "exact" else f"bounded ({row['stop']})"
     lower, upper = certified_cells(row["violation_lower_pct"], row["violation_upper_pct"], row["status"])
-    return [row["name"], lower, upper, status_text(row),
-            f"{row['sampled_violation_pct']:.2f}", f"[{_down(low, 2)}, {_up(high, 2)}]", str(row["boxes"]),
+    return [row["name"], lower, upper, status, *_sampled_cells(row), str(row["boxes"]),
             f"{row['seconds']:.2f}"]
 
 
@@ -259,6 +259,40 @@ def render(doc: Mapping[str, Any], fmt: str = "table") -> str:
     if fmt not in renderers:
         raise ValueError(f"unknown format {fmt!r}, expected one of {list(FORMATS)}")
     return renderers[fmt](rows)
+
+
+WIDE_PCT = 1.0
+"""Percentage points: a bounded interval wider than this gets a line under the table saying why."""
+
+
+def free_inputs(props: PropertySet) -> list[int]:
+    """Per property, the inputs its box leaves free: at least half as wide as the set's boxes span together in that
+    input (for one property, every input of nonzero width). Input splitting halves one input per split, so each
+    free input multiplies the boxes needed to narrow a certified interval."""
+    lower, upper = props.boxes()
+    width, span = upper - lower, upper.max(axis=0) - lower.min(axis=0)
+    return [int(n) for n in ((width > 0) & (width >= span / 2)).sum(axis=1)]
+
+
+def wide_notes(doc: Mapping[str, Any], props: PropertySet) -> str:
+    """One line per result of ``props`` whose certified interval is still wider than ``WIDE_PCT`` points: what ended
+    it (with how many inputs its box leaves free) and the sampled estimate, which then says more."""
+    free = dict(zip((p.name for p in props), free_inputs(props))) if len(props) else {}
+    lines = []
+    for row in doc["results"]:
+        width = row["violation_upper_pct"] - row["violation_lower_pct"]
+        if row["status"] == "exact" or row["stop"] == "tolerance" or width <= WIDE_PCT:
+            continue
+        lower, upper = certified_cells(row["violation_lower_pct"], row["violation_upper_pct"], row["status"])
+        after = f"after {row['seconds']:.2f} s"
+        why = {"time": f"the time limit ended it {after} with {free[row['name']]} of {props.input_size} inputs free, "
+                       "where input splitting narrows the interval slowly",
+               "interrupt": f"interrupted {after}",
+               "exhausted": f"nothing left to split {after} (near-ties or the --max-boxes cap)"}
+        sampled, ci = _sampled_cells(row)
+        reason = why.get(row["stop"], f"stopped ({row['stop']}) {after}")
+        lines.append(f"{row['name']} [{lower}, {upper}] %: {reason}; sampled {sampled} % {ci}")
+    return "".join(line + "\n" for line in lines)
 
 
 def witnesses_document(model_path: str | Path, properties_path: str | Path, props: PropertySet,

@@ -13,12 +13,14 @@ from crop_verify.results import (
     CSV_COLUMNS,
     ROW_KEYS,
     ResultsError,
+    free_inputs,
     latex_escape,
     load_results,
     render,
     results_document,
     save_results,
     validate_results,
+    wide_notes,
     witnesses_document,
 )
 
@@ -152,3 +154,22 @@ def test_an_exact_result_never_reads_like_an_interval_of_one_digit_nor_like_zero
     for low, high, shown in ((0.0, 0.0, "0.0000"), (100.0, 100.0, "100.0000"), (12.5, 12.50004, "12.5000"),
                              (99.99998, 99.99999, "99.999985")):
         assert _cells({**row, "violation_lower_pct": low, "violation_upper_pct": high})[1:3] == [shown, shown]
+
+
+def test_a_wide_interval_gets_one_line_saying_why_with_the_sampled_estimate(tmp_path):
+    props = PropertySet(3, 3, (Property("P_wide", (0.0, 0.0, 0.0), (1.0, 1.0, 0.1), (0,)),
+                               Property("P_narrow", (0.0, 0.0, 0.9), (1.0, 0.2, 1.0), (0,)),
+                               Property("P_done", (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), (1,))))
+    assert free_inputs(props) == [2, 1, 3]  # P_narrow's 0.2 of a [0, 1] span is not free
+    model = tmp_path / "m.onnx"
+    model.write_bytes(b"model bytes")
+    verified = [FakeResult("P_wide", 0.0224, 100.0, seconds=5.07), FakeResult("P_narrow", 2.0, 2.5),
+                FakeResult("P_done", 0.0, 0.0, "exact", "decided", 1)]
+    estimates = [Estimate(5745, 10_000, 57.45, (56.47, 58.42)), Estimate(2, 10_000, 0.02, (0.0, 0.07)),
+                 Estimate(0, 10_000, 0.0, (0.0, 0.038))]
+    doc = results_document(model, "props.json", props, verified, estimates)
+    assert wide_notes(doc, props) == (
+        "P_wide [0.0224, 100.0000] %: the time limit ended it after 5.07 s with 2 of 3 inputs free, where input "
+        "splitting narrows the interval slowly; sampled 57.45 % [56.47, 58.42]\n")
+    stopped = {**doc, "results": [{**doc["results"][0], "stop": "exhausted"}]}
+    assert wide_notes(stopped, props).startswith("P_wide [0.0224, 100.0000] %: nothing left to split after 5.07 s")
