@@ -8,6 +8,8 @@ Any other exception is a bug and shows its traceback.
 
 from __future__ import annotations
 
+import codecs
+import difflib
 import json
 import sys
 from collections.abc import Sequence
@@ -24,7 +26,7 @@ from crop_verify.io import atomic_write_json, atomic_write_text
 from crop_verify.properties import PropertySet, load_property_file
 from crop_verify.registry import BOUNDS, BRANCHINGS, DEFAULT_BOUNDS, DEFAULT_BRANCHING, METHODS, POLICY_FILE
 from crop_verify.rl.config import TrainConfig, config_from_options, option_kinds
-from crop_verify.shipped import property_set_path, property_sets
+from crop_verify.shipped import is_bare_name, property_set_path, property_sets
 
 if TYPE_CHECKING:
     import numpy as np
@@ -51,7 +53,8 @@ class DefaultGroup(click.Group):
     default_command = "verify"
 
     def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
-        if args and args[0] not in self.commands and args[0] not in ("-h", "--help", "--version"):
+        if args and args[0] not in self.commands and args[0] not in ("-h", "--help", "--version") \
+                and not _misspelt_command(args[0], self.commands):
             args = [self.default_command, *args]
         return super().parse_args(ctx, args)
 
@@ -72,6 +75,47 @@ class DefaultGroup(click.Group):
             click.echo(f"crop-verify: error: {_one_line(str(exc))}", err=True)
             sys.exit(EXIT_BAD_INPUT)
         sys.exit(code if isinstance(code, int) else 0)
+
+
+def _misspelt_command(word: str, commands: Sequence[str]) -> bool:
+    """True for a first argument that is no file but close to a command's name (``verfy``): click then says "No
+    such command 'verfy'. Did you mean 'verify'?" instead of reading it as a MODEL."""
+    return is_bare_name(word) and not Path(word).exists() and bool(difflib.get_close_matches(word, commands, n=1))
+
+
+def _sniff(path: Path) -> str | None:
+    """What the first bytes of ``path`` are: ``"text"`` (JSON, VNN-LIB: UTF-8 without control characters),
+    ``"onnx"`` (binary, starting as an ONNX ModelProto does: its ir_version field), ``"binary"``; None when it is
+    not a readable file (the reader reports that)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return None
+    try:
+        text = codecs.getincrementaldecoder("utf-8-sig")().decode(head)  # a character cut at 4096 bytes is fine
+    except UnicodeDecodeError:
+        text = None
+    if text is not None and not any(ord(c) < 32 and c not in "\t\n\r\f\v" for c in text):
+        return "text"
+    return "onnx" if head[:1] == b"\x08" else "binary"
+
+
+def _check_kinds(model: Path | None, props: Path | None, command: str = "crop-verify") -> None:
+    """Refuse, in one line and before anything is loaded, an ONNX model given as the property file (saying so when
+    the two arguments are swapped), any other binary property file, and a text file given as the model."""
+    model_kind = None if model is None else _sniff(model)
+    props_kind = None if props is None else _sniff(props)
+    model_is_props = model is not None and (model_kind == "text" or (model_kind is None and is_bare_name(model)))
+    if props_kind == "onnx" and model_is_props:
+        raise InputError(f"the arguments are swapped: {props} is the ONNX model and {model} the properties; the "
+                         f"model comes first: {command} {props} {model}")
+    if props_kind == "onnx":
+        raise InputError(f"{props}: an ONNX model, not a property file (JSON or VNN-LIB)")
+    if props_kind == "binary":
+        raise InputError(f"{props}: a binary file, not a property file (JSON or VNN-LIB text)")
+    if model_kind == "text":
+        raise InputError(f"{model}: a text file, not an ONNX model (the model comes first, then the properties)")
 
 
 @click.group(cls=DefaultGroup, context_settings={"help_option_names": ["-h", "--help"]})
@@ -145,6 +189,7 @@ def verify(model: Path, props_path: Path, time_limit: float, total_time: float |
            json_path: str | None, witness_path: Path | None) -> None:
     """Certified and sampled violation of every property of PROPS (a file, or a shipped set's name such as
     'hardcoded') for the ONNX policy MODEL."""
+    _check_kinds(model, props_path)
     props = load_property_file(props_path)
     if not model.is_file():  # before torch and onnx are imported: a typo is reported at once
         raise InputError(f"{model}: no such file")
@@ -243,6 +288,7 @@ def evaluate(policy: Path, env: str, episodes: int, seed: int, props_path: Path 
     """Episodes of the ONNX POLICY (argmax action): successes, mean cost, mean violation (docs/training.md)."""
     from crop_verify.evaluate import evaluate_policy, format_evaluation, record_policy_gif
 
+    _check_kinds(policy, props_path)
     result = evaluate_policy(policy, env, episodes, seed, props_path, samples)
     if json_path == "-":
         click.echo(json.dumps(result, indent=1))
@@ -320,6 +366,7 @@ def properties_path(name: str | None) -> None:
               help="Only the properties CROP collected in the last N episodes of the run.")
 def properties_export(source: Path, fmt: str, out_dir: Path, episodes: int | None) -> None:
     """Write the set of RUN_OR_FILE (a property file, or a run dir's properties.json) as JSON, VNN-LIB or CSV."""
+    _check_kinds(None, source)
     paths = export_properties(source, fmt, out_dir, episodes)
     click.echo(f"{len(paths)} {fmt} file{'s' if len(paths) != 1 else ''} in {out_dir}")
 
@@ -331,6 +378,7 @@ def properties_export(source: Path, fmt: str, out_dir: Path, episodes: int | Non
 @click.option("--property", "name", help="The property to describe and draw  [default: the first]")
 def properties_show(source: Path, plot_path: Path | None, name: str | None) -> None:
     """Summarise the set in FILE (or a run dir): counts, forbidden actions, interval widths."""
+    _check_kinds(None, source)
     props = load_source(source)
     prop = find_property(props, name) if name is not None or plot_path is not None else None
     click.echo(summarise(props, str(source)))
@@ -358,6 +406,7 @@ def vnncomp_run(model: Path, spec: Path, timeout: float, result_path: Path | Non
     for path in (model, spec):
         if not path.is_file():
             raise InputError(f"{path}: no such file")
+    _check_kinds(model, spec, "crop-verify vnncomp run")
     from crop_verify.vnncomp import solve
 
     answer = solve(model, spec, timeout)

@@ -102,6 +102,31 @@ def test_missing_files(files):
     _assert_bad(_run(model, tmp / "none.json"), "no such file")
 
 
+def test_swapped_arguments_and_binary_property_files_are_one_line(files):
+    tmp, model, props = files
+    _assert_bad(_run("hardcoded", model), f"the arguments are swapped: {model} is the ONNX model and hardcoded the "
+                                         f"properties; the model comes first: crop-verify {model} hardcoded")
+    _assert_bad(_run(props, model), "the arguments are swapped")
+    _assert_bad(_run(model, model), f"{model}: an ONNX model, not a property file")
+    (tmp / "bin.vnnlib").write_bytes(bytes(range(256)))
+    _assert_bad(_run(model, tmp / "bin.vnnlib"), "bin.vnnlib: a binary file, not a property file")
+    _assert_bad(_run(props, "hardcoded"), "props.json: a text file, not an ONNX model")
+    _assert_bad(_run("vnncomp", "run", props, model, "--timeout", "1"),
+                f"the model comes first: crop-verify vnncomp run {model} {props}")
+    for args in (("properties", "show", model), ("evaluate", model, "--env", "crop_verify/Evaluation-v1",
+                                                 "--properties", model)):
+        _assert_bad(_run(*args), "an ONNX model, not a property file")
+
+
+def test_misspelt_commands_and_env_ids_get_a_suggestion(files):
+    _, model, _ = files
+    _assert_bad(_run("verfy", model, "hardcoded"), "No such command 'verfy'. Did you mean 'verify'?")
+    _assert_bad(_run("properties", "shwo"), "Did you mean 'show'?")
+    typo = "did you mean 'crop_verify/FixedObstacles-v1'? (the navigation envs: crop_verify/FixedObstacles-v0, "
+    _assert_bad(_run("train", "--env", "crop_verify/FixedObstacle-v1", "--out", "x"), typo)
+    _assert_bad(_run("evaluate", model, "--env", "crop_verify/FixedObstacle-v1"), typo)
+
+
 def test_malformed_and_invalid_properties(files):
     tmp, model, _ = files
     (tmp / "bad.json").write_text('{"format": ')

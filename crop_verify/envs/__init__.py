@@ -14,6 +14,7 @@ pymunk nor torch.
 
 from __future__ import annotations
 
+import difflib
 import importlib
 from typing import Any
 
@@ -49,14 +50,16 @@ def make_env(layout: str, **kwargs: Any) -> Any:
 
 
 def require_env(env_id: str) -> None:
-    """Raise ``ConfigError`` unless gymnasium knows ``env_id``; cheap, so a typo is reported before torch is
-    imported."""
+    """Raise ``ConfigError`` unless gymnasium knows ``env_id``, suggesting the closest navigation id and listing
+    them; cheap, so a typo is reported before torch is imported."""
     import gymnasium as gym
 
     try:
         gym.spec(env_id)
     except gym.error.Error:
-        raise ConfigError(f"unknown environment {env_id!r}") from None
+        close = difflib.get_close_matches(env_id, ENV_IDS, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        raise ConfigError(f"unknown environment {env_id!r}{hint} (the navigation envs: {', '.join(ENV_IDS)})") from None
 
 
 def create_env(env_id: str, render_mode: str | None = None) -> Any:
