@@ -64,9 +64,10 @@ MEANS = ("collisions", "contact_steps", "length", "return", "episode_violation")
 
 class OnnxPolicy:
     """An ONNX policy in onnxruntime (one thread): logits of a batch, the argmax action, and the torch ``Policy``
-    callable that ``estimate.violation_counts`` samples with."""
+    callable that ``estimate.violation_counts`` samples with. With ``num_actions``, a graph whose first output is
+    not one score per action (an action or ArgMax export) is refused in one line at once."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, num_actions: int | None = None) -> None:
         import onnxruntime as ort
 
         options = ort.SessionOptions()
@@ -80,15 +81,25 @@ class OnnxPolicy:
         self.shape = tuple(d if isinstance(d, int) else None for d in inp.shape)
         self.size = math.prod(d or 1 for d in self.shape[1:])
         self.batch = self.shape[0] if self.shape and self.shape[0] else None
+        self.point_shape = tuple(d or 1 for d in self.shape[1:]) or (self.size,)
+        if num_actions is not None:
+            self._check_outputs(path, num_actions)
+
+    def _check_outputs(self, path: str | Path, num_actions: int) -> None:
+        rows = self.batch or 1
+        out = np.asarray(self.session.run(None, {self.input_name: np.zeros((rows, *self.point_shape), np.float32)})[0])
+        if out.size != rows * num_actions or not np.issubdtype(out.dtype, np.floating):
+            raise ConfigError(f"{path}: its first output is {out.dtype} of shape {out.shape} for a batch of {rows}, "
+                              f"expected one score per action, shape ({rows}, {num_actions}): export the action "
+                              "scores (logits), not the actions, e.g. with crop_verify.onnx_io.export_onnx")
 
     def logits(self, x: np.ndarray) -> np.ndarray:
         """Outputs ``(k, actions)`` for observations ``(k, n)`` (float32), one run per row if the batch is fixed."""
         x = np.ascontiguousarray(x, dtype=np.float32).reshape(len(x), -1)
         if x.shape[1] != self.size:
             raise ConfigError(f"the policy takes {self.size} inputs, the observation has {x.shape[1]}")
-        rest = tuple(d or 1 for d in self.shape[1:]) or (self.size,)
         rows = [x] if self.batch is None else [x[i:i + self.batch] for i in range(0, len(x), self.batch)]
-        out = [self.session.run(None, {self.input_name: r.reshape(len(r), *rest)})[0] for r in rows]
+        out = [self.session.run(None, {self.input_name: r.reshape(len(r), *self.point_shape)})[0] for r in rows]
         return np.concatenate(out).reshape(len(x), -1)
 
     def act(self, obs: np.ndarray) -> int:
@@ -263,10 +274,10 @@ def evaluate_policy(policy_path: str | Path, env_id: str, episodes: int = EPISOD
     the argmax summary at the top level, the sampled one under ``"sampled"``."""
     if episodes < 1 or samples < 1:
         raise ConfigError(f"episodes and samples must be positive, got {episodes} and {samples}")
-    policy = OnnxPolicy(policy_path)
     probe = create_env(env_id)
     space, num_actions = probe.observation_space, int(probe.action_space.n)
     probe.close()
+    policy = OnnxPolicy(policy_path, num_actions)
     seeds = list(range(seed, seed + episodes))
     summaries = {}
     for decision in DECISIONS:

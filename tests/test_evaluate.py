@@ -148,3 +148,21 @@ def test_any_network_onnxruntime_runs_is_evaluated(tmp_path):
     assert result["runtime"] == "onnxruntime" and result["episodes"] == 1 and 0 <= result["mean_violation_pct"] <= 100
     with pytest.raises(ConfigError, match="onnxruntime cannot run"):
         OnnxPolicy(tmp_path / "missing.onnx")
+
+
+def test_a_policy_exporting_actions_instead_of_scores_is_refused_in_one_line(tmp_path):
+    import onnx
+    from onnx import TensorProto, helper
+
+    from crop_verify.network import random_network
+    from crop_verify.onnx_io import network_to_onnx
+
+    model = network_to_onnx(random_network([23, 8, 6], seed=0))
+    model.graph.node.append(helper.make_node("ArgMax", ["logits"], ["action"], axis=1, keepdims=0))
+    del model.graph.output[:]
+    model.graph.output.append(helper.make_tensor_value_info("action", TensorProto.INT64, ["batch"]))
+    path = tmp_path / "argmax.onnx"
+    onnx.save(model, str(path))
+    with pytest.raises(ConfigError, match=r"argmax.onnx: its first output is int64 of shape \(1,\) for a batch of 1, "
+                                          r"expected one score per action, shape \(1, 6\): export the action scores"):
+        evaluate_policy(path, "crop_verify/FixedObstacles-v1", episodes=1)
