@@ -235,8 +235,32 @@ def _first_line(exc: Exception) -> str:
     return (str(exc).splitlines() or [type(exc).__name__])[0][:200]
 
 
+def _scores_before_argmax(model: onnx.ModelProto) -> onnx.ModelProto:
+    """The model cut to the scores its first output is the ArgMax of (through casts and reshapes), its other
+    outputs dropped; any other model unchanged.
+
+    An action export (stable-baselines3's recipe wraps ``policy(obs, deterministic=True)`` and exports the action,
+    the value and the log-probability) decides the argmax of those scores, which is what a property is stated
+    about; the critic's layers, which are no part of that chain, go with the other outputs.
+    """
+    graph = model.graph
+    producer = {out: node for node in graph.node for out in node.output}
+    node = producer.get(graph.output[0].name) if graph.output else None
+    while node is not None and node.op_type in ("Cast", "Identity", "Reshape", "Squeeze", "Unsqueeze", "Flatten"):
+        node = producer.get(node.input[0])
+    if node is None or node.op_type != "ArgMax" or _attrs(node).get("axis", 0) not in (1, -1):
+        return model
+    scores = node.input[0]
+    elem = next((v.type.tensor_type.elem_type for v in graph.value_info if v.name == scores),
+                graph.input[0].type.tensor_type.elem_type)
+    cut = _with_output(model, scores)  # a copy: the first output is the ArgMax's, not the scores
+    cut.graph.output[0].type.tensor_type.elem_type = elem
+    return cut
+
+
 def _extract(model: onnx.ModelProto) -> tuple[Network, str]:
     """The network and the name of the tensor holding its outputs (before any decision-preserving tail)."""
+    model = _scores_before_argmax(model)
     opset = _opset(model)
     if opset < MIN_OPSET:
         raise OnnxError(f"opset {opset} is older than {MIN_OPSET}, not supported")
@@ -635,7 +659,7 @@ def check_against_onnxruntime(path: str | Path, net: Network, lower: np.ndarray,
     ``MAX_UNBATCHED`` of those points. Returns the largest difference relative to the largest output magnitude
     (at least 1); raises ``OnnxError`` when it exceeds ``rtol`` (the network must not be verified then).
     """
-    model = _read_model(path)
+    model = _scores_before_argmax(_read_model(path))
     try:
         model = _with_output(model, _extract(model)[1])
     except OnnxError as exc:

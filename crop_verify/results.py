@@ -283,15 +283,12 @@ def wide_notes(doc: Mapping[str, Any], props: PropertySet) -> str:
         width = row["violation_upper_pct"] - row["violation_lower_pct"]
         if row["status"] == "exact" or row["stop"] == "tolerance" or width <= WIDE_PCT:
             continue
-        lower, upper = certified_cells(row["violation_lower_pct"], row["violation_upper_pct"], row["status"])
-        after = f"after {row['seconds']:.2f} s"
-        why = {"time": f"the time limit ended it {after} with {free[row['name']]} of {props.input_size} inputs free, "
-                       "where input splitting narrows the interval slowly",
-               "interrupt": f"interrupted {after}",
-               "exhausted": f"nothing left to split {after} (near-ties or the --max-boxes cap)"}
+        why = {"time": f"time limit; {free[row['name']]} of {props.input_size} inputs free, where input splitting "
+                       "narrows the interval slowly",
+               "exhausted": "nothing left to split: near-ties or the --max-boxes cap", "interrupt": "interrupted"}
         sampled, ci = _sampled_cells(row)
-        reason = why.get(row["stop"], f"stopped ({row['stop']}) {after}")
-        lines.append(f"{row['name']} [{lower}, {upper}] %: {reason}; sampled {sampled} % {ci}")
+        lines.append(f"{row['name']}: still wide after {row['seconds']:.2f} s ({why.get(row['stop'], row['stop'])}); "
+                     f"sampled {sampled} % {ci}")
     return "".join(line + "\n" for line in lines)
 
 

@@ -525,3 +525,61 @@ def test_sb3_probabilities_wrapper_exported_by_torch_loads(tmp_path):
     assert check_against_onnxruntime(path, net, -np.ones(23), np.ones(23), points=50) < 1e-4
     obs = np.random.default_rng(1).uniform(-1, 1, size=(100, 23)).astype(np.float32)
     assert np.array_equal(run_onnxruntime(onnx.load(str(path)), obs).argmax(1), net.forward(obs).argmax(1))
+
+
+def test_an_action_export_is_read_as_the_scores_before_its_argmax(tmp_path):
+    """stable-baselines3's export recipe in miniature: an actor and a critic side by side, the outputs the ArgMax of
+    the actor's softmax (cast and reshaped), the value and a log-probability; the actor's scores are verified."""
+    actor, critic = random_network([N_IN, 8, N_OUT], seed=1), random_network([N_IN, 6, 1], seed=2)
+    inits, nodes = [], []
+    for tag, net in (("a", actor), ("c", critic)):
+        inits += [_const(f"{tag}W{i}", w.T) for i, w in enumerate(net.weights)]
+        inits += [_const(f"{tag}b{i}", b) for i, b in enumerate(net.biases)]
+        nodes += [helper.make_node("Gemm", ["x", f"{tag}W0", f"{tag}b0"], [f"{tag}z"]),
+                  helper.make_node("Relu", [f"{tag}z"], [f"{tag}h"]),
+                  helper.make_node("Gemm", [f"{tag}h", f"{tag}W1", f"{tag}b1"], [f"{tag}y"])]
+    inits.append(_const("flat", [-1], np.int64))
+    nodes += [helper.make_node("Softmax", ["ay"], ["p"], axis=1), helper.make_node("Log", ["p"], ["logp"]),
+              helper.make_node("ArgMax", ["p"], ["i"], axis=1, keepdims=0),
+              helper.make_node("Cast", ["i"], ["i64"], to=TensorProto.INT64),
+              helper.make_node("Reshape", ["i64", "flat"], ["action"])]
+    outputs = [helper.make_tensor_value_info("action", TensorProto.INT64, None),
+               helper.make_tensor_value_info("cy", TensorProto.FLOAT, None),
+               helper.make_tensor_value_info("logp", TensorProto.FLOAT, None)]
+    graph = helper.make_graph(nodes, "sb3", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, N_IN])],
+                              outputs, inits)
+    path = tmp_path / "sb3_recipe.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
+    net = load_onnx(path)
+    x = _points()
+    np.testing.assert_allclose(net.forward(x), actor.forward(x), rtol=1e-5, atol=1e-5)
+    assert check_against_onnxruntime(path, net, -np.ones(N_IN), np.ones(N_IN), points=20) < 1e-4
+
+
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore")
+def test_sb3_export_recipe_is_verified_as_its_actor(tmp_path):
+    """The recipe of stable-baselines3's docs (``policy(obs, deterministic=True)``: actions, values, log-probs),
+    exported by torch's TorchScript exporter (its default exporter fails on SB3's Categorical in torch 2.13)."""
+    import gymnasium as gym
+
+    policy = _sb3_policy(gym.spaces.Discrete(6))
+
+    class OnnxableSB3Policy(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.policy = policy
+
+        def forward(self, observation):
+            return self.policy(observation, deterministic=True)
+
+    path = tmp_path / "sb3.onnx"
+    torch.onnx.export(OnnxableSB3Policy(), torch.randn(1, 23), str(path), opset_version=17, input_names=["input"],
+                      dynamo=False)
+    assert len(onnx.load(str(path)).graph.output) == 3
+    net = load_onnx(path)
+    assert net.activations == ("tanh", "tanh") and net.output_size == 6
+    assert check_against_onnxruntime(path, net, -np.ones(23), np.ones(23), points=50) < 1e-4
+    obs = np.random.default_rng(0).uniform(-1, 1, size=(100, 23)).astype(np.float32)
+    actions = np.array([run_onnxruntime(onnx.load(str(path)), o[None])[0, 0] for o in obs[:10]])
+    assert np.array_equal(actions, net.forward(obs[:10]).argmax(1))

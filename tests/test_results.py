@@ -169,7 +169,7 @@ def test_a_wide_interval_gets_one_line_saying_why_with_the_sampled_estimate(tmp_
                  Estimate(0, 10_000, 0.0, (0.0, 0.038))]
     doc = results_document(model, "props.json", props, verified, estimates)
     assert wide_notes(doc, props) == (
-        "P_wide [0.0224, 100.0000] %: the time limit ended it after 5.07 s with 2 of 3 inputs free, where input "
-        "splitting narrows the interval slowly; sampled 57.45 % [56.47, 58.42]\n")
+        "P_wide: still wide after 5.07 s (time limit; 2 of 3 inputs free, where input splitting narrows the interval "
+        "slowly); sampled 57.45 % [56.47, 58.42]\n")
     stopped = {**doc, "results": [{**doc["results"][0], "stop": "exhausted"}]}
-    assert wide_notes(stopped, props).startswith("P_wide [0.0224, 100.0000] %: nothing left to split after 5.07 s")
+    assert wide_notes(stopped, props).startswith("P_wide: still wide after 5.07 s (nothing left to split: near-ties")
