@@ -282,14 +282,17 @@ def train(env: str, method: str, steps: int, seed: int, out: Path, resume: bool,
 @click.option("--samples", type=click.IntRange(min=1), default=10_000, show_default=True,
               help="Uniform points per property box.")
 @click.option("--json", "json_path", metavar="PATH", help="Write the evaluation here ('-': stdout only).")
-@click.option("--gif", "gif_path", type=click.Path(dir_okay=False, path_type=Path), help="Record one episode.")
+@click.option("--gif", "gif_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Record the first episode (seed --seed) as a GIF.")
+@click.option("--gif-failed", "failed_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Record the first argmax episode the policy fails or is pinned in as a GIF (none: not written).")
 def evaluate(policy: Path, env: str, episodes: int, seed: int, props_path: Path | None, samples: int,
-             json_path: str | None, gif_path: Path | None) -> None:
+             json_path: str | None, gif_path: Path | None, failed_path: Path | None) -> None:
     """Episodes of the ONNX POLICY (argmax action): successes, mean cost, mean violation (docs/training.md)."""
-    from crop_verify.evaluate import evaluate_policy, format_evaluation, record_policy_gif
+    from crop_verify.evaluate import evaluate_policy, failed_seed, format_evaluation, record_policy_gif
 
     _check_kinds(policy, props_path)
-    result = evaluate_policy(policy, env, episodes, seed, props_path, samples)
+    result = evaluate_policy(policy, env, episodes, seed, props_path, samples, progress=True)
     if json_path == "-":
         click.echo(json.dumps(result, indent=1))
     else:
@@ -297,7 +300,13 @@ def evaluate(policy: Path, env: str, episodes: int, seed: int, props_path: Path 
             atomic_write_json(json_path, result)
         click.echo(format_evaluation(result), nl=False)
     if gif_path is not None:
-        record_policy_gif(policy, env, gif_path, seed)
+        record_policy_gif(policy, env, gif_path, seed, progress=True)
+    if failed_path is not None:
+        failed = failed_seed(result)
+        if failed is None:
+            click.echo(f"{failed_path}: not written: every episode succeeded unpinned", err=True)
+        else:
+            record_policy_gif(policy, env, failed_path, failed, progress=True)
 
 
 @cli.command()

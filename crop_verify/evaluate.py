@@ -43,6 +43,7 @@ from crop_verify.crop import CropCollector, CropRule
 from crop_verify.envs import create_env
 from crop_verify.errors import ConfigError
 from crop_verify.estimate import property_tensors, to_estimates, violation_counts, wilson_interval
+from crop_verify.progress import Progress
 from crop_verify.properties import PropertySet, load_properties
 from crop_verify.registry import DOCUMENT_VERSION, EVALUATION_FORMAT
 from crop_verify.rl.penalties import CropViolation
@@ -145,7 +146,8 @@ def pinned(positions: np.ndarray, steps: int = PINNED_STEPS, radius: float = PIN
 @dataclass(frozen=True)
 class Episode:
     """One evaluation episode: the observation before each step, the action and its probability, the step's reward
-    and cost, the robot's positions (start and after each step; empty for an env without ``position``)."""
+    and cost, the robot's positions (start and after each step; empty for an env without ``position``) and, when
+    asked for, the rendered frames (start and after each step)."""
 
     seed: int
     success: bool
@@ -155,6 +157,7 @@ class Episode:
     rewards: np.ndarray
     costs: np.ndarray
     positions: np.ndarray
+    frames: tuple[np.ndarray, ...] = ()
 
 
 def _softmax(logits: np.ndarray) -> np.ndarray:
@@ -163,18 +166,21 @@ def _softmax(logits: np.ndarray) -> np.ndarray:
 
 
 def run_episodes(policy: Callable[[np.ndarray], np.ndarray], env_id: str, seeds: Sequence[int],
-                 decision: str = "argmax", rng: np.random.Generator | None = None) -> list[Episode]:
+                 decision: str = "argmax", rng: np.random.Generator | None = None, *, max_steps: int | None = None,
+                 frames: bool = False, on_done: Callable[[], None] | None = None) -> list[Episode]:
     """One episode per reset seed, all side by side: ``policy`` maps the observations ``(k, n)`` of the running
     episodes to their outputs ``(k, actions)`` once per step; the action is their argmax, or with ``decision="sample"``
-    a draw from their softmax (``rng``)."""
+    a draw from their softmax (``rng``). ``max_steps`` cuts episodes short, ``frames`` renders every step (GIFs),
+    ``on_done`` is called as each episode ends (progress)."""
     if decision not in DECISIONS:
         raise ConfigError(f"decision must be one of {', '.join(DECISIONS)}, got {decision!r}")
     rng = rng if rng is not None else np.random.default_rng(0)
-    envs = [create_env(env_id) for _ in seeds]
+    envs = [create_env(env_id, render_mode="rgb_array" if frames else None) for _ in seeds]
     try:
         obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(envs, seeds)]).astype(np.float32)
         logs: list[dict[str, list]] = [{k: [] for k in ("states", "actions", "probabilities", "rewards", "costs")}
                                        for _ in envs]
+        rendered: list[list[np.ndarray]] = [[env.render()] if frames else [] for env in envs]
         positions = [[_position(env)] for env in envs]
         success = [False] * len(envs)
         active = list(range(len(envs)))
@@ -197,17 +203,21 @@ def run_episodes(policy: Callable[[np.ndarray], np.ndarray], env_id: str, seeds:
                 log["rewards"].append(float(reward))
                 log["costs"].append(float(info.get("cost", 0.0)))
                 positions[i].append(_position(envs[i]))
+                if frames:
+                    rendered[i].append(envs[i].render())
                 success[i] = bool(info.get("success", False))
-                if not (terminated or truncated):
+                if not (terminated or truncated or len(log["actions"]) == max_steps):
                     still.append(i)
+                elif on_done is not None:
+                    on_done()
             active = still
     finally:
         for env in envs:
             env.close()
     return [Episode(int(s), ok, np.array(log["states"], dtype=np.float32), np.array(log["actions"], dtype=np.int64),
                     np.array(log["probabilities"]), np.array(log["rewards"]), np.array(log["costs"]),
-                    np.array([p for p in pos if p is not None]).reshape(-1, 2))
-            for s, ok, log, pos in zip(seeds, success, logs, positions)]
+                    np.array([p for p in pos if p is not None]).reshape(-1, 2), tuple(images))
+            for s, ok, log, pos, images in zip(seeds, success, logs, positions, rendered)]
 
 
 def _position(env: Any) -> tuple[float, float] | None:
@@ -268,10 +278,12 @@ def summarise(episodes: Sequence[Episode], violations: Sequence[np.ndarray], dec
 
 
 def evaluate_policy(policy_path: str | Path, env_id: str, episodes: int = EPISODES, seed: int = 0,
-                    properties: str | Path | PropertySet | None = None, samples: int = 10_000) -> dict[str, Any]:
+                    properties: str | Path | PropertySet | None = None, samples: int = 10_000,
+                    progress: bool = False) -> dict[str, Any]:
     """Run ``episodes`` episodes (reset seeds ``seed``, ``seed + 1``, ...) with the argmax action and again with
     sampled actions; return a JSON-able summary, the versioned evaluation document (``registry.EVALUATION_FORMAT``):
-    the argmax summary at the top level, the sampled one under ``"sampled"``."""
+    the argmax summary at the top level, the sampled one under ``"sampled"``. ``progress`` counts the ``2 * episodes``
+    episodes on stderr as they end."""
     if episodes < 1 or samples < 1:
         raise ConfigError(f"episodes and samples must be positive, got {episodes} and {samples}")
     probe = create_env(env_id)
@@ -280,10 +292,12 @@ def evaluate_policy(policy_path: str | Path, env_id: str, episodes: int = EPISOD
     policy = OnnxPolicy(policy_path, num_actions)
     seeds = list(range(seed, seed + episodes))
     summaries = {}
-    for decision in DECISIONS:
-        runs = run_episodes(policy.logits, env_id, seeds, decision, np.random.default_rng(seed))
-        shares = crop_violations(policy, runs, space.low, space.high, num_actions, samples, seed)
-        summaries[decision] = summarise(runs, shares, decision)
+    with Progress(len(DECISIONS) * episodes, "evaluate", "episodes", enabled=progress) as bar:
+        for decision in DECISIONS:
+            bar.set_postfix({"actions": decision})
+            runs = run_episodes(policy.logits, env_id, seeds, decision, np.random.default_rng(seed), on_done=bar.update)
+            shares = crop_violations(policy, runs, space.low, space.high, num_actions, samples, seed)
+            summaries[decision] = summarise(runs, shares, decision)
     out: dict[str, Any] = {
         "format": EVALUATION_FORMAT, "version": DOCUMENT_VERSION, "policy": str(policy_path), "env": env_id,
         "episodes": episodes, "seed": seed, "samples": samples, "runtime": "onnxruntime",
@@ -305,17 +319,49 @@ def evaluate_policy(policy_path: str | Path, env_id: str, episodes: int = EPISOD
 
 
 def record_policy_gif(policy_path: str | Path, env_id: str, path: str | Path, seed: int = 0,
-                      max_steps: int | None = None) -> int:
-    """One episode (at most ``max_steps``, default the time limit) of the policy's argmax action as a GIF, with the
-    environments' ``record_gif``; returns its steps."""
-    from crop_verify.envs import record_gif
+                      max_steps: int | None = None, progress: bool = False) -> Episode:
+    """One argmax episode (reset seed ``seed``, at most ``max_steps`` steps) of the policy as a GIF, its frames
+    annotated by ``annotated_frames``; returns the episode. ``progress`` reports the drive, then the frames written,
+    on stderr."""
+    from crop_verify.envs.render import write_gif
 
-    policy = OnnxPolicy(policy_path)
-    env = create_env(env_id, render_mode="rgb_array")
-    try:
-        return record_gif(env, policy.act, path, max_steps=max_steps or env.spec.max_episode_steps or 1000, seed=seed)
-    finally:
-        env.close()
+    probe = create_env(env_id)
+    num_actions, fps = int(probe.action_space.n), probe.metadata.get("render_fps", 10)
+    probe.close()
+    policy = OnnxPolicy(policy_path, num_actions)
+    with Progress(1, "gif", "episode", enabled=progress) as bar:
+        [episode] = run_episodes(policy.logits, env_id, [seed], max_steps=max_steps, frames=True, on_done=bar.update)
+    frames, captions = annotated_frames(episode)
+    with Progress(len(frames), f"gif {path}", "frames", enabled=progress) as bar:
+        write_gif(frames, path, fps, captions, bar.update)
+    return episode
+
+
+def failed_seed(result: dict[str, Any]) -> int | None:
+    """The reset seed of the first argmax episode of ``evaluate_policy``'s ``result`` that failed or was pinned, or
+    None when every one succeeded unpinned (a GIF of it shows how the policy fails)."""
+    per = result["per_episode"]
+    return next((s for s, ok, stuck in zip(per["seed"], per["success"], per["pinned"]) if stuck or not ok), None)
+
+
+def annotated_frames(episode: Episode) -> tuple[list[np.ndarray], list[str]]:
+    """The episode's frames, the robot ringed in red while in contact, and a caption for each: the step, the action
+    taken and its probability, the running cost, "contact", and "pinned" once the robot has stayed within
+    ``PINNED_RADIUS`` for ``PINNED_STEPS`` steps: a pinned fixed point reads at a glance."""
+    from crop_verify.envs.navigation import ACTION_NAMES, ROBOT_RADIUS
+    from crop_verify.envs.render import mark_contact
+
+    steps = len(episode.actions)
+    frames, captions = [episode.frames[0]], [f"step 0/{steps}  cost 0"]
+    for t, (a, p, cost) in enumerate(zip(episode.actions, episode.probabilities, np.cumsum(episode.costs)), start=1):
+        contact = episode.costs[t - 1] > 0
+        stuck = t >= PINNED_STEPS and pinned(episode.positions[t - PINNED_STEPS:t + 1])
+        frames.append(mark_contact(episode.frames[t], episode.positions[t], ROBOT_RADIUS) if contact
+                      else episode.frames[t])
+        name = ACTION_NAMES[a] if a < len(ACTION_NAMES) else str(a)
+        captions.append(f"step {t}/{steps}  {name} (p {p:.2f})  cost {cost:g}" + ("  contact" if contact else "")
+                        + ("  pinned" if stuck else ""))
+    return frames, captions
 
 
 def format_evaluation(result: dict[str, Any]) -> str:

@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The shipped results from a finished -v1 protocol run (experiments/paper.toml): seed 0's policy of every method and
 # env into models/, ppo_crop's last 20 episodes of collected properties into the package's crop_{fixed,dynamic}.json,
-# a GIF of each of these policies driving the evaluation layout's first episode (the same start and goal for all),
+# a GIF of each of these policies driving the evaluation layout's first episode (the same start and goal for all) and
+# one of the first of its ten episodes it fails or is pinned in (<method>_<env>_failed.gif, when one fails),
 # and reports/paper/ (with the coefficient sweep). Run from the repository root:
 #
 #   experiments/ship.sh runs/paper runs/pilot_v1/sweep runs/ppo_v1
@@ -32,8 +33,8 @@ done
 
 for env in fixed dynamic; do
     for m in ppo $methods; do
-        crop-verify evaluate "models/${m}_${env}.onnx" --env "$evaluation" --episodes 1 --seed "$seed" \
-            --gif "reports/paper/${m}_${env}.gif" > /dev/null
+        crop-verify evaluate "models/${m}_${env}.onnx" --env "$evaluation" --episodes 10 --seed "$seed" \
+            --gif "reports/paper/${m}_${env}.gif" --gif-failed "reports/paper/${m}_${env}_failed.gif" > /dev/null
     done
 done
 

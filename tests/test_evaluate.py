@@ -68,9 +68,42 @@ def test_bad_arguments(tmp_path):
 
 
 @pytest.mark.slow
-def test_gif(tmp_path):
-    steps = record_policy_gif(constant_policy(tmp_path / "p.onnx", 3), FIXED, tmp_path / "ep.gif", seed=0, max_steps=4)
-    assert steps == 4 and (tmp_path / "ep.gif").stat().st_size > 0
+def test_gif_rings_the_robot_in_contact_and_captions_every_frame(tmp_path):
+    from PIL import Image
+
+    from crop_verify.envs.render import _CONTACT, CAPTION_PIXELS
+
+    path = tmp_path / "ep.gif"  # driving forward from seed 4's start touches a box at step 11
+    episode = record_policy_gif(constant_policy(tmp_path / "fwd.onnx", 0), "crop_verify/FixedObstacles-v1", path,
+                                seed=4, max_steps=20)
+    assert len(episode.actions) == 20 and 0 < (episode.costs > 0).sum() < 20
+    with Image.open(path) as gif:
+        assert gif.n_frames == 21 and gif.size == (600, 600 + CAPTION_PIXELS)
+        ringed = []
+        for k in range(gif.n_frames):
+            gif.seek(k)
+            ringed.append(bool((np.asarray(gif.convert("RGB"))[:600] == _CONTACT).all(-1).any()))
+    assert ringed == [False] + [bool(c > 0) for c in episode.costs]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ep.gif", "fwd.onnx"]  # written atomically
+
+
+def test_gif_captions_say_step_action_probability_running_cost_contact_and_pinned():
+    from crop_verify.evaluate import Episode, annotated_frames
+
+    steps = 32
+    frame = np.zeros((600, 600, 3), np.uint8)
+    costs = np.zeros(steps)
+    costs[[3, 4]] = 1.0
+    episode = Episode(0, False, np.zeros((steps, 23), np.float32), np.full(steps, 5), np.full(steps, 0.875),
+                      np.zeros(steps), costs, np.full((steps + 1, 2), 3.0), (frame,) * (steps + 1))
+    frames, captions = annotated_frames(episode)
+    assert len(frames) == len(captions) == steps + 1
+    assert captions[0] == "step 0/32  cost 0"
+    assert captions[1] == "step 1/32  stop (p 0.88)  cost 0"
+    assert captions[4] == "step 4/32  stop (p 0.88)  cost 1  contact"
+    assert captions[5] == "step 5/32  stop (p 0.88)  cost 2  contact"
+    assert captions[29].endswith("cost 2") and captions[30].endswith("cost 2  pinned")  # still for 30 steps
+    assert frames[4].any() and not frames[6].any()  # the contact ring drawn only in contact
 
 
 def test_contact_runs_count_onsets_and_the_longest_run():

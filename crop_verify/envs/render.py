@@ -1,9 +1,10 @@
-"""Drawing the navigation arena as an RGB image (plain numpy), and writing an episode of a policy to a GIF."""
+"""Drawing the navigation arena as an RGB image (plain numpy), marking contact, and writing frames to a GIF
+(Pillow) with a caption strip under each frame."""
 
 from __future__ import annotations
 
-import tempfile
-from collections.abc import Callable
+import io
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -26,10 +27,16 @@ _GOAL = (60, 170, 80)
 _ROBOT = (40, 90, 200)
 _HEADING = (255, 255, 255)
 _BORDER = (30, 30, 30)
+_CONTACT = (220, 30, 30)
+_CAPTION = (255, 255, 255)
+_PALETTE = (_BACKGROUND, _BOX, _CYLINDER, _RAY, _GOAL, _ROBOT, _HEADING, _BORDER, _CONTACT, _CAPTION)
+"""Every colour a frame is drawn with: a GIF frame is mapped onto them (no per-frame palette search)."""
+CAPTION_PIXELS = 18
+"""Height of the caption strip under a frame: one line of Pillow's default font."""
 
 
-def _disc(img: np.ndarray, cx: float, cy: float, r: float, color: tuple[int, int, int]) -> None:
-    """Fill a disc of centre ``(cx, cy)`` and radius ``r`` (metres)."""
+def _disc(img: np.ndarray, cx: float, cy: float, r: float, color: tuple[int, int, int], inner: float = 0.0) -> None:
+    """Fill a disc of centre ``(cx, cy)`` and radius ``r`` (metres), or the ring outside radius ``inner``."""
     k, h = PIXELS_PER_METRE, img.shape[0]
     col, row, rp = cx * k, h - cy * k, r * k
     r0, r1 = max(int(row - rp), 0), min(int(row + rp) + 2, img.shape[0])
@@ -37,8 +44,8 @@ def _disc(img: np.ndarray, cx: float, cy: float, r: float, color: tuple[int, int
     if r0 >= r1 or c0 >= c1:
         return
     rr, cc = np.mgrid[r0:r1, c0:c1]
-    mask = (rr + 0.5 - row) ** 2 + (cc + 0.5 - col) ** 2 <= rp * rp
-    img[r0:r1, c0:c1][mask] = color
+    d2 = (rr + 0.5 - row) ** 2 + (cc + 0.5 - col) ** 2
+    img[r0:r1, c0:c1][(d2 <= rp * rp) & (d2 > (inner * k) ** 2)] = color
 
 
 def _segment(img: np.ndarray, p: tuple[float, float], q: tuple[float, float], color: tuple[int, int, int]) -> None:
@@ -83,6 +90,37 @@ def draw_frame(
     return img
 
 
+def mark_contact(frame: np.ndarray, robot_xy: tuple[float, float], robot_radius: float) -> np.ndarray:
+    """A copy of ``frame`` with a red ring around the robot, drawn for a step in contact."""
+    marked = frame.copy()
+    _disc(marked, robot_xy[0], robot_xy[1], robot_radius + 0.05, _CONTACT, inner=robot_radius + 0.01)
+    return marked
+
+
+def write_gif(frames: Sequence[np.ndarray], path: str | Path, fps: float, captions: Sequence[str] | None = None,
+              on_frame: Callable[[], None] | None = None) -> None:
+    """Write ``frames`` (H, W, 3) uint8 to the GIF ``path`` atomically at ``fps``, each with its caption (one line) in
+    a strip under it; ``on_frame`` is called after each frame is converted (progress)."""
+    from PIL import Image, ImageDraw
+
+    palette = Image.new("P", (1, 1))
+    palette.putpalette([c for colour in _PALETTE for c in colour])
+    images = []
+    for k, frame in enumerate(frames):
+        image = Image.fromarray(np.ascontiguousarray(frame, dtype=np.uint8))
+        if captions is not None:
+            framed = Image.new("RGB", (image.width, image.height + CAPTION_PIXELS), _BORDER)
+            framed.paste(image)
+            ImageDraw.Draw(framed).text((4, image.height + 3), captions[k], fill=_CAPTION)
+            image = framed
+        images.append(image.quantize(palette=palette, dither=Image.Dither.NONE))
+        if on_frame is not None:
+            on_frame()
+    data = io.BytesIO()
+    images[0].save(data, format="GIF", save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0)
+    atomic_write_bytes(path, data.getvalue())
+
+
 def record_gif(
     env: gym.Env,
     policy: Callable[[np.ndarray], int],
@@ -92,9 +130,6 @@ def record_gif(
 ) -> int:
     """Run one episode of ``policy`` (observation -> action) in ``env`` (made with ``render_mode="rgb_array"``) and
     write it to the GIF ``path`` atomically, at the env's ``render_fps``. Returns the number of steps taken."""
-    from matplotlib.animation import PillowWriter
-    from matplotlib.figure import Figure
-
     if env.render_mode != "rgb_array":
         raise ValueError("record_gif needs an env made with render_mode='rgb_array'")
     obs, _ = env.reset(seed=seed)
@@ -106,17 +141,5 @@ def record_gif(
         steps += 1
         if terminated or truncated:
             break
-    h, w = frames[0].shape[:2]
-    fig = Figure(figsize=(w / 100, h / 100), dpi=100)
-    ax = fig.add_axes((0, 0, 1, 1))
-    ax.set_axis_off()
-    image = ax.imshow(frames[0])
-    writer = PillowWriter(fps=env.metadata.get("render_fps", 10))
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp_path = Path(tmp) / "episode.gif"
-        with writer.saving(fig, str(tmp_path), dpi=100):
-            for frame in frames:
-                image.set_data(frame)
-                writer.grab_frame()
-        atomic_write_bytes(path, tmp_path.read_bytes())
+    write_gif(frames, path, env.metadata.get("render_fps", 10))
     return steps
