@@ -500,18 +500,20 @@ class _Runner:
     """
 
     def __init__(self, config: ExperimentConfig, experiment_file: Path, train_command: Sequence[str],
-                 post_command: Sequence[str], threads_per_job: int, on_steps: Callable[[Run, int], None],
-                 cwd: str | None = None):
+                 post_command: Sequence[str], threads_per_job: int, on_steps: Callable[[Run | None, int], None],
+                 cwd: str | None = None, on_phase: Callable[[Run, str, float | None], None] | None = None):
         self.config, self.experiment_file, self.cwd = config, experiment_file, cwd
         self.train_command, self.post_command = list(train_command), list(post_command)
         self.env = {**os.environ}
         for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             self.env.setdefault(var, str(threads_per_job))
         self.on_steps = on_steps
+        self.on_phase = on_phase or (lambda run, step, seconds: None)  # a step starts (None) and ends (its seconds)
         self.stop = threading.Event()
         self.cost_limits: dict[str, float] = {}
 
     def _call(self, command: list[str], log: Path, run: Run | None = None) -> int:
+        """Run ``command``, its output into ``log``; ``run`` (training) reports its env steps as they grow."""
         log.parent.mkdir(parents=True, exist_ok=True)
         with log.open("a", encoding="utf-8") as out:
             out.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%S')} $ {subprocess.list2cmdline(command)}\n")
@@ -529,6 +531,8 @@ class _Runner:
                         return proc.wait()
                     if run is not None:
                         self.on_steps(run, _last_env_steps(run.dir / METRICS_FILE))
+                    else:
+                        self.on_steps(None, 0)  # nothing to count: the progress line is still due
             out.write(f"# exit status {rc}\n")
         return rc
 
@@ -542,7 +546,9 @@ class _Runner:
             began = time.monotonic()
             if run.method == CONSTRAINED_METHOD and run.env not in {**self.config.cost_limits, **self.cost_limits}:
                 return Outcome(run, "failed", "train", "no cost limit: no penalty-based run of this env finished")
+            self.on_phase(run, "train", None)
             rc = self._call(self.train_command + train_args(self.config, run, resume, self.cost_limits), staged, run)
+            self.on_phase(run, "train", time.monotonic() - began)
             _add_seconds(run, "train", time.monotonic() - began)
             log = _keep_log(staged, run.dir / TRAIN_LOG)
             if self.stop.is_set():
@@ -561,7 +567,9 @@ class _Runner:
                 with log.open("a", encoding="utf-8") as out:
                     out.write(f"# {file} was unreadable; moved to {file}.corrupt and redone\n")
             began = time.monotonic()
+            self.on_phase(run, step, None)
             rc = self._call(self.post_command + [step, str(run.dir), str(self.experiment_file)], log)
+            self.on_phase(run, step, time.monotonic() - began)
             _add_seconds(run, step, time.monotonic() - began)
             if self.stop.is_set():
                 return Outcome(run, "failed", step, "interrupted", time.monotonic() - start)
@@ -624,14 +632,32 @@ def _run_all(config: ExperimentConfig, runs: list[Run], runs_dir: Path, experime
     local = backend == "local"
     threads = max(1, (os.cpu_count() or 1) // jobs) if local and jobs else 1
 
-    def on_steps(run: Run, steps: int) -> None:
+    running: dict[str, int] = {}  # runs in each step (train, verify, evaluate) now
+
+    def on_steps(run: Run | None, steps: int) -> None:
         with lock:
+            if run is None:
+                bar.update(0)
+                return
             steps = min(config.steps, max(steps, done_steps.get(run, 0)))
             bar.update(steps - done_steps.get(run, 0))
             done_steps[run] = steps
 
+    def show() -> None:
+        now = " ".join(f"{step}:{n}" for step, n in running.items() if n)
+        bar.set_postfix({**counts, **({"now": now} if now else {})})
+
+    def on_phase(run: Run, step: str, seconds: float | None) -> None:
+        """The steps running now beside the counts, and a line as a post-training step ends: the bar counts
+        training steps only."""
+        with lock:
+            running[step] = running.get(step, 0) + (1 if seconds is None else -1)
+            show()
+            if seconds is not None and step != "train" and progress:
+                bar.write(f"{run.label}: {step} done in {seconds:.0f} s")
+
     runner = _Runner(config, experiment_file, train_command or TRAIN_COMMAND, post_command or POST_COMMAND,
-                     threads, on_steps)
+                     threads, on_steps, on_phase=on_phase)
 
     def executor() -> Callable[[Run], Outcome]:
         if local:
@@ -647,7 +673,7 @@ def _run_all(config: ExperimentConfig, runs: list[Run], runs_dir: Path, experime
         on_steps(outcome.run, config.steps)
         with lock:
             counts[outcome.status] += 1
-            bar.set_postfix(counts)
+            show()
             if progress and outcome.status == "failed":
                 bar.write(f"failed: {outcome.run.label} ({outcome.stage}): {outcome.message}")
         return outcome

@@ -508,6 +508,8 @@ def test_progress_in_a_log_is_plain_lines(tmp_path, fakes, capsys):
     err = capsys.readouterr().err
     assert "\r" not in err
     assert err.splitlines()[-1].startswith("t: 400/400 step (100 %), ") and "complete=4" in err.splitlines()[-1]
+    for run in plan_runs(_config(), tmp_path / "runs"):  # verification and evaluation report as they end
+        assert f"{run.label}: verify done in " in err and f"{run.label}: evaluate done in " in err
 
 
 def test_a_corrupt_experiment_record_is_one_line(tmp_path, fakes):
