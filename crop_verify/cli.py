@@ -26,7 +26,7 @@ from crop_verify.io import atomic_write_json, atomic_write_text
 from crop_verify.properties import PropertySet, load_property_file
 from crop_verify.registry import BOUNDS, BRANCHINGS, DEFAULT_BOUNDS, DEFAULT_BRANCHING, METHODS, POLICY_FILE
 from crop_verify.rl.config import TrainConfig, config_from_options, option_kinds
-from crop_verify.shipped import is_bare_name, property_set_path, property_sets
+from crop_verify.shipped import example_path, examples, is_bare_name, property_set_path, property_sets
 
 if TYPE_CHECKING:
     import numpy as np
@@ -365,6 +365,22 @@ def properties_path(name: str | None) -> None:
             click.echo(f"{shipped}\t{property_set_path(shipped)}")
     else:
         click.echo(str(property_set_path(name, click.BadParameter)))
+
+
+@cli.group("examples")
+def examples_group() -> None:
+    """Small example files shipped in the package (VNN-LIB), for first tries without other files."""
+
+
+@examples_group.command("path")
+@click.argument("name", required=False)
+def examples_path(name: str | None) -> None:
+    """Print the file of the shipped example NAME (e.g. P_back.vnnlib); without NAME, list them with their files."""
+    if name is None:
+        for shipped in examples():
+            click.echo(f"{shipped}\t{example_path(shipped)}")
+    else:
+        click.echo(str(example_path(name, click.BadParameter)))
 
 
 @properties.command("export")

@@ -1,8 +1,9 @@
-"""The property sets shipped inside the package, named by bare names such as ``hardcoded``.
+"""The property sets shipped inside the package, named by bare names such as ``hardcoded``, and the example files.
 
 The JSON files live in ``crop_verify/data/properties/`` (package data, so a wheel carries them); the checkout's
 ``properties/`` only links to them. Every default that names a property set uses a bare name, so it resolves from
-the installed package whatever the working directory.
+the installed package whatever the working directory. ``crop_verify/data/examples/`` holds small files in other
+formats for first tries (VNN-LIB: two of ``hardcoded``'s properties as ``crop-verify properties export`` writes them).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from pathlib import Path
 from crop_verify.errors import InputError
 
 PROPERTIES_DIR = Path(__file__).parent / "data" / "properties"
+EXAMPLES_DIR = Path(__file__).parent / "data" / "examples"
 
 
 def property_sets() -> tuple[str, ...]:
@@ -44,3 +46,16 @@ def resolve_properties(ref: str | Path, error: type[Exception] = InputError) -> 
     if not (PROPERTIES_DIR / f"{ref}.json").is_file():
         raise error(f"{ref}: no such file, and not a shipped property set (shipped: {', '.join(property_sets())})")
     return PROPERTIES_DIR / f"{ref}.json"
+
+
+def examples() -> tuple[str, ...]:
+    """The file names of the shipped examples, sorted."""
+    return tuple(sorted(p.name for p in EXAMPLES_DIR.iterdir() if p.is_file()))
+
+
+def example_path(name: str, error: type[Exception] = InputError) -> Path:
+    """The file of the shipped example ``name`` (e.g. ``P_back.vnnlib``); an unknown name raises ``error`` listing
+    them."""
+    if name not in examples():
+        raise error(f"{name!r} is not a shipped example (shipped: {', '.join(examples())})")
+    return EXAMPLES_DIR / name

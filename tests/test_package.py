@@ -16,7 +16,14 @@ from crop_verify.cli import cli
 from crop_verify.experiment import EvaluationOptions, VerificationOptions, load_config
 from crop_verify.properties import PropertyError, load_properties
 from crop_verify.rl.config import TrainConfig
-from crop_verify.shipped import PROPERTIES_DIR, property_set_path, property_sets, resolve_properties
+from crop_verify.shipped import (
+    EXAMPLES_DIR,
+    PROPERTIES_DIR,
+    examples,
+    property_set_path,
+    property_sets,
+    resolve_properties,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = ("contact", "crop_dynamic", "crop_fixed", "hardcoded")  # at least these
@@ -65,6 +72,21 @@ def test_properties_path_command():
     assert result.exit_code == 0 and result.output.strip() == str(PROPERTIES_DIR / "hardcoded.json")
     listing = runner.invoke(cli, ["properties", "path"])
     assert [line.split("\t")[0] for line in listing.output.splitlines()] == list(property_sets())
+
+
+def test_shipped_examples_are_hardcoded_properties_as_exported_and_have_a_path_command(tmp_path):
+    from crop_verify.export import export_properties
+
+    assert examples() == ("P_back.vnnlib", "P_forward.vnnlib") and EXAMPLES_DIR.is_relative_to(REPO / "crop_verify")
+    export_properties("hardcoded", "vnnlib", tmp_path)
+    for name in examples():  # what `crop-verify properties export hardcoded --format vnnlib` writes, so no drift
+        assert (EXAMPLES_DIR / name).read_text() == (tmp_path / name).read_text()
+    runner = CliRunner()
+    result = runner.invoke(cli, ["examples", "path", "P_back.vnnlib"])
+    assert result.exit_code == 0 and result.output.strip() == str(EXAMPLES_DIR / "P_back.vnnlib")
+    listing = runner.invoke(cli, ["examples", "path"]).output.splitlines()
+    assert [line.split("\t")[0] for line in listing] == list(examples())
+    assert "not a shipped example" in runner.invoke(cli, ["examples", "path", "nope"]).output
 
 
 def test_properties_path_unknown_name_is_one_line(capfd):
@@ -152,6 +174,7 @@ def test_wheel_carries_the_data_and_works_outside_the_checkout(tmp_path):
     (wheel,) = wheels.glob("crop_verify-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     assert {f"crop_verify/data/properties/{n}.json" for n in property_sets()} <= set(names)
+    assert {f"crop_verify/data/examples/{n}" for n in examples()} <= set(names)
     assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names)
     subprocess.run([*pip, "install", "--no-deps", "--target", str(target), str(wheel)], check=True, timeout=300)
     env = {**os.environ, "PYTHONPATH": str(target)}
