@@ -1,11 +1,11 @@
 """Evaluation of an ONNX policy: episodes with the argmax action (the headline, as the paper evaluates deterministic
 policies) and with sampled actions, side by side: successes, contacts, pinned episodes and the violation (Table II).
 
-The policy runs in onnxruntime, so any network it can run is accepted (Tanh hidden layers, a Softmax head, ...):
-episodes need no verification. Episode ``k`` is reset with seed ``seed + k``, so every policy evaluated with the
-same ``seed`` meets the same starts, goals and obstacle motions; the episodes run side by side, one policy call per
-step for all of them (``run_episodes``). Sampled actions are drawn from the softmax of the outputs with a generator
-seeded by ``seed``.
+The policy runs in onnxruntime, so any network it can run whose first output is one score per action is accepted
+(Tanh hidden layers, a Softmax head, ...): episodes need no verification. Episode ``k`` is reset with seed
+``seed + k``, so every policy evaluated with the same ``seed`` meets the same starts, goals and obstacle motions;
+the episodes run side by side, one policy call per step for all of them (``run_episodes``). Sampled actions are
+drawn from the softmax of the outputs with a generator seeded by ``seed``.
 
 Per episode: success, return, steps; **collisions**, the contact onsets (a step in contact after one without, or the
 first step); **contact steps**, the steps in contact (the env's cost); the longest run of consecutive contact steps;

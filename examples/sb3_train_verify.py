@@ -7,9 +7,9 @@ Needs stable-baselines3 (``pip install -e ".[bench]"``). docs/stable-baselines3.
 run writes ``OUT/policy.onnx`` (the actor's logits), ``OUT/results.json`` (a ``crop-verify/results`` document,
 as ``crop-verify verify --json`` writes it) and ``OUT/evaluation.json`` (as ``crop-verify evaluate --json``).
 
-SB3's default ``MlpPolicy`` has Tanh hidden layers. While the verifier has no Tanh relaxations it refuses such
-a network; the script then reports the sampled estimate only (``results.json`` is not written) and says so.
-``--activation relu`` trains ReLU hidden layers, which are verified with certified bounds.
+SB3's default ``MlpPolicy`` has Tanh hidden layers, which the verifier bounds with Tanh relaxations: certified
+intervals for both activations. ``--activation relu`` trains ReLU hidden layers, where the verifier is strongest
+(the network is affine on every box where its units are stable).
 """
 
 from __future__ import annotations
@@ -25,16 +25,12 @@ ACTIVATIONS = ("tanh", "relu")
 
 def train(env_id: str, steps: int, seed: int, activation: str) -> Any:
     """An SB3 PPO model (MlpPolicy, SB3's defaults but rollouts no longer than ``steps``) trained for ``steps``."""
-    import gymnasium as gym
     import torch
     from stable_baselines3 import PPO
 
-    import crop_verify.envs  # noqa: F401  (registers the environment ids)
+    from crop_verify.envs import create_env
 
-    try:
-        env = gym.make(env_id)
-    except gym.error.Error:
-        raise ValueError(f"unknown environment {env_id!r}") from None
+    env = create_env(env_id)  # an unknown id: one line with the closest navigation id
     n_steps = min(2048, max(64, steps))
     policy_kwargs = {"activation_fn": {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[activation]}
     model = PPO("MlpPolicy", env, n_steps=n_steps, batch_size=min(64, n_steps), seed=seed,
@@ -43,24 +39,17 @@ def train(env_id: str, steps: int, seed: int, activation: str) -> Any:
 
 
 def verify(policy: Path, properties: str, time_limit: float, samples: int, seed: int) -> dict[str, Any]:
-    """The results document of ``policy`` on ``properties``: certified bounds and sampled estimates.
-
-    The same steps as ``crop-verify verify``: extract the network, cross-check it with onnxruntime, sample, then
-    certify each property within ``time_limit`` seconds.
-    """
-    from crop_verify.estimate import estimate_properties
-    from crop_verify.onnx_io import check_against_onnxruntime, load_onnx
+    """The results document of ``policy`` on ``properties``: certified bounds and sampled estimates, through the
+    pipeline of ``crop-verify verify`` (extract the network, cross-check it with onnxruntime, sample, certify each
+    property within ``time_limit`` seconds)."""
+    from crop_verify.pipeline import verify_model
     from crop_verify.properties import load_properties
-    from crop_verify.results import render, results_document
+    from crop_verify.results import render
     from crop_verify.shipped import resolve_properties
-    from crop_verify.verify import VerifyOptions, verify_properties
+    from crop_verify.verify import VerifyOptions
 
-    props = load_properties(properties)
-    net = load_onnx(policy)
-    check_against_onnxruntime(policy, net, *props.boxes(), seed=seed)
-    estimates = estimate_properties(net, props, samples=samples, seed=seed)
-    verified = verify_properties(net, props, VerifyOptions(time_limit=time_limit))
-    doc = results_document(policy, resolve_properties(properties), props, verified, estimates)
+    doc = verify_model(policy, load_properties(properties), resolve_properties(properties),
+                       VerifyOptions(time_limit=time_limit), samples, seed).document
     print(render(doc, "table"), end="")
     return doc
 
