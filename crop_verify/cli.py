@@ -86,11 +86,13 @@ def _misspelt_command(word: str, commands: Sequence[str]) -> bool:
 def _sniff(path: Path) -> str | None:
     """What the first bytes of ``path`` are: ``"text"`` (JSON, VNN-LIB: UTF-8 without control characters),
     ``"onnx"`` (binary, starting as an ONNX ModelProto does: its ir_version field), ``"binary"``; None when it is
-    not a readable file (the reader reports that)."""
+    not a readable file or empty (the reader reports that)."""
     try:
         with open(path, "rb") as f:
             head = f.read(4096)
     except OSError:
+        return None
+    if not head:
         return None
     try:
         text = codecs.getincrementaldecoder("utf-8-sig")().decode(head)  # a character cut at 4096 bytes is fine
