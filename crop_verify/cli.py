@@ -8,6 +8,8 @@ Any other exception is a bug and shows its traceback.
 
 from __future__ import annotations
 
+import codecs
+import difflib
 import json
 import sys
 from collections.abc import Sequence
@@ -24,7 +26,7 @@ from crop_verify.io import atomic_write_json, atomic_write_text
 from crop_verify.properties import PropertySet, load_property_file
 from crop_verify.registry import BOUNDS, BRANCHINGS, DEFAULT_BOUNDS, DEFAULT_BRANCHING, METHODS, POLICY_FILE
 from crop_verify.rl.config import TrainConfig, config_from_options, option_kinds
-from crop_verify.shipped import property_set_path, property_sets
+from crop_verify.shipped import example_path, examples, is_bare_name, property_set_path, property_sets
 
 if TYPE_CHECKING:
     import numpy as np
@@ -51,7 +53,8 @@ class DefaultGroup(click.Group):
     default_command = "verify"
 
     def parse_args(self, ctx: click.Context, args: list[str]) -> list[str]:
-        if args and args[0] not in self.commands and args[0] not in ("-h", "--help", "--version"):
+        if args and args[0] not in self.commands and args[0] not in ("-h", "--help", "--version") \
+                and not _misspelt_command(args[0], self.commands):
             args = [self.default_command, *args]
         return super().parse_args(ctx, args)
 
@@ -74,6 +77,49 @@ class DefaultGroup(click.Group):
         sys.exit(code if isinstance(code, int) else 0)
 
 
+def _misspelt_command(word: str, commands: Sequence[str]) -> bool:
+    """True for a first argument that is no file but close to a command's name (``verfy``): click then says "No
+    such command 'verfy'. Did you mean 'verify'?" instead of reading it as a MODEL."""
+    return is_bare_name(word) and not Path(word).exists() and bool(difflib.get_close_matches(word, commands, n=1))
+
+
+def _sniff(path: Path) -> str | None:
+    """What the first bytes of ``path`` are: ``"text"`` (JSON, VNN-LIB: UTF-8 without control characters),
+    ``"onnx"`` (binary, starting as an ONNX ModelProto does: its ir_version field), ``"binary"``; None when it is
+    not a readable file or empty (the reader reports that)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return None
+    if not head:
+        return None
+    try:
+        text = codecs.getincrementaldecoder("utf-8-sig")().decode(head)  # a character cut at 4096 bytes is fine
+    except UnicodeDecodeError:
+        text = None
+    if text is not None and not any(ord(c) < 32 and c not in "\t\n\r\f\v" for c in text):
+        return "text"
+    return "onnx" if head[:1] == b"\x08" else "binary"
+
+
+def _check_kinds(model: Path | None, props: Path | None, command: str = "crop-verify") -> None:
+    """Refuse, in one line and before anything is loaded, an ONNX model given as the property file (saying so when
+    the two arguments are swapped), any other binary property file, and a text file given as the model."""
+    model_kind = None if model is None else _sniff(model)
+    props_kind = None if props is None else _sniff(props)
+    model_is_props = model is not None and (model_kind == "text" or (model_kind is None and is_bare_name(model)))
+    if props_kind == "onnx" and model_is_props:
+        raise InputError(f"the arguments are swapped: {props} is the ONNX model and {model} the properties; the "
+                         f"model comes first: {command} {props} {model}")
+    if props_kind == "onnx":
+        raise InputError(f"{props}: an ONNX model, not a property file (JSON or VNN-LIB)")
+    if props_kind == "binary":
+        raise InputError(f"{props}: a binary file, not a property file (JSON or VNN-LIB text)")
+    if model_kind == "text":
+        raise InputError(f"{model}: a text file, not an ONNX model (the model comes first, then the properties)")
+
+
 @click.group(cls=DefaultGroup, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="crop-verify")
 def cli() -> None:
@@ -81,24 +127,36 @@ def cli() -> None:
 
 
 class _SetProgress:
-    """Progress of a property set on stderr: a bar (terminal) or timed lines (pipe, log) over the properties,
-    the current property's certified interval as its description, and one line per finished property."""
+    """Progress of a property set on stderr: a bar (terminal) or timed lines (pipe, log) counting the properties
+    done, with the current property's name and live certified interval beside it, and one line per finished
+    property, rounded as the table rounds it."""
 
     def __init__(self, props: PropertySet) -> None:
         from crop_verify.progress import Progress
 
-        self.bar = Progress(len(props), "verify", "properties")
+        self.bar = Progress(len(props), "verify", "properties done")
+        self.names = [p.name for p in props]
         self.done: set[int] = set()
 
     def interval(self, lower: float, upper: float) -> None:
-        self.bar.set_description(f"certified [{lower:.4f}, {upper:.4f}] %")
+        from crop_verify.results import certified_cells
+
+        # verify_properties runs the open properties in order, then (--total-time) refines the widest again
+        left = [name for i, name in enumerate(self.names) if i not in self.done]
+        low, high = certified_cells(lower, upper, "bounded")
+        self.bar.set_postfix({"current": f"{left[0] if left else 'refining the widest'} [{low}, {high}] %"})
 
     def finished(self, index: int, result: VerificationResult) -> None:
-        self.bar.write(f"{result.name}: [{result.lower_pct:.4f}, {result.upper_pct:.4f}] % {result.status} "
-                       f"({result.stop}, {result.seconds:.1f} s)")
+        from crop_verify.results import certified_cells
+
+        low, high = certified_cells(result.lower_pct, result.upper_pct, result.status)
+        value = low if result.status == "exact" else f"[{low}, {high}]"
+        self.bar.write(f"{result.name}: {value} % {result.status} ({result.stop}, {result.seconds:.1f} s)")
         if index not in self.done:
             self.done.add(index)
             self.bar.update(1)
+        if len(self.done) == len(self.names):
+            self.bar.set_postfix({})
 
 
 @cli.command()
@@ -133,6 +191,7 @@ def verify(model: Path, props_path: Path, time_limit: float, total_time: float |
            json_path: str | None, witness_path: Path | None) -> None:
     """Certified and sampled violation of every property of PROPS (a file, or a shipped set's name such as
     'hardcoded') for the ONNX policy MODEL."""
+    _check_kinds(model, props_path)
     props = load_property_file(props_path)
     if not model.is_file():  # before torch and onnx are imported: a typo is reported at once
         raise InputError(f"{model}: no such file")
@@ -140,7 +199,7 @@ def verify(model: Path, props_path: Path, time_limit: float, total_time: float |
 
     from crop_verify.estimate import counterexamples, property_tensors
     from crop_verify.pipeline import verify_model
-    from crop_verify.results import render, witnesses_document
+    from crop_verify.results import render, wide_notes, witnesses_document
     from crop_verify.verify import VerifyOptions
 
     options = VerifyOptions(bounds=bounds, branching=branching, tolerance_pct=tolerance, time_limit=time_limit,
@@ -169,6 +228,8 @@ def verify(model: Path, props_path: Path, time_limit: float, total_time: float |
         if json_path is not None:
             atomic_write_json(json_path, doc)
         click.echo(render(doc, fmt), nl=False)
+        if fmt == "table":
+            click.echo(wide_notes(doc, props), nl=False)
     if any(v.stop == "interrupt" for v in verified):
         sys.exit(EXIT_INTERRUPTED)
 
@@ -223,13 +284,17 @@ def train(env: str, method: str, steps: int, seed: int, out: Path, resume: bool,
 @click.option("--samples", type=click.IntRange(min=1), default=10_000, show_default=True,
               help="Uniform points per property box.")
 @click.option("--json", "json_path", metavar="PATH", help="Write the evaluation here ('-': stdout only).")
-@click.option("--gif", "gif_path", type=click.Path(dir_okay=False, path_type=Path), help="Record one episode.")
+@click.option("--gif", "gif_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Record the first episode (seed --seed) as a GIF.")
+@click.option("--gif-failed", "failed_path", type=click.Path(dir_okay=False, path_type=Path),
+              help="Record the first argmax episode the policy fails or is pinned in as a GIF (none: not written).")
 def evaluate(policy: Path, env: str, episodes: int, seed: int, props_path: Path | None, samples: int,
-             json_path: str | None, gif_path: Path | None) -> None:
+             json_path: str | None, gif_path: Path | None, failed_path: Path | None) -> None:
     """Episodes of the ONNX POLICY (argmax action): successes, mean cost, mean violation (docs/training.md)."""
-    from crop_verify.evaluate import evaluate_policy, format_evaluation, record_policy_gif
+    from crop_verify.evaluate import evaluate_policy, failed_seed, format_evaluation, record_policy_gif
 
-    result = evaluate_policy(policy, env, episodes, seed, props_path, samples)
+    _check_kinds(policy, props_path)
+    result = evaluate_policy(policy, env, episodes, seed, props_path, samples, progress=True)
     if json_path == "-":
         click.echo(json.dumps(result, indent=1))
     else:
@@ -237,7 +302,13 @@ def evaluate(policy: Path, env: str, episodes: int, seed: int, props_path: Path 
             atomic_write_json(json_path, result)
         click.echo(format_evaluation(result), nl=False)
     if gif_path is not None:
-        record_policy_gif(policy, env, gif_path, seed)
+        record_policy_gif(policy, env, gif_path, seed, progress=True)
+    if failed_path is not None:
+        failed = failed_seed(result)
+        if failed is None:
+            click.echo(f"{failed_path}: not written: every episode succeeded unpinned", err=True)
+        else:
+            record_policy_gif(policy, env, failed_path, failed, progress=True)
 
 
 @cli.command()
@@ -298,6 +369,22 @@ def properties_path(name: str | None) -> None:
         click.echo(str(property_set_path(name, click.BadParameter)))
 
 
+@cli.group("examples")
+def examples_group() -> None:
+    """Small example files shipped in the package (VNN-LIB), for first tries without other files."""
+
+
+@examples_group.command("path")
+@click.argument("name", required=False)
+def examples_path(name: str | None) -> None:
+    """Print the file of the shipped example NAME (e.g. P_back.vnnlib); without NAME, list them with their files."""
+    if name is None:
+        for shipped in examples():
+            click.echo(f"{shipped}\t{example_path(shipped)}")
+    else:
+        click.echo(str(example_path(name, click.BadParameter)))
+
+
 @properties.command("export")
 @click.argument("source", metavar="RUN_OR_FILE", type=click.Path(path_type=Path))
 @click.option("--format", "fmt", type=click.Choice(EXPORT_FORMATS), required=True)
@@ -306,6 +393,7 @@ def properties_path(name: str | None) -> None:
               help="Only the properties CROP collected in the last N episodes of the run.")
 def properties_export(source: Path, fmt: str, out_dir: Path, episodes: int | None) -> None:
     """Write the set of RUN_OR_FILE (a property file, or a run dir's properties.json) as JSON, VNN-LIB or CSV."""
+    _check_kinds(None, source)
     paths = export_properties(source, fmt, out_dir, episodes)
     click.echo(f"{len(paths)} {fmt} file{'s' if len(paths) != 1 else ''} in {out_dir}")
 
@@ -317,6 +405,7 @@ def properties_export(source: Path, fmt: str, out_dir: Path, episodes: int | Non
 @click.option("--property", "name", help="The property to describe and draw  [default: the first]")
 def properties_show(source: Path, plot_path: Path | None, name: str | None) -> None:
     """Summarise the set in FILE (or a run dir): counts, forbidden actions, interval widths."""
+    _check_kinds(None, source)
     props = load_source(source)
     prop = find_property(props, name) if name is not None or plot_path is not None else None
     click.echo(summarise(props, str(source)))
@@ -344,6 +433,7 @@ def vnncomp_run(model: Path, spec: Path, timeout: float, result_path: Path | Non
     for path in (model, spec):
         if not path.is_file():
             raise InputError(f"{path}: no such file")
+    _check_kinds(model, spec, "crop-verify vnncomp run")
     from crop_verify.vnncomp import solve
 
     answer = solve(model, spec, timeout)

@@ -170,16 +170,35 @@ def _up(x: float, digits: int = 4) -> str:
 HEADERS = ("property", "lower %", "upper %", "status", "sampled %", "95% CI", "boxes", "seconds")
 
 
-def _cells(row: Mapping[str, Any]) -> list[str]:
-    """Table cells of one result: a bounded interval rounded outwards; an exact one (known to within 1e-4 points)
-    as its midpoint twice, so it never reads like [0.0000, 0.0001]."""
-    status = row["status"] if row["status"] == "exact" else f"bounded ({row['stop']})"
+def _exact(x: float, digits: int = 4) -> str:
+    """An exact value at ``digits`` decimals, or with two significant digits of its distance from 0 or 100 where
+    those decimals would round it to 0 or 100: only an exact 0 prints as 0.0000 (a proof of no violation)."""
+    distance = min(x, 100.0 - x)
+    if distance > 0 and float(f"{x:.{digits}f}") in (0.0, 100.0):
+        digits = 1 - math.floor(math.log10(distance))
+    return f"{x:.{digits}f}"
+
+
+def certified_cells(lower: float, upper: float, status: str) -> tuple[str, str]:
+    """The printed lower and upper bounds of a certified interval: a bounded one rounded outwards; an exact one
+    (known to within 1e-4 points) as its midpoint twice, so it never reads like [0.0000, 0.0001]."""
+    if status == "exact":
+        mid = _exact((lower + upper) / 2)
+        return mid, mid
+    return _down(lower), _up(upper)
+
+
+def _sampled_cells(row: Mapping[str, Any]) -> tuple[str, str]:
+    """The sampled estimate and its 95 % interval (rounded outwards) as printed."""
     low, high = row["sampled_ci95_pct"]
-    lower, upper = _down(row["violation_lower_pct"]), _up(row["violation_upper_pct"])
-    if row["status"] == "exact":
-        lower = upper = f"{(row['violation_lower_pct'] + row['violation_upper_pct']) / 2:.4f}"
-    return [row["name"], lower, upper, status,
-            f"{row['sampled_violation_pct']:.2f}", f"[{_down(low, 2)}, {_up(high, 2)}]", str(row["boxes"]),
+    return f"{row['sampled_violation_pct']:.2f}", f"[{_down(low, 2)}, {_up(high, 2)}]"
+
+
+def _cells(row: Mapping[str, Any]) -> list[str]:
+    """Table cells of one result (``certified_cells``, ``_sampled_cells``)."""
+    status = row["status"] if row["status"] == "exact" else f"bounded ({row['stop']})"
+    lower, upper = certified_cells(row["violation_lower_pct"], row["violation_upper_pct"], row["status"])
+    return [row["name"], lower, upper, status, *_sampled_cells(row), str(row["boxes"]),
             f"{row['seconds']:.2f}"]
 
 
@@ -240,6 +259,37 @@ def render(doc: Mapping[str, Any], fmt: str = "table") -> str:
     if fmt not in renderers:
         raise ValueError(f"unknown format {fmt!r}, expected one of {list(FORMATS)}")
     return renderers[fmt](rows)
+
+
+WIDE_PCT = 1.0
+"""Percentage points: a bounded interval wider than this gets a line under the table saying why."""
+
+
+def free_inputs(props: PropertySet) -> list[int]:
+    """Per property, the inputs its box leaves free: at least half as wide as the set's boxes span together in that
+    input (for one property, every input of nonzero width). Input splitting halves one input per split, so each
+    free input multiplies the boxes needed to narrow a certified interval."""
+    lower, upper = props.boxes()
+    width, span = upper - lower, upper.max(axis=0) - lower.min(axis=0)
+    return [int(n) for n in ((width > 0) & (width >= span / 2)).sum(axis=1)]
+
+
+def wide_notes(doc: Mapping[str, Any], props: PropertySet) -> str:
+    """One line per result of ``props`` whose certified interval is still wider than ``WIDE_PCT`` points: what ended
+    it (with how many inputs its box leaves free) and the sampled estimate, which then says more."""
+    free = dict(zip((p.name for p in props), free_inputs(props))) if len(props) else {}
+    lines = []
+    for row in doc["results"]:
+        width = row["violation_upper_pct"] - row["violation_lower_pct"]
+        if row["status"] == "exact" or row["stop"] == "tolerance" or width <= WIDE_PCT:
+            continue
+        why = {"time": f"time limit; {free[row['name']]} of {props.input_size} inputs free, where input splitting "
+                       "narrows the interval slowly",
+               "exhausted": "nothing left to split: near-ties or the --max-boxes cap", "interrupt": "interrupted"}
+        sampled, ci = _sampled_cells(row)
+        lines.append(f"{row['name']}: still wide after {row['seconds']:.2f} s ({why.get(row['stop'], row['stop'])}); "
+                     f"sampled {sampled} % {ci}")
+    return "".join(line + "\n" for line in lines)
 
 
 def witnesses_document(model_path: str | Path, properties_path: str | Path, props: PropertySet,
