@@ -24,9 +24,10 @@ from crop_verify.export import FORMATS as EXPORT_FORMATS
 from crop_verify.export import describe, export_properties, find_property, load_source, summarise
 from crop_verify.io import atomic_write_json, atomic_write_text
 from crop_verify.properties import PropertySet, load_property_file
-from crop_verify.registry import BOUNDS, BRANCHINGS, DEFAULT_BOUNDS, DEFAULT_BRANCHING, METHODS, POLICY_FILE
+from crop_verify.registry import METHODS, POLICY_FILE
 from crop_verify.rl.config import TrainConfig, config_from_options, option_kinds
 from crop_verify.shipped import example_path, examples, is_bare_name, property_set_path, property_sets
+from crop_verify.verify_options import CHECK_POINTS, SAMPLES, VerifyOptions
 
 if TYPE_CHECKING:
     import numpy as np
@@ -159,36 +160,35 @@ class _SetProgress:
             self.bar.set_postfix({})
 
 
+def _verify_options(command: Any) -> Any:
+    """One ``--name`` option per user field of ``VerifyOptions``, with its default, choices and help."""
+    for f in reversed(VerifyOptions.user_fields()):
+        key = VerifyOptions.key(f)
+        kind = click.Choice(f.metadata["choices"]) if f.metadata["choices"] else f.type
+        kind = {"float": float, "int": int, "str": str}.get(kind, kind) if isinstance(kind, str) else kind
+        command = click.option("--" + key.replace("_", "-"), key, type=kind, default=f.default, show_default=True,
+                               help=f.metadata["help"])(command)
+    return command
+
+
 @cli.command()
 @click.argument("model", type=click.Path(dir_okay=False, path_type=Path))
 @click.argument("props_path", metavar="PROPS", type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--time-limit", type=click.FloatRange(min=0, min_open=True), default=60.0, show_default=True,
-              help="Seconds per property.")
 @click.option("--total-time", type=click.FloatRange(min=0, min_open=True),
               help="Seconds for the whole set: shared by the open properties, the widest intervals refined first.")
-@click.option("--tolerance", type=click.FloatRange(min=0), default=0.01, show_default=True,
-              help="Stop when upper - lower is at most this many percentage points.")
-@click.option("--bounds", type=click.Choice(BOUNDS), default=DEFAULT_BOUNDS, show_default=True,
-              help="Interval bounds, or CROWN-style linear bounds.")
-@click.option("--branching", type=click.Choice(BRANCHINGS), default=DEFAULT_BRANCHING, show_default=True,
-              help="How each box picks its split dimension.")
-@click.option("--batch-size", type=click.IntRange(min=2), default=4096, show_default=True,
-              help="Boxes bounded per batch.")
-@click.option("--max-boxes", type=click.IntRange(min=1), default=2_000_000, show_default=True,
-              help="Open boxes kept at most (memory cap).")
-@click.option("--samples", type=click.IntRange(min=1), default=10_000, show_default=True,
+@_verify_options
+@click.option("--samples", type=click.IntRange(min=1), default=SAMPLES, show_default=True,
               help="Uniform points per property for the sampled estimate.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the sampled estimate and the check.")
-@click.option("--check-points", type=click.IntRange(min=1), default=64, show_default=True,
+@click.option("--check-points", type=click.IntRange(min=1), default=CHECK_POINTS, show_default=True,
               help="Random points per box for the onnxruntime cross-check.")
 @click.option("--format", "fmt", type=click.Choice(FORMATS), default="table", show_default=True,
               help="Rendering printed on stdout.")
 @click.option("--json", "json_path", metavar="PATH", help="Write the results document here ('-': stdout only).")
 @click.option("--witnesses", "witness_path", type=click.Path(dir_okay=False, path_type=Path), metavar="PATH",
               help="Write certified violating boxes and sampled counterexample states here (JSON).")
-def verify(model: Path, props_path: Path, time_limit: float, total_time: float | None, tolerance: float, bounds: str,
-           branching: str, batch_size: int, max_boxes: int, samples: int, seed: int, check_points: int, fmt: str,
-           json_path: str | None, witness_path: Path | None) -> None:
+def verify(model: Path, props_path: Path, total_time: float | None, samples: int, seed: int, check_points: int,
+           fmt: str, json_path: str | None, witness_path: Path | None, **choices: Any) -> None:
     """Certified and sampled violation of every property of PROPS (a file, or a shipped set's name such as
     'hardcoded') for the ONNX policy MODEL."""
     _check_kinds(model, props_path)
@@ -200,10 +200,7 @@ def verify(model: Path, props_path: Path, time_limit: float, total_time: float |
     from crop_verify.estimate import counterexamples, property_tensors
     from crop_verify.pipeline import verify_model
     from crop_verify.results import render, wide_notes, witnesses_document
-    from crop_verify.verify import VerifyOptions
-
-    options = VerifyOptions(bounds=bounds, branching=branching, tolerance_pct=tolerance, time_limit=time_limit,
-                            batch_size=batch_size, max_boxes=max_boxes, witnesses=witness_path is not None)
+    options = VerifyOptions.from_user(choices, witnesses=witness_path is not None)
     shown = _SetProgress(props)
 
     def partial(document: dict[str, Any]) -> None:

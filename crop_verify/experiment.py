@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -37,12 +38,10 @@ from crop_verify.io import (
 )
 from crop_verify.progress import Progress
 from crop_verify.registry import (
-    BOUNDS,
     CONFIG_FILE,
     CONSTRAINED_METHOD,
     COST_LIMITS_FILE,
     COST_LIMITS_FORMAT,
-    DEFAULT_BOUNDS,
     DOCUMENT_VERSION,
     DONE_FILE,
     ENVS,
@@ -64,6 +63,9 @@ from crop_verify.registry import (
 )
 from crop_verify.rl.config import config_from_options, option_kinds
 from crop_verify.shipped import resolve_properties
+from crop_verify.verify_options import SAMPLES, VerifyOptions
+
+_DEFAULTS = VerifyOptions()
 
 CONVERGENCE_FRACTION = 0.1
 """A run's cost at convergence: the mean of ``mean_episode_cost`` over the last 10 % of its updates."""
@@ -101,10 +103,11 @@ class VerificationOptions:
     e.g. the prior-work set beside the hard-coded one."""
 
     properties: str = "hardcoded"
-    time_limit: float = 60.0
-    tolerance: float = 0.01
-    bounds: str = DEFAULT_BOUNDS
-    samples: int = 100_000
+    time_limit: float = _DEFAULTS.time_limit
+    tolerance: float = _DEFAULTS.tolerance_pct
+    bounds: str = _DEFAULTS.bounds
+    semantics: str = _DEFAULTS.semantics
+    samples: int = SAMPLES
     seed: int = 0
     also: tuple[str, ...] = ()
 
@@ -115,14 +118,21 @@ class VerificationOptions:
                  and len({set_key(a) for a in self.also} | {set_key(self.properties)}) == len(self.also) + 1,
                  "'verification.also' must be a list of further property sets with distinct names")
         object.__setattr__(self, "also", tuple(self.also))
-        _require(_is_number(self.time_limit) and self.time_limit > 0,
-                 f"'verification.time_limit' must be a positive number of seconds, got {self.time_limit!r}")
-        _require(_is_number(self.tolerance) and self.tolerance >= 0,
-                 f"'verification.tolerance' must be a non-negative percentage, got {self.tolerance!r}")
-        _require(self.bounds in BOUNDS, f"'verification.bounds' must be one of {list(BOUNDS)}, got {self.bounds!r}")
         _require(_is_int(self.samples) and self.samples >= 1,
                  f"'verification.samples' must be a positive integer, got {self.samples!r}")
         _require(_is_int(self.seed), f"'verification.seed' must be an integer, got {self.seed!r}")
+        try:
+            self.verify_options()
+        except InputError as exc:  # "verify options: 'tolerance_pct' must ..." -> "'verification.tolerance' must ..."
+            keys = {f.name: VerifyOptions.key(f) for f in VerifyOptions.user_fields()}
+            message = re.sub(r"'(\w+)'", lambda m: f"'verification.{keys.get(m.group(1), m.group(1))}'",
+                             str(exc).removeprefix("verify options: "), count=1)
+            raise ConfigError(message) from None
+
+    def verify_options(self) -> VerifyOptions:
+        """The verifier's options of these settings (``VerifyOptions`` validates them: one set of rules)."""
+        return VerifyOptions.from_user({"time_limit": self.time_limit, "tolerance": self.tolerance,
+                                        "bounds": self.bounds, "semantics": self.semantics})
 
 
 @dataclass(frozen=True)
@@ -766,10 +776,9 @@ def _verify_set(run: Path, config: ExperimentConfig, ref: str, out: Path) -> Non
     from crop_verify.pipeline import verify_model
     from crop_verify.properties import load_properties
     from crop_verify.results import save_results
-    from crop_verify.verify import VerifyOptions
 
     v = config.verification
-    options = VerifyOptions(bounds=v.bounds, tolerance_pct=v.tolerance, time_limit=v.time_limit)
+    options = v.verify_options()
     result = verify_model(run / POLICY_FILE, load_properties(ref), ref, options, samples=v.samples, seed=v.seed)
     if result.interrupted:
         raise KeyboardInterrupt

@@ -62,9 +62,10 @@ def unsafe_margin(outputs: torch.Tensor, spec: torch.Tensor, offset: torch.Tenso
 
 
 def find_counterexamples(net: Network, prop: Property, options: SearchOptions = SearchOptions(),
-                         limit: int = 16, time_limit: float = math.inf) -> np.ndarray:
-    """Up to ``limit`` points (k, n) of ``prop``'s box whose outputs are unsafe in float64, deepest inside first;
-    the gradient rounds stop after ``time_limit`` seconds from the call."""
+                         limit: int = 16, time_limit: float = math.inf, float32: bool = False) -> np.ndarray:
+    """Up to ``limit`` points (k, n) of ``prop``'s box whose outputs are unsafe in float64 (with ``float32``, also
+    those unsafe only in the attack's float32 arithmetic, as a float32 model may be), deepest inside first; the
+    gradient rounds stop after ``time_limit`` seconds from the call."""
     deadline = time.perf_counter() + time_limit
     spec_np, offset_np, clause = prop.region(net.output_size).matrices()
     if spec_np.size == 0:
@@ -104,6 +105,8 @@ def find_counterexamples(net: Network, prop: Property, options: SearchOptions = 
     with torch.no_grad():
         depth = unsafe_margin(model64(x), spec64, offset64, member).amax(-1)
     keep = depth >= 0  # checked again in float64: the attack ran in float32
+    if float32:
+        keep = torch.ones_like(keep)
     order = depth[keep].argsort(descending=True)[:limit]
     return x[keep][order].numpy()
 

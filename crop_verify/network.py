@@ -37,6 +37,11 @@ class Network:
     weights: tuple[np.ndarray, ...]
     biases: tuple[np.ndarray, ...]
     activations: tuple[str, ...] = ()
+    execution_error: tuple[tuple[np.ndarray, np.ndarray], ...] | None = None
+    """How far the model's own floating-point execution (as onnxruntime runs the ONNX graph it came from) can be from
+    this network in exact arithmetic, per layer: ``(E_k, e_k)`` with ``|computed z_k - (W_k a + b_k)| <= E_k |a| +
+    e_k`` for the computed inputs ``a`` of the layer (``onnx_io`` derives them from the graph's operations and
+    precision; None for a network that did not come from a graph)."""
 
     def __post_init__(self) -> None:
         weights = tuple(np.array(w, dtype=np.float64) for w in self.weights)
@@ -63,6 +68,29 @@ class Network:
         object.__setattr__(self, "weights", weights)
         object.__setattr__(self, "biases", biases)
         object.__setattr__(self, "activations", activations)
+        if self.execution_error is not None:
+            errors = tuple((np.asarray(m, dtype=np.float64), np.asarray(v, dtype=np.float64).reshape(-1))
+                           for m, v in self.execution_error)
+            if len(errors) != len(weights) or any(m.shape != w.shape or v.shape != (w.shape[0],) or
+                                                  (m < 0).any() or (v < 0).any() for (m, v), w in
+                                                  zip(errors, weights)):
+                raise ValueError("network: execution_error needs one non-negative (matrix, vector) pair per layer, "
+                                 "shaped as its weights and biases")
+            object.__setattr__(self, "execution_error", errors)
+
+    def float32_error(self) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+        """``execution_error``, or for a network that did not come from a graph that of the plain chain of float32
+        Gemm and activation layers it would be exported as (``onnx_io.network_to_onnx``)."""
+        if self.execution_error is not None:
+            return self.execution_error
+        from crop_verify import execution
+
+        out, p = [], execution.FLOAT32
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            start = execution.exact(w.shape[1], w.shape[1]) if i == 0 else execution.activation_output(
+                self.activations[i - 1], w.shape[1], p)
+            out.append(execution.product(w, b, np.eye(w.shape[1]), np.zeros(w.shape[1]), *start, p))
+        return tuple(out)
 
     @property
     def input_size(self) -> int:
@@ -137,10 +165,11 @@ class Network:
         return cls.from_layers(layers, activations)
 
     @classmethod
-    def from_layers(cls, layers: Sequence[tuple[np.ndarray, np.ndarray]],
-                    activations: Sequence[str] = ()) -> Network:
+    def from_layers(cls, layers: Sequence[tuple[np.ndarray, np.ndarray]], activations: Sequence[str] = (),
+                    execution_error: Sequence[tuple[np.ndarray, np.ndarray]] | None = None) -> Network:
         """A network from ``(weight, bias)`` pairs and the activations between them (default: all ReLU)."""
-        return cls(tuple(w for w, _ in layers), tuple(b for _, b in layers), tuple(activations))
+        return cls(tuple(w for w, _ in layers), tuple(b for _, b in layers), tuple(activations),
+                   None if execution_error is None else tuple(execution_error))
 
 
 def random_network(sizes: Sequence[int], seed: int = 0, scale: float = 1.0,

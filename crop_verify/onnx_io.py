@@ -16,6 +16,7 @@ before it.) External tensor data is read only from regular files inside the mode
 
 from __future__ import annotations
 
+import contextvars
 import math
 import os
 from collections.abc import Callable
@@ -28,6 +29,7 @@ import onnxruntime as ort
 import torch
 from onnx import TensorProto, helper, numpy_helper
 
+from crop_verify import execution
 from crop_verify.errors import InputError
 from crop_verify.io import atomic_write_bytes
 from crop_verify.network import Network
@@ -43,12 +45,15 @@ class OnnxError(InputError):
 
 @dataclass
 class _Affine:
-    """``A @ base + c`` reshaped to ``shape`` (batch dimension counted as 1)."""
+    """``A @ base + c`` reshaped to ``shape`` (batch dimension counted as 1); as the graph computes it in floating
+    point, within ``E @ |base| + e`` of that (``execution.py``'s rules; None: exact, as the input itself)."""
 
     A: np.ndarray
     c: np.ndarray
     shape: tuple[int, ...]
     base: int
+    E: np.ndarray | None = None
+    e: np.ndarray | None = None
 
 
 @dataclass
@@ -78,6 +83,24 @@ _SHAPE_OPS = {"Identity", "Flatten", "Reshape", "Squeeze", "Unsqueeze"}
 _ARITH_OPS = {"Add", "Sub", "Mul", "Div"}
 _CONSTANT_OPS = {"Gather", "Concat", "Cast"}  # shape arithmetic of exporters (x.view(x.size(0), -1))
 _FLOATS = {TensorProto.FLOAT, TensorProto.DOUBLE, TensorProto.FLOAT16}
+_PRECISIONS = {TensorProto.FLOAT: execution.FLOAT32, TensorProto.DOUBLE: execution.FLOAT64,
+               TensorProto.FLOAT16: execution.FLOAT16}
+_PRECISION: contextvars.ContextVar[execution.Precision] = contextvars.ContextVar("precision")
+"""The arithmetic of the graph being read (its input's type, or the coarser type of a Cast on the way)."""
+
+
+def _error(x: _Affine) -> tuple[np.ndarray, np.ndarray]:
+    """``x``'s execution error ``(E, e)`` (``execution``), zeros for an exact value."""
+    if x.E is None or x.e is None:
+        return execution.exact(*x.A.shape)
+    return x.E, x.e
+
+
+def _rounded(A: np.ndarray, c: np.ndarray, E: np.ndarray, e: np.ndarray, shape: tuple[int, ...], base: int,
+             ops: int = 1) -> _Affine:
+    """The affine value ``A base + c`` computed element-wise from a value with error ``(E, e)``: ``ops`` more
+    roundings."""
+    return _Affine(A, c, shape, base, *execution.elementwise(A, c, E, e, _PRECISION.get(), ops))
 
 
 def _read_model(path: str | Path) -> onnx.ModelProto:
@@ -273,6 +296,8 @@ def _extract(model: onnx.ModelProto) -> tuple[Network, str]:
     values[inp.name] = _Affine(np.eye(n), np.zeros(n), shape, 0)
     layers: list[tuple[np.ndarray, np.ndarray]] = []
     activations: list[str] = []
+    errors: list[tuple[np.ndarray, np.ndarray]] = []
+    _PRECISION.set(_PRECISIONS.get(inp.type.tensor_type.elem_type, execution.FLOAT32))
 
     for node in graph.node:
         label = f"node {node.name or node.output[0]!r} ({node.op_type})"
@@ -288,7 +313,7 @@ def _extract(model: onnx.ModelProto) -> tuple[Network, str]:
                 isinstance(first, _Affine) and node.op_type in _TAIL_STARTS):
             out = _tail(node, args, opset, label)
         else:
-            out = _apply(node, args, opset, label, layers, activations)
+            out = _apply(node, args, opset, label, layers, activations, errors)
         values[node.output[0]] = out
 
     if len(graph.output) != 1:
@@ -306,14 +331,15 @@ def _extract(model: onnx.ModelProto) -> tuple[Network, str]:
     if result.base != len(layers):
         raise OnnxError("the graph output skips the last activation; only a chain of layers is supported")
     layers.append((result.A, result.c))
+    errors.append(_error(result))
     try:
-        return Network.from_layers(layers, activations), name
+        return Network.from_layers(layers, activations, errors), name
     except ValueError as exc:
         raise OnnxError(str(exc)) from None
 
 
-def _apply(node: onnx.NodeProto, args: list, opset: int, label: str,
-           layers: list[tuple[np.ndarray, np.ndarray]], activations: list[str]) -> np.ndarray | _Affine:
+def _apply(node: onnx.NodeProto, args: list, opset: int, label: str, layers: list[tuple[np.ndarray, np.ndarray]],
+           activations: list[str], errors: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray | _Affine:
     op, attrs = node.op_type, _attrs(node)
     first = args[0] if args else None
     if op == "Constant":
@@ -322,6 +348,10 @@ def _apply(node: onnx.NodeProto, args: list, opset: int, label: str,
         start, end = attrs.get("start", 0), attrs.get("end", None)
         return np.array(first.shape[start:end], dtype=np.int64)
     if op == "Cast" and isinstance(first, _Affine) and attrs.get("to") in _FLOATS:
+        coarser = _PRECISIONS[attrs["to"]]
+        if coarser.unit > _PRECISION.get().unit:
+            _PRECISION.set(coarser)
+            return _rounded(first.A, first.c, *_error(first), first.shape, first.base)
         return first
     if op in _CONSTANT_OPS:
         if not all(isinstance(a, np.ndarray) for a in args):
@@ -334,7 +364,7 @@ def _apply(node: onnx.NodeProto, args: list, opset: int, label: str,
     if op in _SHAPE_OPS:
         if isinstance(first, np.ndarray):
             return first.reshape(_new_shape(op, first.shape, attrs, _shape_argument(args, label)))
-        return _Affine(first.A, first.c, _reshaped(op, first.shape, attrs, args, label), first.base)
+        return _Affine(first.A, first.c, _reshaped(op, first.shape, attrs, args, label), first.base, first.E, first.e)
     if op in _ARITH_OPS:
         return _arith(op, args, label)
     if op in _ACTIVATIONS:
@@ -343,9 +373,11 @@ def _apply(node: onnx.NodeProto, args: list, opset: int, label: str,
         if first.base != len(layers):
             raise OnnxError(f"{label}: its input skips an activation; only a chain of layers is supported")
         layers.append((first.A, first.c))
+        errors.append(_error(first))
         activations.append(_ACTIVATIONS[op])
         m = len(first.c)
-        return _Affine(np.eye(m), np.zeros(m), first.shape, len(layers))
+        return _Affine(np.eye(m), np.zeros(m), first.shape, len(layers),
+                       *execution.activation_output(_ACTIVATIONS[op], m, _PRECISION.get()))
     if op == "Dropout" and isinstance(first, _Affine) and len(node.output) == 1:
         return first
     if op == "BatchNormalization" and isinstance(first, _Affine) and len(node.output) == 1:
@@ -389,7 +421,7 @@ def _tail(node: onnx.NodeProto, args: list, opset: int, label: str) -> _Monotone
         return value if isinstance(value, _Monotone) else None
 
     def with_shape(m: _Monotone, shape: tuple[int, ...]) -> _Monotone:
-        return _Monotone(_Affine(m.value.A, m.value.c, shape, m.value.base), m.source, label)
+        return _Monotone(_Affine(m.value.A, m.value.c, shape, m.value.base, m.value.E, m.value.e), m.source, label)
 
     if op == "Cast" and attrs.get("to") in _FLOATS and isinstance(first, _Monotone | _RowScalar):
         return first
@@ -428,7 +460,7 @@ def _tail_arith(op: str, args: list, scores: list, label: str) -> _Monotone | _R
         shape = _broadcast(label, m.value.shape, other.shape)
         if math.prod(shape) != len(m.value.c):
             return None
-        return _Monotone(_Affine(m.value.A, m.value.c, shape, m.value.base), m.source, label)
+        return _Monotone(_Affine(m.value.A, m.value.c, shape, m.value.base, m.value.E, m.value.e), m.source, label)
 
     if op in ("Add", "Sub") and sa is not None and sb is None and scalar(b):
         return shifted(sa, b)
@@ -483,25 +515,27 @@ def _arith(op: str, args: list, label: str) -> np.ndarray | _Affine:
         if op not in ("Add", "Sub") or a.base != b.base or a.shape != b.shape:
             raise OnnxError(f"unsupported op {op} of two input-dependent tensors in {label}")
         sign = 1.0 if op == "Add" else -1.0
-        return _Affine(a.A + sign * b.A, a.c + sign * b.c, a.shape, a.base)
+        (ea, va), (eb, vb) = _error(a), _error(b)
+        return _rounded(a.A + sign * b.A, a.c + sign * b.c, ea + eb, va + vb, a.shape, a.base)
     value, const, value_first = (a, b, True) if isinstance(a, _Affine) else (b, a, False)
     shape = _broadcast(label, value.shape, const.shape)
     if math.prod(shape) != len(value.c):
         raise OnnxError(f"{label}: constant of shape {const.shape} broadcasts {value.shape} to {shape}")
     k = np.broadcast_to(const.astype(np.float64), shape).reshape(-1)
+    E, e = _error(value)
     if op == "Add":
-        return _Affine(value.A, value.c + k, shape, value.base)
+        return _rounded(value.A, value.c + k, E, e, shape, value.base)
     if op == "Sub":
         if value_first:
-            return _Affine(value.A, value.c - k, shape, value.base)
-        return _Affine(-value.A, k - value.c, shape, value.base)
+            return _rounded(value.A, value.c - k, E, e, shape, value.base)
+        return _rounded(-value.A, k - value.c, E, e, shape, value.base)
     if op == "Div":
         if not value_first:
             raise OnnxError(f"unsupported op Div of a constant by an input-dependent tensor in {label}")
         if np.any(k == 0):
             raise OnnxError(f"{label}: division by zero")
         k = 1.0 / k
-    return _Affine(value.A * k[:, None], value.c * k, shape, value.base)
+    return _rounded(value.A * k[:, None], value.c * k, *execution.scaled(k, E, e), shape, value.base)
 
 
 def _batch_norm(args: list, attrs: dict, label: str) -> _Affine:
@@ -513,7 +547,13 @@ def _batch_norm(args: list, attrs: dict, label: str) -> _Affine:
         raise OnnxError(f"{label}: only constant per-feature normalisation of a vector of shape (1, m) is supported")
     scale, bias, mean, var = (p.reshape(-1) for p in params)
     k = scale / np.sqrt(var + float(attrs.get("epsilon", 1e-5)))
-    return _Affine(value.A * k[:, None], (value.c - mean) * k + bias, value.shape, value.base)
+    # onnxruntime may subtract, divide, multiply and add in turn: four roundings, charged on the largest of the
+    # magnitudes involved (the centred value's, bounded through |value| + |mean|)
+    E, e = execution.scaled(k, *_error(value))
+    wide = _Affine(value.A * k[:, None], (np.abs(value.c) + np.abs(mean)) * np.abs(k) + np.abs(bias), value.shape,
+                   value.base)
+    E, e = execution.elementwise(wide.A, wide.c, E, e, _PRECISION.get(), 4)
+    return _Affine(value.A * k[:, None], (value.c - mean) * k + bias, value.shape, value.base, E, e)
 
 
 def _gemm(args: list, attrs: dict, label: str) -> _Affine:
@@ -530,7 +570,9 @@ def _gemm(args: list, attrs: dict, label: str) -> _Affine:
     alpha, beta = float(attrs.get("alpha", 1.0)), float(attrs.get("beta", 1.0))
     k = weight.shape[1]
     bias = np.zeros(k) if c is None else beta * np.broadcast_to(c, (1, k)).reshape(-1)
-    return _Affine(alpha * weight.T @ a.A, alpha * weight.T @ a.c + bias, (1, k), a.base)
+    w = alpha * weight.T
+    E, e = execution.product(w, bias, a.A, a.c, *_error(a), _PRECISION.get(), extra=2)
+    return _Affine(w @ a.A, w @ a.c + bias, (1, k), a.base, E, e)
 
 
 def _matmul(args: list, label: str) -> _Affine:
@@ -542,7 +584,8 @@ def _matmul(args: list, label: str) -> _Affine:
         raise OnnxError(f"{label}: cannot multiply an input of shape {a.shape} by weights of shape {b.shape}")
     weight = b.reshape(m, -1)
     shape = a.shape[:-1] + ((weight.shape[1],) if b.ndim == 2 else ())
-    return _Affine(weight.T @ a.A, weight.T @ a.c, shape or (1,), a.base)
+    E, e = execution.product(weight.T, None, a.A, a.c, *_error(a), _PRECISION.get())
+    return _Affine(weight.T @ a.A, weight.T @ a.c, shape or (1,), a.base, E, e)
 
 
 def _session(model: onnx.ModelProto) -> ort.InferenceSession:

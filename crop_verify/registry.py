@@ -14,6 +14,11 @@ BOUNDS = ("ibp", "crown")  # bound rules: crop_verify.bounds.RULES
 BRANCHINGS = ("smart", "influence", "widest")  # split-dimension rules: crop_verify.branching.split_dims
 DEFAULT_BOUNDS = "crown"
 DEFAULT_BRANCHING = "smart"
+SEMANTICS = ("float32", "float64")
+"""What a certified bound is about: the model as onnxruntime runs it (float32 rounding of every layer bounded,
+crop_verify.execution), or the extracted network in exact arithmetic (float64 margins for the verifier's own
+rounding only)."""
+DEFAULT_SEMANTICS = "float32"
 
 # trainer methods: crop_verify.rl.penalties.make_penalty (what each adds to PPO)
 METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")

@@ -36,7 +36,7 @@ from crop_verify.branching import split_dims
 from crop_verify.errors import InputError
 from crop_verify.network import Network
 from crop_verify.properties import Property
-from crop_verify.registry import BOUNDS, BRANCHINGS, DEFAULT_BOUNDS, DEFAULT_BRANCHING
+from crop_verify.verify_options import VerifyOptions
 
 CLOSE_GAP = 1e-6  # an undecided box whose certified share is known to within this is not split further
 MIN_WIDTH = 2.0 ** -52  # narrower unit-coordinate sides are not split (keeps every midpoint exact)
@@ -45,54 +45,6 @@ KNOWN_BYTES = 6 << 30  # boxes keep their pre-activation bounds for their childr
 SHARE_KS = (1, 4, 8)  # half-space volumes: numbers of coefficients handled exactly (measured: k = 8 pays off)
 
 Progress = Callable[[float, float], None]
-
-
-@dataclass(frozen=True)
-class VerifyOptions:
-    """How to verify: bound rule, split-dimension rule and the anytime stop rules.
-
-    ``threads`` defaults to 1: on a busy shared CPU torch's OpenMP threads wait on each other (measured: 30x fewer
-    boxes per second in the CLI), while a second thread gains under 1.5x on a quiet machine.
-    """
-
-    bounds: str = DEFAULT_BOUNDS
-    branching: str = DEFAULT_BRANCHING
-    tolerance_pct: float = 0.01
-    time_limit: float = 60.0
-    batch_size: int = 4096
-    max_boxes: int = 2_000_000
-    witnesses: bool = False
-    stop_at_violation: bool = False  # stop as soon as one box is certified violating everywhere (a witness)
-    threads: int | None = 1  # torch intra-op threads during the run, restored after; None leaves torch's setting
-
-    def __post_init__(self) -> None:
-        if self.bounds not in BOUNDS:
-            raise InputError(f"verify options: 'bounds' must be one of {list(BOUNDS)}, got {self.bounds!r}")
-        if self.branching not in BRANCHINGS:
-            raise InputError(f"verify options: 'branching' must be one of {list(BRANCHINGS)}, got {self.branching!r}")
-        if not _real(self.tolerance_pct) or not 0 <= self.tolerance_pct <= 100:
-            raise InputError(f"verify options: 'tolerance_pct' must be in [0, 100] percentage points, "
-                             f"got {self.tolerance_pct!r}")
-        if not _real(self.time_limit) or math.isnan(self.time_limit) or self.time_limit <= 0:
-            raise InputError(f"verify options: 'time_limit' must be a positive number of seconds, "
-                             f"got {self.time_limit!r}")
-        for key, low in (("batch_size", 2), ("max_boxes", 1)):
-            value = getattr(self, key)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise InputError(f"verify options: {key!r} must be an integer >= {low}, got {value!r}")
-        if self.max_boxes < self.batch_size:
-            raise InputError(f"verify options: 'max_boxes' ({self.max_boxes}) must be at least 'batch_size' "
-                             f"({self.batch_size})")
-        for key in ("witnesses", "stop_at_violation"):
-            if not isinstance(getattr(self, key), bool):
-                raise InputError(f"verify options: {key!r} must be true or false, got {getattr(self, key)!r}")
-        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
-                                         or self.threads < 1):
-            raise InputError(f"verify options: 'threads' must be a positive integer or None, got {self.threads!r}")
-
-
-def _real(value: object) -> bool:
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
 @dataclass(frozen=True)
@@ -550,9 +502,10 @@ def _decide_together(net: Network, props: list[Property], options: VerifyOptions
         rows = np.flatnonzero(argmin == decision)
         if not len(rows):
             continue
+        errors = net.float32_error()  # negating the outputs is exact: the same rounding
         model = net if not decision else Network(net.weights[:-1] + (-net.weights[-1],),
-                                                 net.biases[:-1] + (-net.biases[-1],), net.activations)
-        safe, violated = decide_boxes(model, lower[rows], upper[rows], forbidden[rows])
+                                                 net.biases[:-1] + (-net.biases[-1],), net.activations, errors)
+        safe, violated = decide_boxes(model, lower[rows], upper[rows], forbidden[rows], semantics=options.semantics)
         out.extend((row, bool(bad)) for row, ok, bad in zip(rows, safe, violated) if ok or bad)
     seconds = (time.perf_counter() - start) / max(len(out), 1)
     results = []
@@ -572,7 +525,7 @@ def _verify(net: Network, prop: Property, options: VerifyOptions, progress: Prog
     start = time.perf_counter()
     if prop.input_size != net.input_size:
         raise InputError(f"property {prop.name!r} has {prop.input_size} inputs, the network {net.input_size}")
-    spec = _spec(net, prop)
+    spec = _spec(net, prop, options.semantics)
     if not isinstance(spec, Spec):
         pct, boxes = (100.0 if spec else 0.0), None
         if options.witnesses:
@@ -591,7 +544,8 @@ def _verify(net: Network, prop: Property, options: VerifyOptions, progress: Prog
 def _search(net: Network, prop: Property, options: VerifyOptions, progress: Progress | None, first_pass_only: bool,
             spec: Spec, start: float) -> VerificationResult:
     """The branch and bound of one property whose spec rows are known, with the threads already set."""
-    bnet = BoundNet.from_network(net, np.array(prop.lower), np.array(prop.upper), spec.matrix, spec.offset)
+    bnet = BoundNet.from_network(net, np.array(prop.lower), np.array(prop.upper), spec.matrix, spec.offset,
+                                 options.semantics)
     search = _Search(bnet, spec.groups, spec.rows, options)
     stop = "interrupt" if first_pass_only else None
     last_report = start
@@ -643,11 +597,13 @@ class Spec:
     rows: int
 
 
-def _spec(net: Network, prop: Property) -> Spec | bool:
+def _spec(net: Network, prop: Property, semantics: str = "float64") -> Spec | bool:
     """The property's spec rows, grouped; ``True`` when every point is unsafe, ``False`` when none is.
 
     A row whose coefficients on the last hidden layer are exactly zero is a constant, decided in exact rational
-    arithmetic: one that holds drops out of its group, one that fails removes its group.
+    arithmetic: one that holds drops out of its group, one that fails removes its group. Only in the float64
+    semantics: in float32 a constant in exact arithmetic can still round to a tie (``y1 = x + 1e-10``), so such a
+    row stays a row, bounded with its rounding like every other.
     """
     region = prop.region(net.output_size)
     matrix, offset, clause = region.matrices()
@@ -655,7 +611,7 @@ def _spec(net: Network, prop: Property) -> Spec | bool:
     groups: list[list[int]] = [[] for _ in region.clauses]
     for r, c in enumerate(clause):
         groups[c].append(r)
-    candidates = np.flatnonzero(np.all(matrix @ net.weights[-1] == 0, axis=1))
+    candidates = np.flatnonzero(np.all(matrix @ net.weights[-1] == 0, axis=1)) if semantics == "float64" else []
     constant = {int(r): _constant_row(net, matrix[r], offset[r]) for r in candidates}
     kept = []
     for rows in groups:

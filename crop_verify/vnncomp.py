@@ -22,7 +22,7 @@ from crop_verify.io import atomic_write_text
 from crop_verify.network import Network
 from crop_verify.onnx_io import load_onnx, onnx_runner
 from crop_verify.properties import Property
-from crop_verify.registry import DEFAULT_BOUNDS
+from crop_verify.registry import DEFAULT_BOUNDS, DEFAULT_SEMANTICS
 from crop_verify.verify import VerifyOptions, verify_property
 from crop_verify.vnnlib import VnnlibSpec, read_vnnlib
 
@@ -119,7 +119,7 @@ NEURON_SPLIT_DIMS = 12
 
 def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
           quick: SearchOptions = QUICK_SEARCH, attack: SearchOptions = ATTACK,
-          bounds: str = DEFAULT_BOUNDS) -> Answer:
+          bounds: str = DEFAULT_BOUNDS, semantics: str = DEFAULT_SEMANTICS) -> Answer:
     """Answer one instance within ``timeout`` seconds (wall time from the call): a quick counterexample search on
     every input box, then per box a short verification slice, a gradient attack, and verification with the rest of
     the time (input splitting in few dimensions, neuron splitting in many: ``decide_property``)."""
@@ -140,8 +140,9 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
         witness = confirmer.confirm(prop, candidates, net.output_size) if len(candidates) else None
         return None if witness is None else Answer("sat", time.perf_counter() - start, how, *witness)
 
+    float32 = semantics == "float32"
     for prop in spec.properties:
-        answer = found(prop, find_counterexamples(net, prop, quick), "counterexample search")
+        answer = found(prop, find_counterexamples(net, prop, quick, float32=float32), "counterexample search")
         if answer is not None:
             return answer
     reserve = min(RESERVE_SHARE * timeout, RESERVE_SECONDS)
@@ -151,7 +152,7 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
         for stage in (0, 1):
             seconds = min(FIRST_SLICE, left()) if stage == 0 else left() - reserve
             if seconds > 0:
-                outcome, candidates = decide_property(net, prop, seconds, bounds)
+                outcome, candidates = decide_property(net, prop, seconds, bounds, semantics)
                 if outcome == "unsat":
                     break
                 answer = found(prop, candidates, "certified violating box")
@@ -161,7 +162,8 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
                     return Answer("timeout", time.perf_counter() - start, "violating box, no float32 witness")
             budget = min(ATTACK_SECONDS, left()) if stage == 0 else left()
             if budget > 0:
-                answer = found(prop, find_counterexamples(net, prop, attack, time_limit=budget), "gradient attack")
+                answer = found(prop, find_counterexamples(net, prop, attack, time_limit=budget, float32=float32),
+                               "gradient attack")
                 if answer is not None:
                     return answer
         if outcome != "unsat":
@@ -169,8 +171,8 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
     return Answer("unsat", time.perf_counter() - start, "verified")
 
 
-def decide_property(net: Network, prop: Property, seconds: float, bounds: str = DEFAULT_BOUNDS
-                    ) -> tuple[str, np.ndarray]:
+def decide_property(net: Network, prop: Property, seconds: float, bounds: str = DEFAULT_BOUNDS,
+                    semantics: str = DEFAULT_SEMANTICS) -> tuple[str, np.ndarray]:
     """Whether ``prop``'s unsafe region is unreachable (``"unsat"``) within ``seconds``, else ``"unknown"`` with
     the centres of boxes certified violating (to confirm as witnesses; empty if none). Input splitting where few
     inputs are free or the network is not piecewise linear; else alpha-CROWN at the root and neuron splitting."""
@@ -178,13 +180,14 @@ def decide_property(net: Network, prop: Property, seconds: float, bounds: str = 
     from crop_verify.bounds import BoundNet, alpha_crown, crown
     from crop_verify.verify import Spec, _spec
 
-    spec = _spec(net, prop)
+    spec = _spec(net, prop, semantics)
     if not isinstance(spec, Spec):
         return ("unknown" if spec else "unsat"), (np.array([prop.lower]) if spec else np.zeros((0, net.input_size)))
-    bnet = BoundNet.from_network(net, np.array(prop.lower), np.array(prop.upper), spec.matrix, spec.offset)
+    bnet = BoundNet.from_network(net, np.array(prop.lower), np.array(prop.upper), spec.matrix, spec.offset,
+                                 semantics)
     if len(bnet.free) <= NEURON_SPLIT_DIMS or not bnet.piecewise_linear:
         options = VerifyOptions(bounds=bounds, tolerance_pct=0.0, time_limit=seconds, witnesses=True,
-                                stop_at_violation=True)
+                                stop_at_violation=True, semantics=semantics)
         result = verify_property(net, prop, options)
         boxes = result.violating_boxes
         if boxes is not None and len(boxes):

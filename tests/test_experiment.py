@@ -119,7 +119,7 @@ def test_shipped_configs_validate():
     ({"seeds": [0, 0]}, "'seeds' has repeated entries"),
     ({"steps": -3}, "'steps' must be a positive integer"),
     ({"methods": ["ppo", "lppo"], "cost_limits": {}}, "lppo needs a cost limit per env, or one of"),
-    ({"verification": {"time_limit": 0}}, "'verification.time_limit' must be a positive number"),
+    ({"verification": {"time_limit": 0}}, "'verification.time_limit' must be a positive"),
     ({"verification": {"bounds": "magic"}}, "'verification.bounds' must be one of"),
     ({"verification": {"also": ["hardcoded"]}}, "'verification.also' must be a list of further property sets"),
     ({"evaluation": {"episodes": 1.5}}, "'evaluation.episodes' must be a positive integer"),

@@ -23,6 +23,11 @@ from crop_verify.verify import (
 N = 23  # the navigation observation; the closed-form networks read only a few of these inputs
 
 
+def exact(**options) -> VerifyOptions:
+    """The verifier's logic in exact arithmetic: the float64 semantics (the float32 one: tests/test_execution.py)."""
+    return VerifyOptions(**{"semantics": "float64", **options})
+
+
 def _layer(rows: list[dict[int, float]], inputs: int) -> np.ndarray:
     w = np.zeros((len(rows), inputs))
     for i, row in enumerate(rows):
@@ -63,7 +68,7 @@ def _assert_converged(res: VerificationResult, truth_pct: float, used: list[int]
 def test_diamond_converges_to_its_area_and_splits_only_the_inputs_used(branching):
     lower, upper = _box(x3=(-1.0, 1.0), x7=(-1.0, 1.0))
     prop = Property("diamond", lower, upper, (0,))
-    res = verify_property(_diamond(0.6), prop, VerifyOptions(branching=branching, time_limit=20))
+    res = verify_property(_diamond(0.6), prop, exact(branching=branching, time_limit=20))
     _assert_converged(res, 100 * 2 * 0.6 ** 2 / 4, [3, 7])
     assert res.split_counts[[3, 7]].sum() > 0
 
@@ -73,8 +78,8 @@ def test_influence_alone_misses_symmetric_relaxations_that_smart_credits():
     """|x7| relaxed on [-1, 1] has coefficient 0 in both linear bounds, so width x |coefficient| never picks x7."""
     lower, upper = _box(x3=(-1.0, 1.0), x7=(-1.0, 1.0))
     prop = Property("diamond", lower, upper, (0,))
-    influence = verify_property(_diamond(0.6), prop, VerifyOptions(branching="influence", time_limit=0.5))
-    smart = verify_property(_diamond(0.6), prop, VerifyOptions(branching="smart", time_limit=20))
+    influence = verify_property(_diamond(0.6), prop, exact(branching="influence", time_limit=0.5))
+    smart = verify_property(_diamond(0.6), prop, exact(branching="smart", time_limit=20))
     # influence never splits x7, however long it runs; smart decides every box (not a race against the clock)
     assert smart.status == "exact" and influence.upper_pct - influence.lower_pct > 10
     assert influence.split_counts[7] == 0 < smart.split_counts[7]
@@ -82,7 +87,7 @@ def test_influence_alone_misses_symmetric_relaxations_that_smart_credits():
 
 @pytest.mark.parametrize(("threshold", "truth"), [(2.5, 100 / 48), (1.5, 50.0), (0.5, 100 - 100 / 48)])
 def test_halfspace_is_exact_without_splitting(threshold, truth):
-    res = verify_property(_halfspace(threshold), Property("h", *_box(), (0,)), VerifyOptions(time_limit=20))
+    res = verify_property(_halfspace(threshold), Property("h", *_box(), (0,)), exact(time_limit=20))
     _assert_converged(res, truth, [0, 5, 9])
     assert res.boxes == 1 and res.split_counts.sum() == 0
 
@@ -94,7 +99,7 @@ def _maximum() -> Network:
 
 
 def test_maximum_with_unstable_relus_converges_by_splitting():
-    res = verify_property(_maximum(), Property("max", *_box(), (0,)), VerifyOptions(time_limit=20, tolerance_pct=1e-5))
+    res = verify_property(_maximum(), Property("max", *_box(), (0,)), exact(time_limit=20, tolerance_pct=1e-5))
     # the boxes around the corner (0.7, 0.7) are never affine: the gap shrinks with their volume
     assert res.stop == "tolerance" and res.upper_pct - res.lower_pct <= 1e-5
     assert res.lower_pct <= 51.0 <= res.upper_pct
@@ -106,10 +111,10 @@ def test_argmin_with_a_fixed_input_and_two_forbidden_actions():
     w1 = _layer([{0: 1.0}, {1: 1.0}, {6: 1.0}], N)
     net = Network((w1, np.eye(3)), (np.zeros(3), np.array([0.0, 0.0, 0.2])))
     prop = Property("argmin", *_box(x6=(0.3, 0.3)), (0, 1), decision="argmin")
-    res = verify_property(net, prop, VerifyOptions(time_limit=20))
+    res = verify_property(net, prop, exact(time_limit=20))
     _assert_converged(res, 75.0, [0, 1])
     other = Property("argmin_far", *_box(x6=(0.3, 0.3), x0=(0.0, 0.9)), (1, 0), decision="argmin")
-    res = verify_property(net, other, VerifyOptions(time_limit=20, tolerance_pct=0.01))
+    res = verify_property(net, other, exact(time_limit=20, tolerance_pct=0.01))
     truth = 100 * (1 - (0.4 / 0.9) * 0.5)
     assert res.lower_pct <= truth <= res.upper_pct and res.upper_pct - res.lower_pct <= 0.01
 
@@ -122,7 +127,7 @@ def test_property_that_holds_everywhere_is_exactly_zero(bounds):
     net = Network((w1, w2), (np.zeros(6), np.array([-0.05, 0.0])))
     lower, upper = _box(x3=(-1.0, 1.0), x7=(-1.0, 1.0))
     res = verify_property(net, Property("safe", lower, upper, (0,)),
-                          VerifyOptions(bounds=bounds, tolerance_pct=100.0, time_limit=20))
+                          exact(bounds=bounds, tolerance_pct=100.0, time_limit=20))
     assert res.upper_pct == 0.0 and res.lower_pct == 0.0
     assert res.status == "exact" and res.stop == "decided" and res.boxes > 1
 
@@ -131,20 +136,20 @@ def test_property_that_holds_everywhere_is_exactly_zero(bounds):
 def test_property_violated_everywhere_is_exactly_100(bounds):
     net = _diamond(2.5)
     lower, upper = _box(x3=(-1.0, 1.0), x7=(-1.0, 1.0))
-    res = verify_property(net, Property("bad", lower, upper, (0,)), VerifyOptions(bounds=bounds, time_limit=20))
+    res = verify_property(net, Property("bad", lower, upper, (0,)), exact(bounds=bounds, time_limit=20))
     assert res.lower_pct == 100.0 and res.upper_pct == 100.0 and res.status == "exact"
 
 
 def test_trivial_properties():
     net = random_network([N, 8, 3], seed=0)
-    everything = verify_property(net, Property("all", *_box(), (0, 1, 2)))
+    everything = verify_property(net, Property("all", *_box(), (0, 1, 2)), exact())
     assert (everything.lower_pct, everything.upper_pct, everything.status) == (100.0, 100.0, "exact")
     tie = Network((net.weights[0], np.vstack([net.weights[1][:1], net.weights[1][:1]])),
                   (net.biases[0], np.array([0.5, 0.5])))
-    ties = verify_property(tie, Property("tie", *_box(), (1,)))  # outputs always equal: ties violate
+    ties = verify_property(tie, Property("tie", *_box(), (1,)), exact())  # outputs always equal: ties violate
     assert (ties.lower_pct, ties.upper_pct) == (100.0, 100.0)
     x = np.random.default_rng(0).random(N)
-    point = verify_property(net, Property("point", tuple(x), tuple(x), (1,)))
+    point = verify_property(net, Property("point", tuple(x), tuple(x), (1,)), exact())
     y = net.forward(x)
     expected = 100.0 if y[1] >= max(y[0], y[2]) else 0.0
     assert point.lower_pct == point.upper_pct == expected and point.status == "exact"
@@ -175,7 +180,7 @@ def test_certified_interval_contains_a_monte_carlo_estimate(seed):
     mc = _monte_carlo_pct(net, prop, count, seed)
     margin = 100 * 5 * math.sqrt(0.25 / count)
     for bounds in ("crown", "ibp"):
-        res = verify_property(net, prop, VerifyOptions(bounds=bounds, time_limit=1.0, batch_size=1024))
+        res = verify_property(net, prop, exact(bounds=bounds, time_limit=1.0, batch_size=1024))
         assert res.lower_pct - margin <= mc <= res.upper_pct + margin
         assert 0.0 <= res.lower_pct <= res.upper_pct <= 100.0
 
@@ -183,7 +188,7 @@ def test_certified_interval_contains_a_monte_carlo_estimate(seed):
 def test_witness_boxes_are_violating_everywhere():
     lower, upper = _box()
     prop, net = Property("max", lower, upper, (0,)), _maximum()
-    res = verify_property(net, prop, VerifyOptions(witnesses=True, time_limit=20, tolerance_pct=1e-3))
+    res = verify_property(net, prop, exact(witnesses=True, time_limit=20, tolerance_pct=1e-3))
     boxes = res.violating_boxes
     assert boxes.ndim == 3 and boxes.shape[1:] == (2, N) and boxes.shape[0] > 0
     assert np.all(boxes[:, 0] >= np.array(lower)) and np.all(boxes[:, 1] <= np.array(upper))
@@ -191,7 +196,7 @@ def test_witness_boxes_are_violating_everywhere():
     x = boxes[:, None, 0] + (boxes[:, None, 1] - boxes[:, None, 0]) * t
     y = net.forward(x)
     assert np.all(y[..., 0] >= y[..., 1])
-    assert verify_property(net, prop).violating_boxes is None
+    assert verify_property(net, prop, exact()).violating_boxes is None
 
 
 def _hard() -> tuple[Network, Property]:
@@ -209,7 +214,7 @@ def test_time_limit_is_respected(monkeypatch):
 
     monkeypatch.setattr(verify_module, "time", SimpleNamespace(perf_counter=clock))
     net, prop = _hard()
-    res = verify_property(net, prop, VerifyOptions(time_limit=0.5))
+    res = verify_property(net, prop, exact(time_limit=0.5))
     assert res.stop == "time" and res.status == "bounded" and res.upper_pct - res.lower_pct > 0.0
     # today: start, rate, (now, rate) at 0.2 and 0.4 s elapsed, stop at 0.6 s, the result's reading: 8 in all
     assert 0.5 <= res.seconds <= 0.8 and len(readings) <= 10 and res.boxes > 1
@@ -217,8 +222,8 @@ def test_time_limit_is_respected(monkeypatch):
 
 def test_tolerance_stop():
     prop = Property("max", *_box(), (0,))
-    loose = verify_property(_maximum(), prop, VerifyOptions(time_limit=20, tolerance_pct=1.0))
-    tight = verify_property(_maximum(), prop, VerifyOptions(time_limit=20, tolerance_pct=1e-3))
+    loose = verify_property(_maximum(), prop, exact(time_limit=20, tolerance_pct=1.0))
+    tight = verify_property(_maximum(), prop, exact(time_limit=20, tolerance_pct=1e-3))
     for res, tol in ((loose, 1.0), (tight, 1e-3)):
         assert res.stop == "tolerance" and res.lower_pct <= 51.0 <= res.upper_pct <= res.lower_pct + tol
     assert loose.boxes < tight.boxes
@@ -227,7 +232,7 @@ def test_tolerance_stop():
 @pytest.mark.slow
 def test_memory_cap_evicts_but_stays_sound():
     net, prop = _hard()
-    res = verify_property(net, prop, VerifyOptions(time_limit=1.0, batch_size=64, max_boxes=64))
+    res = verify_property(net, prop, exact(time_limit=1.0, batch_size=64, max_boxes=64))
     assert res.stats["evicted_boxes"] > 0 and res.stats["open_boxes"] <= 64 and res.status == "bounded"
     mc = _monte_carlo_pct(net, prop, 100_000, 0)
     assert res.lower_pct - 2.0 <= mc <= res.upper_pct + 2.0
@@ -244,7 +249,7 @@ def test_interrupt_returns_sound_bounds_and_the_rest_get_one_pass():
             raise KeyboardInterrupt
 
     results = verify_properties(net, [prop, Property("next", prop.lower, prop.upper, (1,))],
-                                VerifyOptions(time_limit=20), progress)
+                                exact(time_limit=20), progress)
     assert [r.stop for r in results] == ["interrupt", "interrupt"]
     assert results[1].boxes == 1 and all(r.lower_pct <= r.upper_pct for r in results)
     assert all(lo <= hi for lo, hi in calls)
@@ -266,7 +271,7 @@ def test_threads_are_set_for_the_run_and_restored():
         for before, during in ((2, 1), (1, 2)):  # whatever torch ran with before, the run gets its own count
             torch.set_num_threads(before)
             seen = []
-            verify_property(net, prop, VerifyOptions(time_limit=0.05, threads=during),
+            verify_property(net, prop, exact(time_limit=0.05, threads=during),
                             lambda lo, hi, seen=seen: seen.append(torch.get_num_threads()))
             assert seen and set(seen) == {during} and torch.get_num_threads() == before
     finally:
@@ -296,13 +301,13 @@ def test_general_region_with_constants_and_clauses_of_different_lengths():
     region = OutputRegion(((LinearConstraint((1.0, 0.0), -0.75),),
                            (LinearConstraint((0.0, 1.0), -0.5), LinearConstraint((-1.0, 0.0), 0.25))))
     prop = Property("general", (0.0, 0.0), (1.0, 1.0), unsafe=region)
-    res = verify_property(net, prop, VerifyOptions(time_limit=20))
+    res = verify_property(net, prop, exact(time_limit=20))
     assert res.lower_pct <= 37.5 <= res.upper_pct and res.upper_pct - res.lower_pct < 1e-4
     always = OutputRegion((*region.clauses, ()))  # a trailing empty clause always holds
-    res = verify_property(net, Property("always", (0.0, 0.0), (1.0, 1.0), unsafe=always), VerifyOptions())
+    res = verify_property(net, Property("always", (0.0, 0.0), (1.0, 1.0), unsafe=always), exact())
     assert res.lower_pct == res.upper_pct == 100.0
     never = OutputRegion(((LinearConstraint((0.0, 0.0), -1.0),),))  # 0 >= 1 never holds
-    res = verify_property(net, Property("never", (0.0, 0.0), (1.0, 1.0), unsafe=never), VerifyOptions())
+    res = verify_property(net, Property("never", (0.0, 0.0), (1.0, 1.0), unsafe=never), exact())
     assert res.lower_pct == res.upper_pct == 0.0 and res.status == "exact"
 
 
@@ -316,8 +321,8 @@ def test_smooth_networks_certified_interval_contains_a_monte_carlo_estimate(acti
     count = 200_000
     mc = _monte_carlo_pct(net, prop, count, 0)
     margin = 100 * 5 * math.sqrt(0.25 / count)
-    first = verify_property(net, prop, VerifyOptions(time_limit=0.05, batch_size=64))
-    res = verify_property(net, prop, VerifyOptions(time_limit=3.0, tolerance_pct=0.0))
+    first = verify_property(net, prop, exact(time_limit=0.05, batch_size=64))
+    res = verify_property(net, prop, exact(time_limit=3.0, tolerance_pct=0.0))
     assert res.lower_pct - margin <= mc <= res.upper_pct + margin
     assert res.upper_pct - res.lower_pct < first.upper_pct - first.lower_pct
     assert 0.0 < mc < 100.0 and res.status == "bounded"

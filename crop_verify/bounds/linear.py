@@ -63,7 +63,7 @@ def _first_layer_rows(net: BoundNet, relax: Relaxation, zc0: Tensor, radius: Ten
     lower_coef = big_p.add_(big_q)
     upper_coef = big_q.mul_(-2).add_(lower_coef)
     spread = lower_coef.abs_()
-    margin = _margin(net, aw @ net.crown_scale[0], b).unsqueeze(1)
+    margin = (_margin(net, aw @ net.crown_scale[0], b) + net.perturbation[1]).unsqueeze(1)
     lower = base + qz + w.clamp(max=0) @ t.T - spread.sum(-1) - margin
     upper = base - qz + w.clamp(min=0) @ t.T + upper_coef.abs_().sum(-1) + margin
     return lower, upper, spread
@@ -119,7 +119,8 @@ def _unstable_rows(net: BoundNet, k: int, relax: list[Relaxation], lo: Tensor, h
                                           k - 1)
     x = (coef.reshape(-1, coef.shape[-1]) @ net.weights[0]).view(coef.shape[0], batch, d).mul_(radius)
     bound = offset + torch.bmm(coef.transpose(0, 1), zc0.unsqueeze(-1)).squeeze(-1).T
-    bound = bound - _margin(net, magnitude, torch.cat([bias, bias]))
+    drift = net.perturbation[k][idx].T
+    bound = bound - _margin(net, magnitude, torch.cat([bias, bias]), torch.cat([drift, drift]))
     low_spread = x[:count].abs_()
     crown_lo = (bound[:count] - low_spread.sum(-1)).T
     crown_hi = (x[count:].abs_().sum(-1) - bound[count:]).T
@@ -274,7 +275,8 @@ def _rows_bound(net: BoundNet, k: int, relax: list[Relaxation], idx: Tensor, zc0
                                           k - 1)
     x = (coef.reshape(-1, coef.shape[-1]) @ net.weights[0]).view(coef.shape[0], batch, d) * radius
     bound = offset + torch.bmm(coef.transpose(0, 1), zc0.unsqueeze(-1)).squeeze(-1).T
-    bound = bound - _margin(net, magnitude, torch.cat([bias, bias]))
+    drift = net.perturbation[k][idx].T
+    bound = bound - _margin(net, magnitude, torch.cat([bias, bias]), torch.cat([drift, drift]))
     spread = x.abs().sum(-1)
     return (bound[:count] - spread[:count]).T, (spread[count:] - bound[count:]).T
 

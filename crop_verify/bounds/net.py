@@ -3,12 +3,14 @@ the unit cube of its free dimensions, and the rounding margins of every layer (d
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from crop_verify import execution
 from crop_verify.bounds.activations import ACTIVATIONS
 from crop_verify.bounds.rounding import DTYPE, UNIT, gamma
 from crop_verify.network import Network
@@ -50,11 +52,16 @@ class BoundNet:
     interval_clip: tuple[tuple[Tensor, Tensor], ...]
     last_fold: Tensor
     gamma: float
+    perturbation: tuple[Tensor, ...]
+    """Per layer (n_k,), how far the model's own execution can move each pre-activation (the last: each spec row)
+    from the exact function of its computed inputs: zeros in the float64 semantics, the graph's float32 rounding
+    (``execution``) in the float32 one. Every bound of layer ``k`` is widened by it."""
 
     @classmethod
-    def from_network(cls, net: Network, lower: np.ndarray, upper: np.ndarray,
-                     spec: np.ndarray | None = None, offset: np.ndarray | None = None) -> BoundNet:
-        """Fold the box ``[lower, upper]`` (input space) and the spec rows ``spec @ y + offset`` into ``net``."""
+    def from_network(cls, net: Network, lower: np.ndarray, upper: np.ndarray, spec: np.ndarray | None = None,
+                     offset: np.ndarray | None = None, semantics: str = "float64") -> BoundNet:
+        """Fold the box ``[lower, upper]`` (input space) and the spec rows ``spec @ y + offset`` into ``net``; with
+        ``semantics="float32"`` every bound also covers the model's float32 execution (``Network.float32_error``)."""
         lower = np.asarray(lower, dtype=np.float64).reshape(-1)
         upper = np.asarray(upper, dtype=np.float64).reshape(-1)
         if lower.shape != upper.shape or lower.shape[0] != net.input_size or np.any(lower > upper):
@@ -87,17 +94,18 @@ class BoundNet:
                                     torch.cat([w.clamp(max=0).T, w.clamp(min=0).T], 1)]) for w in ws)
         base = dict(weights=ws, biases=bs, activations=net.activations, abs_weights=tuple(w.abs() for w in ws),
                     interval_weights=interval, free=free, x0=lower, width=width, gamma=g)
+        drift = _drift(net, lower, upper, spec, semantics)
 
         def build(lo: list[Tensor], hi: list[Tensor]) -> BoundNet:
-            errors, scales, last_fold = _margins(ws, bs, net.activations, lo, hi, folds, spec_abs, g)
+            errors, scales, last_fold, moved = _margins(ws, bs, net.activations, lo, hi, folds, spec_abs, g, drift)
             return cls(**base, interval_biases=tuple(torch.cat([b - e, b + e]) for b, e in zip(bs, errors)),
                        root_lower=tuple(lo), root_upper=tuple(hi), interval_error=errors, crown_scale=scales,
                        interval_clip=tuple((torch.cat([a, a]), torch.cat([b, b])) for a, b in zip(lo, hi)),
-                       last_fold=last_fold)
+                       last_fold=last_fold, perturbation=moved)
 
         # Margins from a sound interval pass on the root box; CROWN on the root tightens the root bounds, and the
         # margins are recomputed from the tighter magnitudes (every later bound is clipped to these root bounds).
-        bnet = build(*_root_interval(ws, bs, net.activations, folds, spec_abs, g))
+        bnet = build(*_root_interval(ws, bs, net.activations, folds, spec_abs, g, drift))
         from crop_verify.bounds.linear import crown  # the rule tightens the net it is defined on
 
         if len(free):
@@ -149,8 +157,30 @@ def _last_fold(spec_abs: tuple[np.ndarray, ...] | None, folds: list[np.ndarray],
     return 2 * g * (s @ (w @ a_prev + b) + o) + s @ fold
 
 
+Drift = Callable[[int, np.ndarray], np.ndarray] | None
+"""Layer ``k``'s execution drift (its pre-activations' or, for the last layer, the spec rows') for inputs of the
+given magnitudes; None in the float64 semantics."""
+
+
+def _drift(net: Network, lower: np.ndarray, upper: np.ndarray, spec: np.ndarray | None, semantics: str) -> Drift:
+    """The float32 semantics' per-layer drift (``Network.float32_error`` at the layer's input magnitudes; the first
+    layer's are the input box's, in input space; the last layer's drift is carried through ``|spec|``)."""
+    if semantics == "float64":
+        return None
+    if semantics != "float32":
+        raise ValueError(f"semantics must be float32 or float64, got {semantics!r}")
+    errors, box = net.float32_error(), np.maximum(np.abs(lower), np.abs(upper))
+    last = len(errors) - 1
+
+    def drift(k: int, magnitude: np.ndarray) -> np.ndarray:
+        moved = execution.layer_perturbation(*errors[k], box if k == 0 else magnitude)
+        return np.abs(spec) @ moved if k == last and spec is not None else moved
+
+    return drift
+
+
 def _root_interval(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], activations: tuple[str, ...],
-                   folds: list[np.ndarray], spec_abs: tuple[np.ndarray, ...] | None, g: float
+                   folds: list[np.ndarray], spec_abs: tuple[np.ndarray, ...] | None, g: float, drift: Drift
                    ) -> tuple[list[Tensor], list[Tensor]]:
     """Sound interval bounds of every layer on the whole unit cube, each layer widened by its rounding bound."""
     lo_in, hi_in = np.zeros(ws[0].shape[1]), np.ones(ws[0].shape[1])
@@ -159,7 +189,7 @@ def _root_interval(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], activations: 
         w, b = w.numpy(), b.numpy()
         a = np.maximum(np.abs(lo_in), np.abs(hi_in))
         fold = _last_fold(spec_abs, folds, a, g) if k == len(ws) - 1 else folds[k]
-        err = 4 * g * (np.abs(w) @ a + np.abs(b)) + fold
+        err = 4 * g * (np.abs(w) @ a + np.abs(b)) + fold + (0.0 if drift is None else drift(k, a))
         centre, radius = w @ ((lo_in + hi_in) / 2) + b, np.abs(w) @ ((hi_in - lo_in) / 2)
         lo, hi = centre - radius - err, centre + radius + err
         lows.append(torch.from_numpy(lo))
@@ -170,22 +200,28 @@ def _root_interval(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], activations: 
 
 
 def _margins(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], activations: tuple[str, ...], lo: list[Tensor],
-             hi: list[Tensor], folds: list[np.ndarray], spec_abs: tuple[np.ndarray, ...] | None, g: float
-             ) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...], Tensor]:
-    """Per-layer rounding bounds from the root magnitudes (see ``BoundNet``): interval errors, CROWN scales and
-    the spec-fold error of the last layer."""
-    errors, scales = [], []
+             hi: list[Tensor], folds: list[np.ndarray], spec_abs: tuple[np.ndarray, ...] | None, g: float,
+             drift: Drift) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...], Tensor, tuple[Tensor, ...]]:
+    """Per-layer rounding bounds from the root magnitudes (see ``BoundNet``): interval errors, CROWN scales, the
+    spec-fold error of the last layer (the last layer's drift in it) and each layer's execution drift. A CROWN
+    margin weighs a layer's scale by ``8 g`` (``linear._margin``), so the drift enters the scale divided by that."""
+    errors, scales, moved = [], [], []
     a_prev = torch.ones(ws[0].shape[1], dtype=DTYPE)
     last = len(ws) - 1
     for k, (w, b) in enumerate(zip(ws, bs)):
         terms = w.abs() @ a_prev + b.abs()
+        shift = torch.zeros_like(b) if drift is None else torch.from_numpy(drift(k, a_prev.numpy()))
+        moved.append(shift)
         fold = torch.from_numpy(_last_fold(spec_abs, folds, a_prev.numpy(), g) if k == last else folds[k])
-        errors.append(4 * g * terms + fold)
+        if k == last:
+            fold = fold + shift
+        errors.append(4 * g * terms + fold + (shift if k < last else 0.0))
         if k < last:
             act = ACTIVATIONS[activations[k]]
-            scales.append(terms + 6 * torch.maximum(lo[k].abs(), hi[k].abs()) + fold + act.intercept_scale)
+            scales.append(terms + 6 * torch.maximum(lo[k].abs(), hi[k].abs()) + fold + act.intercept_scale
+                          + shift / (8 * g))
             a_lo, a_hi = act.interval(lo[k], hi[k])
             a_prev = torch.maximum(a_lo.abs(), a_hi.abs()) * (1 + MAGNITUDE_SLACK)
-    return tuple(errors), tuple(scales), fold
+    return tuple(errors), tuple(scales), fold, tuple(moved)
 
 

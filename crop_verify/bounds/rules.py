@@ -46,11 +46,12 @@ fifth of CROWN's cost) on every box, then CROWN (never looser: it intersects its
 
 
 def decide_boxes(net: Network, lower: np.ndarray, upper: np.ndarray, forbidden: np.ndarray,
-                 rules: tuple[str, ...] = DECIDE_RULES) -> tuple[np.ndarray, np.ndarray]:
+                 rules: tuple[str, ...] = DECIDE_RULES, semantics: str = "float64") -> tuple[np.ndarray, np.ndarray]:
     """Boxes (R, n) on which the argmax is certainly never (``safe``) or always (``violated``) a forbidden action
     (``forbidden`` (R, A) bool), ties unsafe: sound bounds on every pairwise difference ``y_j - y_k`` at once, for a
     batch of boxes of one network (one ``BoundNet`` over their hull), from the ``rules`` in turn (``RULES``, each in
-    its own chunks), each on the boxes still undecided.
+    its own chunks), each on the boxes still undecided, in ``semantics`` (``BoundNet.from_network``; the trainer's
+    penalty decides boxes for its float32 samples, where float64 bounds decide exactly as often as it matters).
 
     Only the ``A (A - 1) / 2`` differences with ``j < k`` are bounded: each rule bounds a spec row from below and
     above, and the lower bound of ``y_k - y_j`` is minus the upper bound of ``y_j - y_k`` (the same float
@@ -62,7 +63,7 @@ def decide_boxes(net: Network, lower: np.ndarray, upper: np.ndarray, forbidden: 
         return np.zeros(0, bool), np.zeros(0, bool)
     first, second = np.triu_indices(actions, k=1)
     eye = np.eye(actions)
-    bnet = BoundNet.from_network(net, lower.min(0), upper.max(0), eye[first] - eye[second])
+    bnet = BoundNet.from_network(net, lower.min(0), upper.max(0), eye[first] - eye[second], semantics=semantics)
     free, width = bnet.free, bnet.width[bnet.free]
     # unit coordinates of each box inside the hull, rounded outwards so each unit box covers its box
     u_lo = torch.from_numpy(np.clip(np.nextafter((lower[:, free] - bnet.x0[free]) / width, -np.inf), 0, 1))
