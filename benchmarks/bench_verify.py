@@ -25,7 +25,7 @@ from crop_verify.bounds import BoundNet, crown, ibp
 from crop_verify.estimate import violates
 from crop_verify.network import Network, random_network
 from crop_verify.properties import Property, load_properties
-from crop_verify.verify import VerifyOptions, spec_matrix, verify_property
+from crop_verify.verify import VerifyOptions, _spec, verify_property
 
 ROOT = Path(__file__).resolve().parent.parent
 BRANCHINGS = ("smart", "influence", "widest")
@@ -57,7 +57,8 @@ def plain_interval(net: BoundNet, lower: torch.Tensor, upper: torch.Tensor) -> t
 
 def bench_throughput() -> None:
     net = random_network([23, 64, 64, 6], seed=1)
-    bnet = BoundNet.from_network(net, np.zeros(23), np.ones(23), spec_matrix(6, (0,)))
+    spec = _spec(net, Property("forward", (0.0,) * 23, (1.0,) * 23, (0,)))  # rows y_0 - y_j, j = 1..5
+    bnet = BoundNet.from_network(net, np.zeros(23), np.ones(23), spec.matrix, spec.offset)
     print(f"1. bound throughput, 23-64-64-6, torch threads = {torch.get_num_threads()}")
     best = {}
     for name, rule, batches in (("plain", plain_interval, (4096, 16384, 65536)),
@@ -88,7 +89,7 @@ def gap_table(title: str, cases: list[tuple[str, Network, Property]], budgets: l
         for seconds in budgets:
             gaps = {}
             for branching in BRANCHINGS:
-                res = verify_property(net, prop, VerifyOptions(branching=branching, time_limit=seconds, threads=None))
+                res = verify_property(net, prop, VerifyOptions(branching=branching, time_limit=seconds))
                 gaps[branching] = res.upper_pct - res.lower_pct
                 print(f"     {seconds:4.0f} s {branching:9s} [{res.lower_pct:8.4f}, {res.upper_pct:8.4f}] % "
                       f"gap {gaps[branching]:8.4f}  {res.status:7s} {res.stop:9s} {res.boxes:9,d} boxes "

@@ -477,7 +477,7 @@ def vnncomp_batch(instances: Path, reference: Path | None, out_path: Path, jobs:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Entry point of the ``crop-verify`` console script and of ``python -m crop_verify``."""
-    from crop_verify.memory import keep_freed_memory
+    from crop_verify.runtime import configure_process
 
-    keep_freed_memory()
+    configure_process()
     cli.main(argv, prog_name="crop-verify")

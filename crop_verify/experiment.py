@@ -800,9 +800,9 @@ def _main(argv: Sequence[str]) -> int:
         print(f"usage: python -m crop_verify.experiment {'|'.join(POST_STEPS)} RUN_DIR EXPERIMENT_JSON",
               file=sys.stderr)
         return 2
-    from crop_verify.memory import keep_freed_memory
+    from crop_verify.runtime import configure_process
 
-    keep_freed_memory()
+    configure_process()
     step, run = argv[0], Path(argv[1])
     config, _ = read_experiment(argv[2])
     (verify_run if step == "verify" else evaluate_run)(run, config)

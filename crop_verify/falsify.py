@@ -68,8 +68,6 @@ def find_counterexamples(net: Network, prop: Property, options: SearchOptions = 
     gradient rounds stop after ``time_limit`` seconds from the call."""
     deadline = time.perf_counter() + time_limit
     spec_np, offset_np, clause = prop.region(net.output_size).matrices()
-    if spec_np.size == 0:
-        return np.array([prop.lower])
     spec64, offset64 = torch.from_numpy(spec_np.reshape(-1, net.output_size)), torch.from_numpy(offset_np)
     clauses = int(clause.max()) + 1
     member = torch.zeros(len(clause), clauses, dtype=torch.bool)

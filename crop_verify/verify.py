@@ -38,6 +38,9 @@ from crop_verify.network import Network
 from crop_verify.properties import Property
 from crop_verify.verify_options import VerifyOptions
 
+WITNESS_FIRST = 4096.0
+"""Added to the priority (log2 of a box's undecided volume minus its depth, above -4000 in the few dimensions input
+splitting works in) of the boxes known to hold violating points when a witness is wanted: they come first."""
 CLOSE_GAP = 1e-6  # an undecided box whose certified share is known to within this is not split further
 MIN_WIDTH = 2.0 ** -52  # narrower unit-coordinate sides are not split (keeps every midpoint exact)
 MAX_WITNESSES = 200_000
@@ -67,22 +70,6 @@ class VerificationResult:
     violating_boxes: np.ndarray | None = None
     split_counts: np.ndarray | None = None
     stats: Mapping[str, int] = field(default_factory=dict)
-
-
-def spec_matrix(num_outputs: int, forbidden: Iterable[int], decision: str = "argmax") -> np.ndarray:
-    """Rows ``y_k - y_j`` (k forbidden, j allowed), grouped by k: a point violates iff some group is all >= 0.
-
-    For ``argmin`` the outputs are negated. Shape (|F| * |not F|, num_outputs).
-    """
-    forbidden = sorted(set(int(a) for a in forbidden))
-    allowed = [j for j in range(num_outputs) if j not in forbidden]
-    sign = -1.0 if decision == "argmin" else 1.0
-    spec = np.zeros((len(forbidden) * len(allowed), num_outputs))
-    for g, k in enumerate(forbidden):
-        for i, j in enumerate(allowed):
-            spec[g * len(allowed) + i, k] += sign
-            spec[g * len(allowed) + i, j] -= sign
-    return spec
 
 
 class _Ledger:
@@ -300,7 +287,7 @@ class _Search:
             gap = (a.share_hi - a.share_lo)[keep]
             prio = torch.log2(gap) - depth[keep].to(DTYPE)
             if self.options.stop_at_violation:  # boxes known to hold violating points first: a witness is near
-                prio = torch.where(a.share_lo[keep] > 0, prio + 4096, prio)
+                prio = torch.where(a.share_lo[keep] > 0, prio + WITNESS_FIRST, prio)
             self.frontier.push(lo[keep], hi[keep], depth[keep], a.dim[keep], vlo[keep], vsafe[keep], prio,
                                a.known[keep])
         self._update()
@@ -532,18 +519,12 @@ def _verify(net: Network, prop: Property, options: VerifyOptions, progress: Prog
             boxes = np.stack([prop.lower, prop.upper])[None] if spec else np.zeros((0, 2, net.input_size))
         return VerificationResult(prop.name, pct, pct, "exact", "decided", 0, time.perf_counter() - start,
                                   options.bounds, boxes, np.zeros(net.input_size, dtype=np.int64), {})
-    threads = torch.get_num_threads()
-    if options.threads is not None:
-        torch.set_num_threads(options.threads)
-    try:
-        return _search(net, prop, options, progress, first_pass_only, spec, start)
-    finally:
-        torch.set_num_threads(threads)
+    return _search(net, prop, options, progress, first_pass_only, spec, start)
 
 
 def _search(net: Network, prop: Property, options: VerifyOptions, progress: Progress | None, first_pass_only: bool,
             spec: Spec, start: float) -> VerificationResult:
-    """The branch and bound of one property whose spec rows are known, with the threads already set."""
+    """The branch and bound of one property whose spec rows are known."""
     bnet = BoundNet.from_network(net, np.array(prop.lower), np.array(prop.upper), spec.matrix, spec.offset,
                                  options.semantics)
     search = _Search(bnet, spec.groups, spec.rows, options)

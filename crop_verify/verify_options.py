@@ -33,11 +33,8 @@ def _user(help: str, key: str | None = None, choices: tuple[str, ...] | None = N
 
 @dataclass(frozen=True)
 class VerifyOptions:
-    """How to verify: bound rule, split-dimension rule, arithmetic and the anytime stop rules.
-
-    ``threads`` defaults to 1: on a busy shared CPU torch's OpenMP threads wait on each other (measured: 30x fewer
-    boxes per second in the CLI), while a second thread gains under 1.5x on a quiet machine.
-    """
+    """How to verify: bound rule, split-dimension rule, arithmetic and the anytime stop rules. (torch's thread count
+    is the process's: ``runtime.configure_process``.)"""
 
     time_limit: float = field(default=60.0, metadata=_user("Seconds per property."))
     tolerance_pct: float = field(default=0.01, metadata=_user(
@@ -53,7 +50,6 @@ class VerifyOptions:
     max_boxes: int = field(default=2_000_000, metadata=_user("Open boxes kept at most (memory cap)."))
     witnesses: bool = False
     stop_at_violation: bool = False  # stop as soon as one box is certified violating everywhere (a witness)
-    threads: int | None = 1  # torch intra-op threads during the run, restored after; None leaves torch's setting
 
     def __post_init__(self) -> None:
         for name, choices in (("bounds", BOUNDS), ("branching", BRANCHINGS), ("semantics", SEMANTICS)):
@@ -76,9 +72,6 @@ class VerifyOptions:
         for key in ("witnesses", "stop_at_violation"):
             if not isinstance(getattr(self, key), bool):
                 raise InputError(f"verify options: {key!r} must be true or false, got {getattr(self, key)!r}")
-        if self.threads is not None and (isinstance(self.threads, bool) or not isinstance(self.threads, int)
-                                         or self.threads < 1):
-            raise InputError(f"verify options: 'threads' must be a positive integer or None, got {self.threads!r}")
 
     @staticmethod
     def user_fields() -> list[Field]:

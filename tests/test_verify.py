@@ -15,7 +15,6 @@ from crop_verify.verify import (
     VerificationResult,
     VerifyOptions,
     rounded_down_sum,
-    spec_matrix,
     verify_properties,
     verify_property,
 )
@@ -258,24 +257,36 @@ def test_interrupt_returns_sound_bounds_and_the_rest_get_one_pass():
 @pytest.mark.parametrize(("key", "value"), [
     ("bounds", "zonotope"), ("branching", "random"), ("tolerance_pct", -1.0), ("tolerance_pct", math.nan),
     ("time_limit", 0.0), ("time_limit", math.nan), ("batch_size", 1), ("batch_size", 10.5), ("max_boxes", 0),
-    ("witnesses", "yes"), ("batch_size", True), ("threads", 0), ("threads", 1.5)])
+    ("witnesses", "yes"), ("batch_size", True), ("semantics", "float16")])
 def test_options_are_validated(key, value):
     with pytest.raises(ValueError, match=key):
         VerifyOptions(**{key: value})
 
 
-def test_threads_are_set_for_the_run_and_restored():
-    net, prop = _hard()
+def test_the_verifier_leaves_the_process_thread_count_alone():
+    """Threads are a process setting (runtime.configure_process), never set and restored per call: vnncomp batch
+    verifies on several threads of one process."""
+    net = random_network([N, 8, 3], seed=1)
+    prop = Property("p", *_box(), (0,))
     original = torch.get_num_threads()
     try:
-        for before, during in ((2, 1), (1, 2)):  # whatever torch ran with before, the run gets its own count
-            torch.set_num_threads(before)
-            seen = []
-            verify_property(net, prop, exact(time_limit=0.05, threads=during),
-                            lambda lo, hi, seen=seen: seen.append(torch.get_num_threads()))
-            assert seen and set(seen) == {during} and torch.get_num_threads() == before
+        torch.set_num_threads(2)
+        seen: list[int] = []
+        verify_property(net, prop, exact(time_limit=0.05), lambda lo, hi: seen.append(torch.get_num_threads()))
+        assert seen and set(seen) == {2} and torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(original)
+
+
+def test_commands_default_to_one_thread_and_keep_the_users_choice():
+    from crop_verify.runtime import configure_process
+
+    environ: dict[str, str] = {}
+    configure_process(environ)
+    assert environ["OMP_NUM_THREADS"] == "1"
+    environ = {"OMP_NUM_THREADS": "4"}
+    configure_process(environ)
+    assert environ["OMP_NUM_THREADS"] == "4"
 
 
 def test_mismatched_inputs_are_rejected():
@@ -285,10 +296,7 @@ def test_mismatched_inputs_are_rejected():
         verify_property(random_network([3, 4, 2]), Property("p", (0.0,) * 3, (1.0,) * 3, (5,)))
 
 
-def test_spec_matrix_and_rounding_helpers():
-    spec = spec_matrix(4, (2, 0))  # groups by forbidden action 0, then 2; rows against allowed 1, then 3
-    assert spec.tolist() == [[1, -1, 0, 0], [1, 0, 0, -1], [0, -1, 1, 0], [0, 0, 1, -1]]
-    assert np.array_equal(spec_matrix(3, (1,), "argmin"), -spec_matrix(3, (1,)))
+def test_rounding_helpers():
     assert rounded_down_sum(np.zeros(10)) == 0
     assert 0 < rounded_down_sum(np.full(3, 0.1)) <= 0.3
 

@@ -18,10 +18,15 @@ Relaxation = tuple[Tensor, Tensor, Tensor, Tensor | None]
 when the lower line goes through 0 (ReLU)."""
 
 
+SMOOTH_ULPS = 64
+"""Units of roundoff charged to a tanh/sigmoid value or a line through it: torch's float64 tanh is within a few, the
+line a few more operations; 64 is a wide safety factor at no measurable cost (1e-14 of values of order 1)."""
+
+
 def smooth_error(lo: Tensor, hi: Tensor) -> Tensor:
     """A bound on the float64 error of tanh/sigmoid values and of lines through them on [lo, hi] (values are at most
-    1 in magnitude, slopes at most 1): a few units of roundoff of ``1 + |lo| + |hi|``, with a wide safety factor."""
-    return 64 * UNIT * (1 + lo.abs() + hi.abs())
+    1 in magnitude, slopes at most 1): ``SMOOTH_ULPS`` units of roundoff of ``1 + |lo| + |hi|``."""
+    return SMOOTH_ULPS * UNIT * (1 + lo.abs() + hi.abs())
 
 
 class Activation:

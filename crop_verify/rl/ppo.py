@@ -34,6 +34,11 @@ DIAGNOSTIC_COLUMNS = ("approx_kl", "clip_fraction", "explained_variance")
 them is resumed with these cells empty in its old rows (``checkpoint.RunDir``)."""
 
 
+RESET_SEED_STRIDE = 7919
+"""A (resumed) run resets its envs with seed ``seed + RESET_SEED_STRIDE * update``: a prime larger than any
+``num_envs``, so the per-env seeds ``seed + i`` of different runs and updates do not collide for small seeds."""
+
+
 def mlp(sizes: tuple[int, ...], last_gain: float) -> nn.Sequential:
     """Linear layers with ReLU between them, orthogonal initialisation (gain sqrt 2, ``last_gain`` on the last)."""
     layers: list[nn.Module] = []
@@ -164,7 +169,7 @@ class Trainer:
         self.obs: np.ndarray | None = None
 
     def _reset_envs(self) -> None:
-        self.obs, _ = self.envs.reset(seed=self.config.seed + 7919 * self.update)
+        self.obs, _ = self.envs.reset(seed=self.config.seed + RESET_SEED_STRIDE * self.update)
         n = self.config.num_envs
         self.episode_id = np.arange(self.started - n, self.started)
         self.ep_len = np.zeros(n, dtype=np.int64)
