@@ -24,7 +24,7 @@ from crop_verify.export import FORMATS as EXPORT_FORMATS
 from crop_verify.export import describe, export_properties, find_property, load_source, summarise
 from crop_verify.io import atomic_write_json, atomic_write_text
 from crop_verify.properties import PropertySet, load_property_file
-from crop_verify.registry import METHODS, POLICY_FILE
+from crop_verify.registry import METHODS, POLICY_FILE, Status, Stop
 from crop_verify.rl.config import TrainConfig, config_from_options, option_kinds
 from crop_verify.shipped import example_path, examples, is_bare_name, property_set_path, property_sets
 from crop_verify.verify_options import CHECK_POINTS, SAMPLES, VerifyOptions
@@ -144,14 +144,14 @@ class _SetProgress:
 
         # verify_properties runs the open properties in order, then (--total-time) refines the widest again
         left = [name for i, name in enumerate(self.names) if i not in self.done]
-        low, high = certified_cells(lower, upper, "bounded")
+        low, high = certified_cells(lower, upper, Status.BOUNDED)
         self.bar.set_postfix({"current": f"{left[0] if left else 'refining the widest'} [{low}, {high}] %"})
 
     def finished(self, index: int, result: VerificationResult) -> None:
         from crop_verify.results import certified_cells
 
         low, high = certified_cells(result.lower_pct, result.upper_pct, result.status)
-        value = low if result.status == "exact" else f"[{low}, {high}]"
+        value = low if result.status == Status.EXACT else f"[{low}, {high}]"
         self.bar.write(f"{result.name}: {value} % {result.status} ({result.stop}, {result.seconds:.1f} s)")
         if index not in self.done:
             self.done.add(index)
@@ -227,7 +227,7 @@ def verify(model: Path, props_path: Path, total_time: float | None, samples: int
         click.echo(render(doc, fmt), nl=False)
         if fmt == "table":
             click.echo(wide_notes(doc, props), nl=False)
-    if any(v.stop == "interrupt" for v in verified):
+    if any(v.stop == Stop.INTERRUPT for v in verified):
         sys.exit(EXIT_INTERRUPTED)
 
 

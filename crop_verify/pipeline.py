@@ -13,6 +13,7 @@ from typing import Any
 from crop_verify.errors import InputError
 from crop_verify.network import Network
 from crop_verify.properties import PropertySet
+from crop_verify.registry import Stop
 from crop_verify.verify import Finished, Progress, VerificationResult, VerifyOptions, verify_properties
 
 PARTIAL_EVERY = 2.0  # seconds between two partial results documents
@@ -28,7 +29,7 @@ class Verified:
 
     @property
     def interrupted(self) -> bool:
-        return any(r.stop == "interrupt" for r in self.results)
+        return any(r.stop == Stop.INTERRUPT for r in self.results)
 
 
 def check_sizes(net: Network, props: PropertySet, model: str | Path, props_name: str | Path) -> None:

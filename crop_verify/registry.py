@@ -9,11 +9,33 @@ implements it, nothing else.
 from __future__ import annotations
 
 import math
+from enum import StrEnum
 
 BOUNDS = ("ibp", "crown")  # bound rules: crop_verify.bounds.RULES
 BRANCHINGS = ("smart", "influence", "widest")  # split-dimension rules: crop_verify.branching.split_dims
 DEFAULT_BOUNDS = "crown"
 DEFAULT_BRANCHING = "smart"
+
+
+class Status(StrEnum):
+    """A certified result: ``EXACT`` when no box is left undecided (the interval is rounding-level), else
+    ``BOUNDED``. A ``str``: documents store and compare the plain words."""
+
+    EXACT = "exact"
+    BOUNDED = "bounded"
+
+
+class Stop(StrEnum):
+    """Why a verification search ended."""
+
+    DECIDED = "decided"  # nothing undecided is left
+    EXHAUSTED = "exhausted"  # nothing left to split (near-ties, or the box cap evicted boxes)
+    VIOLATION = "violation"  # a box certified violating everywhere, as asked (a witness)
+    TOLERANCE = "tolerance"  # the interval is within the tolerance
+    TIME = "time"  # the time limit
+    INTERRUPT = "interrupt"  # Ctrl-C
+
+
 SEMANTICS = ("float32", "float64")
 """What a certified bound is about: the model as onnxruntime runs it (float32 rounding of every layer bounded,
 crop_verify.execution), or the extracted network in exact arithmetic (float64 margins for the verifier's own

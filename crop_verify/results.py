@@ -23,15 +23,15 @@ from crop_verify.errors import InputError
 from crop_verify.estimate import Estimate
 from crop_verify.io import atomic_write_json, check_header, parse_json, read_text
 from crop_verify.properties import PropertySet
-from crop_verify.registry import BOUNDS
+from crop_verify.registry import BOUNDS, Status, Stop
 from crop_verify.verify import VerificationResult
 
 FORMAT = "crop-verify/results"
 VERSION = 1
 WITNESS_FORMAT = "crop-verify/witnesses"
 FORMATS = ("table", "markdown", "latex", "csv")
-STATUSES = ("exact", "bounded")
-STOPS = ("tolerance", "time", "interrupt", "decided", "exhausted", "violation")
+STATUSES = tuple(Status)
+STOPS = tuple(Stop)
 ROW_KEYS = ("name", "forbidden_actions", "decision", "violation_lower_pct", "violation_upper_pct", "violation_pct",
             "status", "stop", "sampled_violation_pct", "sampled_ci95_pct", "samples", "boxes", "seconds", "bounds")
 DOC_KEYS = ("format", "version", "model", "model_sha256", "properties_file", "results")
@@ -182,7 +182,7 @@ def _exact(x: float, digits: int = 4) -> str:
 def certified_cells(lower: float, upper: float, status: str) -> tuple[str, str]:
     """The printed lower and upper bounds of a certified interval: a bounded one rounded outwards; an exact one
     (known to within 1e-4 points) as its midpoint twice, so it never reads like [0.0000, 0.0001]."""
-    if status == "exact":
+    if status == Status.EXACT:
         mid = _exact((lower + upper) / 2)
         return mid, mid
     return _down(lower), _up(upper)
@@ -196,7 +196,7 @@ def _sampled_cells(row: Mapping[str, Any]) -> tuple[str, str]:
 
 def _cells(row: Mapping[str, Any]) -> list[str]:
     """Table cells of one result (``certified_cells``, ``_sampled_cells``)."""
-    status = row["status"] if row["status"] == "exact" else f"bounded ({row['stop']})"
+    status = row["status"] if row["status"] == Status.EXACT else f"{Status.BOUNDED} ({row['stop']})"
     lower, upper = certified_cells(row["violation_lower_pct"], row["violation_upper_pct"], row["status"])
     return [row["name"], lower, upper, status, *_sampled_cells(row), str(row["boxes"]),
             f"{row['seconds']:.2f}"]
@@ -281,11 +281,11 @@ def wide_notes(doc: Mapping[str, Any], props: PropertySet) -> str:
     lines = []
     for row in doc["results"]:
         width = row["violation_upper_pct"] - row["violation_lower_pct"]
-        if row["status"] == "exact" or row["stop"] == "tolerance" or width <= WIDE_PCT:
+        if row["status"] == Status.EXACT or row["stop"] == Stop.TOLERANCE or width <= WIDE_PCT:
             continue
-        why = {"time": f"time limit; {free[row['name']]} of {props.input_size} inputs free, where input splitting "
+        why = {Stop.TIME: f"time limit; {free[row['name']]} of {props.input_size} inputs free, where input splitting "
                        "narrows the interval slowly",
-               "exhausted": "nothing left to split: near-ties or the --max-boxes cap", "interrupt": "interrupted"}
+               Stop.EXHAUSTED: "nothing left to split: near-ties or the --max-boxes cap", Stop.INTERRUPT: "interrupted"}
         sampled, ci = _sampled_cells(row)
         lines.append(f"{row['name']}: still wide after {row['seconds']:.2f} s ({why.get(row['stop'], row['stop'])}); "
                      f"sampled {sampled} % {ci}")

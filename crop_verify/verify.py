@@ -36,6 +36,7 @@ from crop_verify.branching import split_dims
 from crop_verify.errors import InputError
 from crop_verify.network import Network
 from crop_verify.properties import Property
+from crop_verify.registry import Status, Stop
 from crop_verify.verify_options import VerifyOptions
 
 WITNESS_FIRST = 4096.0
@@ -444,10 +445,10 @@ def verify_properties(net: Network, props: Iterable[Property], options: VerifyOp
     for i in todo:
         limit = options.time_limit if share is None else max(min(options.time_limit, share), 1e-3)
         result = _verify(net, props[i], replace(options, time_limit=limit), progress, first_pass_only=interrupted)
-        interrupted = interrupted or result.stop == "interrupt"
+        interrupted = interrupted or result.stop == Stop.INTERRUPT
         finish(i, result)
     if deadline is not None:
-        widest = sorted((i for i in todo if results[i].status != "exact"),
+        widest = sorted((i for i in todo if results[i].status != Status.EXACT),
                         key=lambda i: results[i].upper_pct - results[i].lower_pct, reverse=True)
         for k, i in enumerate(widest):
             left = deadline - time.perf_counter()
@@ -455,7 +456,7 @@ def verify_properties(net: Network, props: Iterable[Property], options: VerifyOp
                 break
             limit = min(options.time_limit, left / (len(widest) - k) * 2, left)
             again = _verify(net, props[i], replace(options, time_limit=limit), progress, first_pass_only=False)
-            interrupted = again.stop == "interrupt"
+            interrupted = again.stop == Stop.INTERRUPT
             finish(i, _better(results[i], again))
     return [r for r in results if r is not None]
 
@@ -465,7 +466,7 @@ def _better(first: VerificationResult, second: VerificationResult) -> Verificati
     lower, upper = max(first.lower_pct, second.lower_pct), min(first.upper_pct, second.upper_pct)
     return replace(second, lower_pct=lower, upper_pct=upper, seconds=first.seconds + second.seconds,
                    boxes=first.boxes + second.boxes,
-                   status="exact" if "exact" in (first.status, second.status) else second.status)
+                   status=Status.EXACT if Status.EXACT in (first.status, second.status) else second.status)
 
 
 def _decide_together(net: Network, props: list[Property], options: VerifyOptions
@@ -501,7 +502,7 @@ def _decide_together(net: Network, props: list[Property], options: VerifyOptions
         boxes = None
         if options.witnesses:
             boxes = np.stack([prop.lower, prop.upper])[None] if bad else np.zeros((0, 2, net.input_size))
-        results.append((index[row], VerificationResult(prop.name, pct, pct, "exact", "decided", 1, seconds,
+        results.append((index[row], VerificationResult(prop.name, pct, pct, Status.EXACT, Stop.DECIDED, 1, seconds,
                                                        options.bounds, boxes, np.zeros(net.input_size, np.int64),
                                                        {"violating_boxes": int(bad), "safe_boxes": int(not bad)})))
     return results
@@ -517,7 +518,7 @@ def _verify(net: Network, prop: Property, options: VerifyOptions, progress: Prog
         pct, boxes = (100.0 if spec else 0.0), None
         if options.witnesses:
             boxes = np.stack([prop.lower, prop.upper])[None] if spec else np.zeros((0, 2, net.input_size))
-        return VerificationResult(prop.name, pct, pct, "exact", "decided", 0, time.perf_counter() - start,
+        return VerificationResult(prop.name, pct, pct, Status.EXACT, Stop.DECIDED, 0, time.perf_counter() - start,
                                   options.bounds, boxes, np.zeros(net.input_size, dtype=np.int64), {})
     return _search(net, prop, options, progress, first_pass_only, spec, start)
 
@@ -528,7 +529,7 @@ def _search(net: Network, prop: Property, options: VerifyOptions, progress: Prog
     bnet = BoundNet.from_network(net, np.array(prop.lower), np.array(prop.upper), spec.matrix, spec.offset,
                                  options.semantics)
     search = _Search(bnet, spec.groups, spec.rows, options)
-    stop = "interrupt" if first_pass_only else None
+    stop = Stop.INTERRUPT if first_pass_only else None
     last_report = start
     try:
         with torch.inference_mode():
@@ -541,20 +542,20 @@ def _search(net: Network, prop: Property, options: VerifyOptions, progress: Prog
                     progress(lower_pct, upper_pct)
                     last_report = now
                 if search.frontier.alive == 0:
-                    stop = "decided" if search.complete else "exhausted"
+                    stop = Stop.DECIDED if search.complete else Stop.EXHAUSTED
                 elif options.stop_at_violation and search.stats["violating_boxes"]:
-                    stop = "violation"
+                    stop = Stop.VIOLATION
                 elif lower_pct > 0 and upper_pct - lower_pct <= options.tolerance_pct:
-                    stop = "tolerance"
+                    stop = Stop.TOLERANCE
                 elif now - start >= options.time_limit:
-                    stop = "time"
+                    stop = Stop.TIME
                 else:
                     most = int(rate * (options.time_limit - (now - start)) / 2)
                     before = search.boxes
                     search.step(most)
                     rate = (search.boxes - before) / max(time.perf_counter() - now, 1e-6)
     except KeyboardInterrupt:
-        stop = "interrupt"
+        stop = Stop.INTERRUPT
     lower_pct, upper_pct = _pct(search.lower, False), _pct(search.upper, True)
     if progress is not None:
         progress(lower_pct, upper_pct)
@@ -562,8 +563,8 @@ def _search(net: Network, prop: Property, options: VerifyOptions, progress: Prog
     split_counts = np.zeros(net.input_size, dtype=np.int64)
     split_counts[bnet.free] = search.split_counts.numpy()
     stats = dict(search.stats, open_boxes=search.frontier.alive, witnesses_dropped=search.witnesses_dropped)
-    return VerificationResult(prop.name, lower_pct, upper_pct, "exact" if exact else "bounded", stop, search.boxes,
-                              time.perf_counter() - start, options.bounds,
+    return VerificationResult(prop.name, lower_pct, upper_pct, Status.EXACT if exact else Status.BOUNDED, stop,
+                              search.boxes, time.perf_counter() - start, options.bounds,
                               search.witness_boxes() if options.witnesses else None, split_counts, stats)
 
 

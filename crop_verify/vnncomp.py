@@ -22,7 +22,7 @@ from crop_verify.io import atomic_write_text
 from crop_verify.network import Network
 from crop_verify.onnx_io import load_onnx, onnx_runner
 from crop_verify.properties import Property
-from crop_verify.registry import DEFAULT_BOUNDS, DEFAULT_SEMANTICS
+from crop_verify.registry import DEFAULT_BOUNDS, DEFAULT_SEMANTICS, Status
 from crop_verify.verify import VerifyOptions, verify_property
 from crop_verify.vnnlib import VnnlibSpec, read_vnnlib
 
@@ -192,7 +192,7 @@ def decide_property(net: Network, prop: Property, seconds: float, bounds: str = 
         boxes = result.violating_boxes
         if boxes is not None and len(boxes):
             return "unknown", (boxes[:64, 0] + boxes[:64, 1]) / 2
-        return ("unsat" if result.upper_pct == 0.0 and result.status == "exact" else "unknown"), boxes[:0, 0]
+        return ("unsat" if result.upper_pct == 0.0 and result.status == Status.EXACT else "unknown"), boxes[:0, 0]
     import torch
 
     start = time.perf_counter()
