@@ -46,6 +46,8 @@ DEFAULT_SEMANTICS = "float32"
 METHODS = ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo")
 PENALTY_METHODS = ("ppo_cost", "ppo_violation", "ppo_crop")
 """The penalty-based baselines whose average cost at convergence sets LPPO's cost limit (the paper, Sec. IV)."""
+PENALTY_COEFFICIENT = {"ppo_cost": "cost_coef", "ppo_violation": "violation_coef", "ppo_crop": "violation_coef"}
+"""The TrainConfig field that scales each penalty-based method's penalty (the one a coefficient sweep varies)."""
 CONSTRAINED_METHOD = "lppo"
 """The Lagrangian method: a cost critic and a multiplier instead of a penalty, and a cost limit per env."""
 OURS = "ppo_crop"

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from crop_verify.report.table import Stat, Table, _bold_best, fmt
+from crop_verify.report.table import Stat, Table, bold_best, fmt
 
 
 def test_table_csv_keeps_full_precision():
@@ -18,9 +18,9 @@ def test_table_csv_keeps_full_precision():
 
 def test_best_is_bold_with_ties_and_not_when_all_tie():
     cells = [Stat((1.0, 2.0)), Stat((0.5,)), Stat(()), Stat((0.5, 0.5))]
-    assert [c.bold for c in _bold_best(cells, higher=False)] == [False, True, False, True]
-    assert [c.bold for c in _bold_best(cells, higher=True)] == [True, False, False, False]
-    assert not any(c.bold for c in _bold_best([Stat((0.0,)), Stat((0.0, 0.0))], higher=True))
+    assert [c.bold for c in bold_best(cells, higher=False)] == [False, True, False, True]
+    assert [c.bold for c in bold_best(cells, higher=True)] == [True, False, False, False]
+    assert not any(c.bold for c in bold_best([Stat((0.0,)), Stat((0.0, 0.0))], higher=True))
 
 
 def test_table_renders_markdown_latex_and_ci_cells():

@@ -32,11 +32,11 @@ from crop_verify.report.compare import (
 from crop_verify.report.context import Context, ReportError, Section
 from crop_verify.report.curves import curve, curve_panels
 from crop_verify.report.runs import RunRecord, load_runs, metric_values, read_metrics, short_env
-from crop_verify.report.table import Stat, Table, _bold_best, fmt
+from crop_verify.report.table import Stat, Table, bold_best, fmt
 from crop_verify.report.tables import table_evaluation, table_paper, table_verification
 
 __all__ = ["SECTIONS", "Claim", "Comparison", "Context", "ReportError", "RunRecord", "Section", "Stat", "Table",
-           "_bold_best", "build_report", "claim_best", "claim_cost_limit", "claim_fewest_successes",
+           "bold_best", "build_report", "claim_best", "claim_cost_limit", "claim_fewest_successes",
            "claim_increasing", "claim_more_properties", "claims", "comparisons", "consistency_rows", "curve",
            "curve_panels", "fmt", "holm", "load_runs", "metric_values", "read_metrics", "short_env",
            "table_comparisons", "table_consistency", "table_evaluation", "table_paper", "table_timing",

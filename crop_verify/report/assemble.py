@@ -24,7 +24,7 @@ from crop_verify.report.claims import claims_section
 from crop_verify.report.compare import comparison_section, consistency_section
 from crop_verify.report.context import Context, ReportError, Section
 from crop_verify.report.curves import fig4_section, fig5_section
-from crop_verify.report.runs import RunRecord, _ordered, complete, load_runs, select, short_env
+from crop_verify.report.runs import RunRecord, complete, load_runs, ordered, select, short_env
 from crop_verify.report.sweep import sweep_section
 from crop_verify.report.table import Cell, Stat, Table, fmt
 from crop_verify.report.tables import paper_section, table_i_section, table_ii_section
@@ -144,7 +144,7 @@ def build_report(runs_dir: str | Path, out_dir: str | Path, command: str = "", w
     except ConfigError:
         config, experiment_command = None, ""
     ctx = Context(runs_dir, out, tuple(found), tuple(complete(found)),
-                  tuple(_ordered([r.env for r in found], ENVS)), tuple(_ordered([r.method for r in found], METHODS)),
+                  tuple(ordered([r.env for r in found], ENVS)), tuple(ordered([r.method for r in found], METHODS)),
                   config, experiment_command, command, window, fraction, seed, _derived_limits(runs_dir),
                   Path(sweep_dir) if sweep_dir is not None else None)
     lines = [line for section in sections for line in section(ctx)]

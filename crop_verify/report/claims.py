@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crop_verify.registry import CONSTRAINED_METHOD, DYNAMIC_ENV, FIXED_ENV, OURS
-from crop_verify.report.compare import ALPHA, METRIC_LABELS, _p_is
+from crop_verify.report.compare import ALPHA, METRIC_LABELS, p_is
 from crop_verify.report.context import Context
 from crop_verify.report.runs import (
     HIGHER_IS_BETTER,
@@ -115,7 +115,7 @@ def claim_best(runs: Sequence[RunRecord], env: str, methods: Sequence[str], metr
                 significantly_worse.append(m)
         elif not p < ALPHA:
             not_significant.append(m)
-        evidence += f"; vs {m}: Welch {_p_is(p)}"
+        evidence += f"; vs {m}: Welch {p_is(p)}"
     if comparable:
         if significantly_worse:
             return "does not reproduce", f"significantly worse than {', '.join(significantly_worse)}. {evidence}"
@@ -152,7 +152,7 @@ def claim_more_properties(runs: Sequence[RunRecord], env: str) -> tuple[str, str
         return "not testable", f"no properties_used for ppo_crop and ppo_violation in {short_env(env)}"
     w = welch_test(ours, theirs)
     p = w.p if w else math.nan
-    evidence = f"mean over training: ppo_crop {_summ(ours)}, ppo_violation {_summ(theirs)}; Welch {_p_is(p)}"
+    evidence = f"mean over training: ppo_crop {_summ(ours)}, ppo_violation {_summ(theirs)}; Welch {p_is(p)}"
     if np.mean(ours) <= np.mean(theirs):
         return "does not reproduce", evidence
     return ("reproduces" if p < ALPHA else "direction only"), evidence
@@ -174,7 +174,7 @@ def claim_increasing(runs: Sequence[RunRecord], env: str) -> tuple[str, str]:
     if len(d) > 1 and d.std(ddof=1) > 0:
         p = t_two_sided_p(float(d.mean() / (d.std(ddof=1) / math.sqrt(len(d)))), len(d) - 1)
     evidence = (f"last quarter minus second quarter of training, per seed: mean {fmt(float(d.mean()))}, "
-                f"{int((d > 0).sum())}/{len(d)} seeds up; paired t-test {_p_is(p)}")
+                f"{int((d > 0).sum())}/{len(d)} seeds up; paired t-test {p_is(p)}")
     if d.mean() <= 0:
         return "does not reproduce", evidence
     return ("reproduces" if p < ALPHA else "direction only"), evidence

@@ -122,7 +122,7 @@ def _p(p: float) -> str:
     return "-" if math.isnan(p) else ("<0.001" if p < 0.001 else f"{p:.3f}")
 
 
-def _p_is(p: float) -> str:
+def p_is(p: float) -> str:
     """``p = 0.212`` or ``p < 0.001`` (``p = -`` when untestable)."""
     text = _p(p)
     return f"p {text[0]} {text[1:]}" if text.startswith("<") else f"p = {text}"

@@ -87,7 +87,7 @@ class RunRecord:
     """Results documents of further property sets (``verification_<name>.json``), by set name."""
 
 
-def _env_id(key: str) -> str:
+def env_id(key: str) -> str:
     return next((e for e in ENVS if e.rsplit("/", 1)[-1] == key), key)
 
 
@@ -119,7 +119,7 @@ def load_runs(runs_dir: str | Path) -> list[RunRecord]:
     for path in sorted(Path(runs_dir).glob("*/*/seed*")):
         if not path.is_dir() or not path.name[4:].isdigit():
             continue
-        env, method, seed = _env_id(path.parent.parent.name), path.parent.name, int(path.name[4:])
+        env, method, seed = env_id(path.parent.parent.name), path.parent.name, int(path.name[4:])
         metrics = read_metrics(path / METRICS_FILE) if (path / METRICS_FILE).is_file() else {}
         verification = load_results(path / VERIFICATION_FILE) if (path / VERIFICATION_FILE).is_file() else None
         evaluation = (read_document(path / EVALUATION_FILE, EVALUATION_FORMAT, DOCUMENT_VERSION, ReportError,
@@ -134,7 +134,7 @@ def load_runs(runs_dir: str | Path) -> list[RunRecord]:
                                        r.env, r.seed))
 
 
-def _ordered(values: Sequence[str], reference: Sequence[str]) -> list[str]:
+def ordered(values: Sequence[str], reference: Sequence[str]) -> list[str]:
     return sorted(set(values), key=lambda v: (reference.index(v) if v in reference else len(reference), v))
 
 

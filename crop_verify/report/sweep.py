@@ -17,14 +17,22 @@ import numpy as np
 
 from crop_verify import plots
 from crop_verify.io import read_document
-from crop_verify.registry import CONFIG_FILE, DOCUMENT_VERSION, DONE_FILE, METHODS, METRICS_FILE, TRAIN_CONFIG_FORMAT
+from crop_verify.registry import (
+    CONFIG_FILE,
+    DOCUMENT_VERSION,
+    DONE_FILE,
+    METHODS,
+    METRICS_FILE,
+    PENALTY_COEFFICIENT,
+    TRAIN_CONFIG_FORMAT,
+)
 from crop_verify.report.context import Context
 from crop_verify.report.curves import COLOURS
 from crop_verify.report.runs import ReportError, RunRecord, final_value, read_metrics, short_env
 from crop_verify.report.table import Table, fmt
 
-COEFFICIENT = {"ppo_cost": "cost_coef", "ppo_violation": "violation_coef", "ppo_crop": "violation_coef"}
-"""The option a penalty-based method's sweep varies."""
+COEFFICIENT = PENALTY_COEFFICIENT
+"""The option a penalty-based method's sweep varies (``registry.PENALTY_COEFFICIENT``)."""
 REFERENCE = "ppo"
 KEEP = 0.75
 """The share of plain PPO's success a coefficient must keep to be eligible: a penalty that stops the robot buys its

@@ -123,7 +123,7 @@ class Table:
         return out.getvalue()
 
 
-def _bold_best(cells: list[Stat], higher: bool) -> list[Stat]:
+def bold_best(cells: list[Stat], higher: bool) -> list[Stat]:
     """Bold the best mean (every cell that ties it), unless all cells tie."""
     means = [c.mean for c in cells if c.values]
     if len(set(means)) < 2:

@@ -14,7 +14,7 @@ from crop_verify.report.runs import (
     HIGHER_IS_BETTER,
     PAPER_EVAL_METRICS,
     RunRecord,
-    _env_id,
+    env_id,
     metric_values,
     on_set,
     property_names,
@@ -23,7 +23,7 @@ from crop_verify.report.runs import (
     short_env,
     verification_values,
 )
-from crop_verify.report.table import Cell, Stat, Table, _bold_best, fmt
+from crop_verify.report.table import Cell, Stat, Table, bold_best, fmt
 from crop_verify.stats import mean_ci
 
 
@@ -39,7 +39,7 @@ def table_verification(runs: Sequence[RunRecord], env: str, methods: Sequence[st
                  (verification_values(groups[m], prop) for m in methods)]
         if prop is None:
             ranked = intervals_rank(cells)
-            cells = _bold_best(cells, False) if ranked else cells
+            cells = bold_best(cells, False) if ranked else cells
         rows.append(("SUM" if prop is None else prop, *cells))
     n = {m: sum(r.verification is not None for r in groups[m]) for m in methods}
     which = f"property of `{set_name}`" if set_name else "hard-coded property"
@@ -72,7 +72,7 @@ def table_sampled(runs: Sequence[RunRecord], env: str, methods: Sequence[str], s
     rows: list[tuple[Cell, ...]] = []
     for prop in [*property_names(runs), None]:
         cells = [Stat(tuple(sampled_values(groups[m], prop))) for m in methods]
-        rows.append(("SUM" if prop is None else prop, *(_bold_best(cells, False) if prop is None else cells)))
+        rows.append(("SUM" if prop is None else prop, *(bold_best(cells, False) if prop is None else cells)))
     n = {m: len(sampled_values(groups[m], None)) for m in methods}
     which = f"property of `{set_name}`" if set_name else "hard-coded property"
     points = f"{samples:,} uniform points" if samples else "uniform points"
@@ -110,7 +110,7 @@ def table_evaluation(runs: Sequence[RunRecord], envs: Sequence[str], methods: Se
         columns = []
         for metric in EVAL_METRICS:
             cells = [evaluation_stat(select(runs, env, m), metric) for m in methods]
-            columns.append(_bold_best(cells, metric in HIGHER_IS_BETTER))
+            columns.append(bold_best(cells, metric in HIGHER_IS_BETTER))
         for i, m in enumerate(methods):
             n = sum(r.evaluation is not None for r in select(runs, env, m))
             rows.append((short_env(env), f"{m} (n={n})", *(col[i] for col in columns)))
@@ -169,7 +169,7 @@ def table_paper(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequenc
     table_i_runs, table_i_set = (on_set(runs, PRIOR_WORK), f"`{PRIOR_WORK}`") if prior else (runs, "the main set")
     for env in envs:
         for m in methods:
-            paper = PAPER_TABLE_I_SUM.get(_env_id(f"{short_env(env)}-v0"), {}).get(m)
+            paper = PAPER_TABLE_I_SUM.get(env_id(f"{short_env(env)}-v0"), {}).get(m)
             if paper is not None:
                 ours = verification_values(select(table_i_runs, env, m), PAPER_PROPERTIES)[0]
                 rows.append(("Table I SUM (5 properties)", short_env(env), m, fmt(paper), Stat(tuple(ours)),
