@@ -24,7 +24,7 @@ from crop_verify.export import FORMATS as EXPORT_FORMATS
 from crop_verify.export import describe, export_properties, find_property, load_source, summarise
 from crop_verify.io import atomic_write_json, atomic_write_text
 from crop_verify.properties import PropertySet, load_property_file
-from crop_verify.registry import METHODS, POLICY_FILE, Status, Stop
+from crop_verify.registry import DEFAULT_SEMANTICS, METHODS, POLICY_FILE, SEMANTICS, Status, Stop
 from crop_verify.rl.config import TrainConfig, config_from_options, option_kinds
 from crop_verify.shipped import example_path, examples, is_bare_name, property_set_path, property_sets
 from crop_verify.verify_options import CHECK_POINTS, SAMPLES, VerifyOptions
@@ -425,7 +425,10 @@ def vnncomp() -> None:
 @click.option("--timeout", type=click.FloatRange(min=0, min_open=True), required=True, help="Seconds in all.")
 @click.option("--result", "result_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Write the competition's result file here.")
-def vnncomp_run(model: Path, spec: Path, timeout: float, result_path: Path | None) -> None:
+@click.option("--semantics", type=click.Choice(SEMANTICS), default=DEFAULT_SEMANTICS, show_default=True,
+              help="float32: about the model as onnxruntime runs it; float64: about the extracted network in exact "
+                   "arithmetic.")
+def vnncomp_run(model: Path, spec: Path, timeout: float, result_path: Path | None, semantics: str) -> None:
     """Answer one instance: the answer word on the first line of stdout, then a confirmed counterexample."""
     for path in (model, spec):
         if not path.is_file():
@@ -433,7 +436,7 @@ def vnncomp_run(model: Path, spec: Path, timeout: float, result_path: Path | Non
     _check_kinds(model, spec, "crop-verify vnncomp run")
     from crop_verify.vnncomp import solve
 
-    answer = solve(model, spec, timeout)
+    answer = solve(model, spec, timeout, semantics=semantics)
     click.echo(answer.text(), nl=False)
     click.echo(f"{answer.result} in {answer.seconds:.2f} s ({answer.how})", err=True)
     if result_path is not None:
@@ -451,8 +454,11 @@ def vnncomp_run(model: Path, spec: Path, timeout: float, result_path: Path | Non
 @click.option("--backend", type=click.Choice(("local", "ray")), default="local", show_default=True,
               help="Run the instances in this process, or as Ray tasks (pip install 'crop-verify[ray]').")
 @click.option("--address", default=None, help="The Ray cluster to join (e.g. auto, ray://head:10001).")
+@click.option("--semantics", type=click.Choice(SEMANTICS), default=DEFAULT_SEMANTICS, show_default=True,
+              help="float32: about the model as onnxruntime runs it; float64: about the extracted network in exact "
+                   "arithmetic.")
 def vnncomp_batch(instances: Path, reference: Path | None, out_path: Path, jobs: int, backend: str,
-                  address: str | None) -> None:
+                  address: str | None, semantics: str) -> None:
     """Answer every instance of the list INSTANCES (onnx,vnnlib,timeout; paths relative to its folder)."""
     from crop_verify.backend import check_backend
     from crop_verify.progress import Progress
@@ -469,7 +475,7 @@ def vnncomp_batch(instances: Path, reference: Path | None, out_path: Path, jobs:
         bar.update(1)
 
     try:
-        rows = run_batch(todo, out_path, known, on_result, backend, address, jobs)
+        rows = run_batch(todo, out_path, known, on_result, backend, address, jobs, semantics)
     finally:
         bar.close()
     click.echo(summary(rows, known))

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from enum import StrEnum
 
-BOUNDS = ("ibp", "crown")  # bound rules: crop_verify.bounds.RULES
+BOUNDS = ("ibp", "crown", "alpha-crown")  # bound rules: crop_verify.bounds.RULES
 BRANCHINGS = ("smart", "influence", "widest")  # split-dimension rules: crop_verify.branching.split_dims
 DEFAULT_BOUNDS = "crown"
 DEFAULT_BRANCHING = "smart"

@@ -40,7 +40,8 @@ class VerifyOptions:
     tolerance_pct: float = field(default=0.01, metadata=_user(
         "Stop when upper - lower is at most this many percentage points.", key="tolerance"))
     bounds: str = field(default=DEFAULT_BOUNDS, metadata=_user(
-        "Interval bounds, or CROWN-style linear bounds.", choices=BOUNDS))
+        "Interval bounds, CROWN-style linear bounds, or those with optimised ReLU slopes (alpha-CROWN; slower per "
+        "box).", choices=BOUNDS))
     branching: str = field(default=DEFAULT_BRANCHING, metadata=_user(
         "How each box picks its split dimension.", choices=BRANCHINGS))
     semantics: str = field(default=DEFAULT_SEMANTICS, metadata=_user(

@@ -8,6 +8,7 @@ box. Counterexamples are searched first (``falsify``), so most failing instances
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -294,10 +295,10 @@ def _row(instance: Instance, answer: Answer, reference: Mapping[tuple[str, str],
             "reference": expected, "wrong": "yes" if wrong else ""}
 
 
-def _answer(instance: Instance) -> tuple[Instance, Answer]:
+def _answer(instance: Instance, semantics: str = DEFAULT_SEMANTICS) -> tuple[Instance, Answer]:
     """One instance's answer; a bad instance (unreadable file, sizes that disagree) is a ``timeout`` with its error."""
     try:
-        return instance, solve(instance.onnx, instance.vnnlib, instance.timeout)
+        return instance, solve(instance.onnx, instance.vnnlib, instance.timeout, semantics=semantics)
     except InputError as exc:
         return instance, Answer("timeout", 0.0, f"error: {' '.join(str(exc).split())}"[:200])
 
@@ -305,7 +306,7 @@ def _answer(instance: Instance) -> tuple[Instance, Answer]:
 def run_batch(instances: Sequence[Instance], out: str | Path,
               reference: Mapping[tuple[str, str], Mapping[str, str]] | None = None,
               on_result: Callable[[dict[str, str]], None] | None = None, backend: str = "local",
-              address: str | None = None, jobs: int = 1) -> list[dict[str, str]]:
+              address: str | None = None, jobs: int = 1, semantics: str = DEFAULT_SEMANTICS) -> list[dict[str, str]]:
     """Answer every instance, ``jobs`` at a time on ``backend`` (``crop_verify.backend``: local, or Ray at
     ``address``), writing ``out`` (CSV, in the list's order) atomically after each; instances already in ``out``
     are kept, not rerun, so a killed batch resumes where it stopped. ``on_result`` sees every row: those kept
@@ -321,7 +322,7 @@ def run_batch(instances: Sequence[Instance], out: str | Path,
         for instance in instances:
             if instance.key in done:
                 on_result(done[instance.key])
-    for instance, answer in map_jobs(_answer, todo, backend, address, jobs):
+    for instance, answer in map_jobs(functools.partial(_answer, semantics=semantics), todo, backend, address, jobs):
         row = done[instance.key] = _row(instance, answer, reference)
         _write_rows(out, [*(done[i.key] for i in instances if i.key in done), *others])
         if on_result is not None:

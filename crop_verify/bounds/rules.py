@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 from crop_verify.bounds.interval import IntervalBounds, ibp
-from crop_verify.bounds.linear import crown
+from crop_verify.bounds.linear import alpha_crown, crown
 from crop_verify.bounds.net import BoundNet
 from crop_verify.network import Network
 
@@ -33,11 +33,18 @@ class BoundRule:
     chunk: int
 
 
+COUNTING_ITERATIONS = 5
+"""alpha-CROWN's steps per chunk of boxes when it is the search's rule: every box of a counting search is bounded
+once, so a few steps, from CROWN's slopes, are what pays."""
+
 RULES = {
     "ibp": BoundRule("ibp", lambda net, lower, upper, known: ibp(net, lower, upper), linear=False,
                      uses_known=False, chunk=4096),
     "crown": BoundRule("crown", crown, linear=True, uses_known=True, chunk=256),
+    "alpha-crown": BoundRule("alpha-crown", lambda net, lower, upper, known: alpha_crown(
+        net, lower, upper, known, iterations=COUNTING_ITERATIONS), linear=True, uses_known=True, chunk=64),
 }
+"""By the names of ``registry.BOUNDS``."""
 
 
 DECIDE_RULES = ("ibp", "crown")
