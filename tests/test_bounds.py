@@ -32,6 +32,18 @@ def _samples(lo: torch.Tensor, hi: torch.Tensor, count: int, gen: torch.Generato
 @given(st.lists(st.integers(1, 12), min_size=1, max_size=4), st.integers(1, 5), st.integers(2, 5),
        st.integers(0, 10_000), st.floats(0.1, 3.0))
 def test_ibp_and_crown_enclose_sampled_outputs(hidden, inputs, outputs, seed, scale):
+    check_enclosure(hidden, inputs, outputs, seed, scale)
+
+
+@pytest.mark.parametrize("hidden,inputs,outputs,seed,scale", [([8, 8], 3, 4, 0, 1.0), ([12], 5, 2, 1, 3.0),
+                                                               ([4, 6, 5], 2, 3, 2, 0.3)])
+def test_ibp_and_crown_enclose_sampled_outputs_in_the_fast_loop(hidden, inputs, outputs, seed, scale):
+    check_enclosure(hidden, inputs, outputs, seed, scale)
+
+
+def check_enclosure(hidden: list[int], inputs: int, outputs: int, seed: int, scale: float) -> None:
+    """IBP and CROWN bounds, CROWN's linear functions and every layer's pre-activation bounds contain the outputs
+    and pre-activations of sampled points (two corners among them) of random boxes."""
     net = random_network([inputs, *hidden, outputs], seed=seed, scale=scale)
     rng = np.random.default_rng(seed)
     spec = rng.normal(size=(3, outputs))

@@ -25,6 +25,7 @@ from crop_verify.experiment import (
     run_experiment,
     train_args,
 )
+from crop_verify.registry import METHODS
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -104,7 +105,7 @@ def fakes(tmp_path, monkeypatch):
 
 def test_shipped_configs_validate():
     paper = load_config(REPO / "experiments/paper.toml", check_files=False)
-    assert set(paper.methods) == {"ppo_cost", "ppo_violation", "ppo_crop", "lppo"}
+    assert set(paper.methods) == set(METHODS) - {"ppo"}  # every method but plain PPO, trained apart for models/
     assert len(paper.envs) == 2 and len(paper.seeds) == 10
     assert paper.envs == ("crop_verify/FixedObstacles-v1", "crop_verify/DynamicObstacles-v1")
     assert paper.cost_limits == {} and paper.evaluation.env == "crop_verify/Evaluation-v1"  # limits by the paper's rule

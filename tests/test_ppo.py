@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from crop_verify.properties import Property, PropertySet, load_properties, save_properties
+from crop_verify.registry import METHODS
 from crop_verify.rl import ConfigError, RunError, TrainConfig, train
 from crop_verify.rl.checkpoint import read_checkpoint
 from crop_verify.rl.ppo import (
@@ -186,7 +187,7 @@ def test_crop_penalty_is_shaped_into_the_reward():
 def test_every_method_runs_end_to_end(tmp_path):
     hard = PropertySet(23, 6, (Property("near", (0.0,) * 22 + (-1.0,), (0.1,) * 21 + (1.0, 1.0), (0,)),))
     save_properties(hard, tmp_path / "hard.json")
-    for method in ("ppo", "ppo_cost", "ppo_violation", "ppo_crop", "lppo"):
+    for method in METHODS:
         out = tmp_path / method
         assert train(tiny_config(method=method, hardcoded=str(tmp_path / "hard.json"), cost_limit=0.1), out,
                      progress=False)

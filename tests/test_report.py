@@ -4,16 +4,17 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import make_result
 
 from crop_verify.estimate import Estimate, wilson_interval
 from crop_verify.experiment import EXPERIMENT_FILE, config_from_dict, run_dir
 from crop_verify.io import atomic_write_json
 from crop_verify.properties import load_properties
+from crop_verify.registry import METHODS as REGISTRY_METHODS
 from crop_verify.report import (
     SECTIONS,
     Context,
@@ -36,24 +37,12 @@ from crop_verify.results import results_document
 
 REPO = Path(__file__).resolve().parent.parent
 FIXED, DYNAMIC = "crop_verify/FixedObstacles-v0", "crop_verify/DynamicObstacles-v0"
-METHODS = ("ppo_cost", "ppo_violation", "ppo_crop", "lppo")
+METHODS = tuple(m for m in REGISTRY_METHODS if m != "ppo")  # the protocol's methods
 COLUMNS = ("update", "env_steps", "episodes", "success_rate", "mean_episode_cost", "mean_violation", "properties_used",
            "buffer_size", "lambda", "policy_loss", "value_loss", "entropy", "steps_per_s")
 # method -> (final success, final cost, final violation %, certified violation % per property, eval successes)
 EFFECT = {"ppo_cost": (0.7, 4.0, 6.0, 0.5, 8.0), "ppo_violation": (0.72, 3.5, 2.0, 0.4, 8.1),
           "ppo_crop": (0.9, 2.0, 0.5, 0.1, 9.0), "lppo": (0.4, 4.5, 5.0, 0.45, 4.0)}
-
-
-@dataclass(frozen=True)
-class _Verified:
-    name: str
-    lower_pct: float
-    upper_pct: float
-    status: str = "bounded"
-    stop: str = "tolerance"
-    boxes: int = 100
-    seconds: float = 1.0
-    bounds: str = "crown"
 
 
 def make_runs(root: Path, seeds: int = 4, updates: int = 40, envs=(FIXED, DYNAMIC), methods=METHODS,
@@ -93,7 +82,7 @@ def make_runs(root: Path, seeds: int = 4, updates: int = 40, envs=(FIXED, DYNAMI
                     mid = max(0.0, certified + 0.05 * rng.normal())
                     width = 0.02
                     lo, hi = max(0.0, mid - width / 2), mid + width / 2
-                    verified.append(_Verified(p.name, lo, hi))
+                    verified.append(make_result(p.name, lo, hi))
                     samples = 100_000
                     pct = 50.0 if broken_estimate else min(100.0, max(0.0, (lo + hi) / 2 + 0.005 * rng.normal()))
                     k = round(pct * samples / 100)

@@ -2,10 +2,10 @@ import csv
 import hashlib
 import io
 import json
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from conftest import make_result
 
 from crop_verify.estimate import Estimate
 from crop_verify.properties import Property, PropertySet
@@ -24,19 +24,6 @@ from crop_verify.results import (
     witnesses_document,
 )
 
-
-@dataclass(frozen=True)
-class FakeResult:
-    name: str
-    lower_pct: float
-    upper_pct: float
-    status: str = "bounded"
-    stop: str = "time"
-    boxes: int = 10
-    seconds: float = 1.5
-    bounds: str = "crown"
-
-
 PROPS = PropertySet(2, 3, (Property("P_forward", (0.0, 0.0), (1.0, 1.0), (0,)),
                            Property("P_back|x", (0.0, 0.0), (0.5, 1.0), (1, 2), decision="argmin")))
 
@@ -45,7 +32,7 @@ PROPS = PropertySet(2, 3, (Property("P_forward", (0.0, 0.0), (1.0, 1.0), (0,)),
 def doc(tmp_path):
     model = tmp_path / "m.onnx"
     model.write_bytes(b"model bytes")
-    verified = [FakeResult("P_forward", 0.123456789, 0.5), FakeResult("P_back|x", 0.0, 0.0, "exact", "decided", 1)]
+    verified = [make_result("P_forward", 0.123456789, 0.5), make_result("P_back|x", 0.0, 0.0, "exact", "decided", 1)]
     estimates = [Estimate(30, 10_000, 0.3, (0.21, 0.43)), Estimate(0, 10_000, 0.0, (0.0, 0.038))]
     return results_document(model, "props.json", PROPS, verified, estimates)
 
@@ -105,7 +92,7 @@ def test_mismatched_inputs_are_refused(tmp_path):
     model = tmp_path / "m.onnx"
     model.write_bytes(b"")
     with pytest.raises(ValueError, match="2 properties, 1 verification"):
-        results_document(model, "p", PROPS, [FakeResult("P_forward", 0, 0)], [])
+        results_document(model, "p", PROPS, [make_result("P_forward", 0, 0)], [])
 
 
 def test_table_rounds_outward_and_aligns(doc):
@@ -163,8 +150,8 @@ def test_a_wide_interval_gets_one_line_saying_why_with_the_sampled_estimate(tmp_
     assert free_inputs(props) == [2, 1, 3]  # P_narrow's 0.2 of a [0, 1] span is not free
     model = tmp_path / "m.onnx"
     model.write_bytes(b"model bytes")
-    verified = [FakeResult("P_wide", 0.0224, 100.0, seconds=5.07), FakeResult("P_narrow", 2.0, 2.5),
-                FakeResult("P_done", 0.0, 0.0, "exact", "decided", 1)]
+    verified = [make_result("P_wide", 0.0224, 100.0, seconds=5.07), make_result("P_narrow", 2.0, 2.5),
+                make_result("P_done", 0.0, 0.0, "exact", "decided", 1)]
     estimates = [Estimate(5745, 10_000, 57.45, (56.47, 58.42)), Estimate(2, 10_000, 0.02, (0.0, 0.07)),
                  Estimate(0, 10_000, 0.0, (0.0, 0.038))]
     doc = results_document(model, "props.json", props, verified, estimates)

@@ -1,0 +1,20 @@
+"""Shared test helpers: results built from the real classes, never hand-made look-alikes."""
+
+from __future__ import annotations
+
+import pytest
+
+from crop_verify.registry import Status, Stop
+from crop_verify.verify import VerificationResult
+
+
+def make_result(name: str, lower_pct: float, upper_pct: float, status: str = Status.BOUNDED, stop: str = Stop.TIME,
+                boxes: int = 10, seconds: float = 1.5, bounds: str = "crown") -> VerificationResult:
+    """A ``VerificationResult`` with the given interval and plain defaults for the rest."""
+    return VerificationResult(name, lower_pct, upper_pct, Status(status), Stop(stop), boxes, seconds, bounds)
+
+
+@pytest.fixture
+def verification_result():
+    """``make_result`` as a fixture."""
+    return make_result
