@@ -69,9 +69,9 @@ def verify_model(model: str | Path, props: PropertySet, props_name: str | Path, 
             start = time.monotonic()
             order = sorted(done)
             on_partial(results_document(model, props_name, props.with_properties(props.properties[k] for k in order),
-                                        [done[k] for k in order], [estimates[k] for k in order]))
+                                        [done[k] for k in order], [estimates[k] for k in order], options.semantics))
             spent = time.monotonic() - start  # large sets: keep the rewriting under a tenth of the time
             due[0] = time.monotonic() + max(PARTIAL_EVERY, 9 * spent)
 
     results = verify_properties(net, props, options, progress, total_time, finished)
-    return Verified(net, results_document(model, props_name, props, results, estimates), results)
+    return Verified(net, results_document(model, props_name, props, results, estimates, options.semantics), results)

@@ -23,7 +23,7 @@ from crop_verify.errors import InputError
 from crop_verify.estimate import Estimate
 from crop_verify.io import atomic_write_json, check_header, parse_json, read_text
 from crop_verify.properties import PropertySet
-from crop_verify.registry import BOUNDS, Status, Stop
+from crop_verify.registry import BOUNDS, DEFAULT_SEMANTICS, SEMANTICS, Status, Stop
 from crop_verify.verify import VerificationResult
 
 FORMAT = "crop-verify/results"
@@ -35,6 +35,12 @@ STOPS = tuple(Stop)
 ROW_KEYS = ("name", "forbidden_actions", "decision", "violation_lower_pct", "violation_upper_pct", "violation_pct",
             "status", "stop", "sampled_violation_pct", "sampled_ci95_pct", "samples", "boxes", "seconds", "bounds")
 DOC_KEYS = ("format", "version", "model", "model_sha256", "properties_file", "results")
+OPTIONAL_DOC_KEYS = ("semantics",)
+"""Keys a document may lack: written since they were added, absent from older documents (``semantics``: which
+arithmetic the certified bounds are about, ``registry.SEMANTICS``; older documents are float64's)."""
+OPTIONAL_ROW_KEYS = ("undecided_unstable_relus",)
+"""``undecided_unstable_relus``: the median number of unstable ReLUs over the volume left undecided (None when
+nothing is undecided or the rule keeps no pre-activation bounds): why an interval stays wide."""
 
 
 class ResultsError(InputError):
@@ -50,8 +56,10 @@ def sha256_file(path: str | Path) -> str:
 
 
 def results_document(model_path: str | Path, properties_path: str | Path, props: PropertySet,
-                     verified: Sequence[VerificationResult], estimates: Sequence[Estimate]) -> dict[str, Any]:
-    """The results document for ``props``, one verification result and one estimate per property, in order."""
+                     verified: Sequence[VerificationResult], estimates: Sequence[Estimate],
+                     semantics: str = DEFAULT_SEMANTICS) -> dict[str, Any]:
+    """The results document for ``props``, one verification result and one estimate per property, in order, about
+    the arithmetic ``semantics``."""
     if not len(props) == len(verified) == len(estimates):
         raise ValueError(f"{len(props)} properties, {len(verified)} verification results, {len(estimates)} estimates")
     rows = []
@@ -65,9 +73,10 @@ def results_document(model_path: str | Path, properties_path: str | Path, props:
             "status": v.status, "stop": v.stop,
             "sampled_violation_pct": float(e.pct), "sampled_ci95_pct": [float(e.ci95_pct[0]), float(e.ci95_pct[1])],
             "samples": int(e.samples), "boxes": int(v.boxes), "seconds": float(v.seconds), "bounds": v.bounds,
+            "undecided_unstable_relus": v.stats.get("undecided_unstable_relus"),
         })
     doc = {"format": FORMAT, "version": VERSION, "model": str(model_path), "model_sha256": sha256_file(model_path),
-           "properties_file": str(properties_path), "results": rows}
+           "properties_file": str(properties_path), "semantics": semantics, "results": rows}
     return validate_results(doc)
 
 
@@ -94,7 +103,7 @@ def _validate_row(row: Any, index: int) -> None:
     if not isinstance(row, Mapping):
         raise ResultsError(f"results[{index}]: must be an object")
     where = f"result {row.get('name', index)!r}"
-    missing, unknown = sorted(set(ROW_KEYS) - set(row)), sorted(set(row) - set(ROW_KEYS))
+    missing, unknown = sorted(set(ROW_KEYS) - set(row)), sorted(set(row) - set(ROW_KEYS) - set(OPTIONAL_ROW_KEYS))
     if missing or unknown:
         raise ResultsError(f"{where}: missing keys {missing}, unknown keys {unknown}")
     if not isinstance(row["name"], str) or not row["name"]:
@@ -121,14 +130,18 @@ def _validate_row(row: Any, index: int) -> None:
     _integer(row, "samples", where, 1)
     _integer(row, "boxes", where, 0)
     _number(row, "seconds", where)
+    if row.get("undecided_unstable_relus") is not None:
+        _number(row, "undecided_unstable_relus", where)
 
 
 def validate_results(doc: Any) -> dict[str, Any]:
     """Check a results document completely; returns it, or raises ``ResultsError`` with one clear line."""
     check_header(doc, FORMAT, VERSION, "results", ResultsError)
-    if set(doc) != set(DOC_KEYS):
+    if not set(DOC_KEYS) <= set(doc) <= set(DOC_KEYS) | set(OPTIONAL_DOC_KEYS):
         raise ResultsError(f"results: missing keys {sorted(set(DOC_KEYS) - set(doc))}, "
-                           f"unknown keys {sorted(set(doc) - set(DOC_KEYS))}")
+                           f"unknown keys {sorted(set(doc) - set(DOC_KEYS) - set(OPTIONAL_DOC_KEYS))}")
+    if doc.get("semantics", SEMANTICS[-1]) not in SEMANTICS:
+        raise ResultsError(f"results: 'semantics' must be one of {list(SEMANTICS)}, got {doc['semantics']!r}")
     for key in ("model", "properties_file"):
         if not isinstance(doc[key], str):
             raise ResultsError(f"results: {key!r} must be a string")
@@ -287,8 +300,10 @@ def wide_notes(doc: Mapping[str, Any], props: PropertySet) -> str:
                        "narrows the interval slowly",
                Stop.EXHAUSTED: "nothing left to split: near-ties or the --max-boxes cap", Stop.INTERRUPT: "interrupted"}
         sampled, ci = _sampled_cells(row)
-        lines.append(f"{row['name']}: still wide after {row['seconds']:.2f} s ({why.get(row['stop'], row['stop'])}); "
-                     f"sampled {sampled} % {ci}")
+        relus = row.get("undecided_unstable_relus")
+        where = "" if relus is None else f"; the undecided volume's boxes have {relus:.0f} unstable ReLUs (median)"
+        lines.append(f"{row['name']}: still wide after {row['seconds']:.2f} s ({why.get(row['stop'], row['stop'])}"
+                     f"{where}); sampled {sampled} % {ci}")
     return "".join(line + "\n" for line in lines)
 
 

@@ -362,6 +362,22 @@ class _Search:
         return tuple((values[:, cut[k]:cut[k + 1]], values[:, cut[layers + k]:cut[layers + k + 1]])
                      for k in range(layers))
 
+    def undecided_unstable_relus(self) -> float | None:
+        """The median, over the volume the open boxes leave undecided, of their numbers of unstable ReLUs (from
+        the pre-activation bounds they keep); None when nothing is open or the rule keeps no bounds."""
+        f = self.frontier
+        live = torch.isfinite(f.prio[: f.n]) & (f.prio[: f.n] > -math.inf)
+        if not self.known or not bool(live.any()):
+            return None
+        half = self.known // 2
+        pre = f.pre[: f.n][live]
+        unstable = ((pre[:, :half] < 0) & (pre[:, half:] > 0)).sum(1).double()
+        weight = (torch.ldexp(torch.ones_like(f.vlo[: f.n][live]), -f.depth[: f.n][live])
+                  - f.vlo[: f.n][live] - f.vsafe[: f.n][live]).clamp(min=0)
+        order = unstable.argsort()
+        cumulative = weight[order].cumsum(0)
+        return float(unstable[order][int(torch.searchsorted(cumulative, cumulative[-1] / 2))])
+
     def witness_boxes(self) -> np.ndarray:
         """The certified violating boxes kept, in input space: (k, 2, n) rows of lower and upper bounds.
 
@@ -562,7 +578,8 @@ def _search(net: Network, prop: Property, options: VerifyOptions, progress: Prog
     exact = search.frontier.alive == 0 and search.complete
     split_counts = np.zeros(net.input_size, dtype=np.int64)
     split_counts[bnet.free] = search.split_counts.numpy()
-    stats = dict(search.stats, open_boxes=search.frontier.alive, witnesses_dropped=search.witnesses_dropped)
+    stats = dict(search.stats, open_boxes=search.frontier.alive, witnesses_dropped=search.witnesses_dropped,
+                 undecided_unstable_relus=search.undecided_unstable_relus())
     return VerificationResult(prop.name, lower_pct, upper_pct, Status.EXACT if exact else Status.BOUNDED, stop,
                               search.boxes, time.perf_counter() - start, options.bounds,
                               search.witness_boxes() if options.witnesses else None, split_counts, stats)
