@@ -37,11 +37,19 @@ def doc(tmp_path):
     return results_document(model, "props.json", PROPS, verified, estimates)
 
 
+def test_documents_before_the_optional_keys_still_load(doc):
+    old = {k: v for k, v in doc.items() if k != "semantics"}
+    old["results"] = [{k: v for k, v in row.items() if k != "undecided_unstable_relus"} for row in doc["results"]]
+    assert validate_results(old)["results"][0]["name"] == "P_forward"
+    with pytest.raises(ResultsError, match="semantics"):
+        validate_results({**doc, "semantics": "float16"})
+
+
 def test_document_shape(doc):
-    assert list(doc) == ["format", "version", "model", "model_sha256", "properties_file", "results"]
-    assert doc["format"] == "crop-verify/results" and doc["version"] == 1
+    assert list(doc) == ["format", "version", "model", "model_sha256", "properties_file", "semantics", "results"]
+    assert doc["format"] == "crop-verify/results" and doc["version"] == 1 and doc["semantics"] == "float32"
     first, second = doc["results"]
-    assert tuple(first) == ROW_KEYS
+    assert tuple(first) == (*ROW_KEYS, "undecided_unstable_relus") and first["undecided_unstable_relus"] is None
     assert first["violation_pct"] == pytest.approx((0.123456789 + 0.5) / 2)
     assert first["sampled_ci95_pct"] == [0.21, 0.43] and first["samples"] == 10_000
     assert second["forbidden_actions"] == [1, 2] and second["decision"] == "argmin" and second["status"] == "exact"
