@@ -87,7 +87,7 @@ def bound_domains(net: BoundNet, states: Tensor, iterations: int = ITERATIONS, l
     if not iterations:
         return crown(net, torch.zeros_like(ones), ones, known)
     return alpha_crown(net, torch.zeros_like(ones), ones, known, iterations=iterations, lr=lr,
-                       phases=_phases(net, states), hidden=parent is None)
+                       phases=_phases(net, states), hidden=parent is None, upper_only=parent is not None)
 
 
 def assess(b: LinearBounds, groups: int, rows: int) -> tuple[Tensor, Tensor, Tensor]:

@@ -144,8 +144,9 @@ class _Layers:
 
 
 def _hidden_layers(net: BoundNet, lower: Tensor, upper: Tensor,
-                   known: tuple[tuple[Tensor, Tensor], ...] | None) -> _Layers:
-    """Pre-activation bounds of every hidden layer by IBP and CROWN (see ``crown``)."""
+                   known: tuple[tuple[Tensor, Tensor], ...] | None, tighten: bool = True) -> _Layers:
+    """Pre-activation bounds of every hidden layer by IBP and CROWN (see ``crown``); ``tighten=False`` keeps IBP's
+    intersected with ``known`` (a branch-and-bound child's parent bounds), without CROWN's costly rows."""
     center, radius = (lower + upper) / 2, (upper - lower) / 2
     last = len(net.weights) - 1
     w0, b0 = net.weights[0], net.biases[0]
@@ -161,7 +162,9 @@ def _hidden_layers(net: BoundNet, lower: Tensor, upper: Tensor,
         if known is not None:
             lo, hi = torch.maximum(lo, known[k][0]), torch.minimum(hi, known[k][1])
         unstable = int(ACTIVATIONS[net.activations[k]].inexact(lo, hi).sum(-1).max())
-        if k == 1 and ACTIVATIONS[net.activations[0]].piecewise_linear and 2 * unstable > lo.shape[1]:
+        if not tighten:
+            spread = None
+        elif k == 1 and ACTIVATIONS[net.activations[0]].piecewise_linear and 2 * unstable > lo.shape[1]:
             crown_lo, crown_hi, spread = _first_layer_rows(net, relax[0], zc0, radius)
             lo, hi, spread = torch.maximum(lo, crown_lo.T), torch.minimum(hi, crown_hi.T), spread.transpose(0, 1)
         else:
@@ -174,9 +177,11 @@ def _hidden_layers(net: BoundNet, lower: Tensor, upper: Tensor,
 
 
 def _output_bound(net: BoundNet, layers: _Layers, slopes: tuple[Tensor | None, ...] | None = None,
-                  beta: tuple[Tensor | None, ...] | None = None) -> tuple[Tensor, Tensor, Tensor, list[Tensor]]:
+                  beta: tuple[Tensor | None, ...] | None = None, upper_only: bool = False
+                  ) -> tuple[Tensor, Tensor, Tensor, list[Tensor]]:
     """Lower bounds (2m, B) of the spec rows and of their negations by back-substitution, with their coefficients
-    on the unit input (2m, B, d), offsets (2m, B) and the coefficient met at each ReLU (deepest first).
+    on the unit input (2m, B, d), offsets (2m, B) and the coefficient met at each ReLU (deepest first); with
+    ``upper_only`` of the negations alone (m rows: the upper bounds, all a proof of safety needs).
 
     ``slopes[j]`` (2m, B, n_j), where given, replaces the lower slope of layer ``j``'s unstable ReLUs for each row:
     any slope in [0, 1] gives a sound bound (alpha-CROWN optimises them). ``beta`` adds beta-CROWN's split terms
@@ -192,14 +197,15 @@ def _output_bound(net: BoundNet, layers: _Layers, slopes: tuple[Tensor | None, .
     last = len(net.weights) - 1
     w, b, w0, b0 = net.weights[last], net.biases[last], net.weights[0], net.biases[0]
     alpha, s, t, t_low = relax[last - 1]
-    rows = torch.cat([w, -w]).unsqueeze(1)
+    sides, biases = ([-w], [-b]) if upper_only else ([w, -w], [b, -b])
+    rows = torch.cat(sides).unsqueeze(1)
     relu_coef = [rows.expand(-1, batch, -1)]
     magnitude = (rows.squeeze(1).abs() @ net.crown_scale[last - 1]).unsqueeze(1).expand(-1, batch)
     coef = rows * torch.where(rows >= 0, alpha, s)
     if beta is not None and beta[last - 1] is not None:
         coef = coef + beta[last - 1]
         magnitude = magnitude + (beta[last - 1].abs() * net.crown_scale[last - 1]).sum(-1)
-    offset = torch.cat([b, -b]).unsqueeze(1) + rows.squeeze(1).clamp(max=0) @ t.T
+    offset = torch.cat(biases).unsqueeze(1) + rows.squeeze(1).clamp(max=0) @ t.T
     if t_low is not None:
         offset = offset + rows.squeeze(1).clamp(min=0) @ t_low.T
     if last > 1:
@@ -207,8 +213,8 @@ def _output_bound(net: BoundNet, layers: _Layers, slopes: tuple[Tensor | None, .
         coef = coef @ net.weights[last - 1]
         coef, offset, magnitude = _substitute(net, coef, offset, magnitude, relax, last - 2, relu_coef, beta)
     offset = offset + coef @ b0
-    offset = offset - _margin(net, magnitude, torch.cat([b, b]).unsqueeze(1), torch.cat([net.last_fold] * 2)
-                              .unsqueeze(1))
+    offset = offset - _margin(net, magnitude, torch.cat([b] * len(sides)).unsqueeze(1),
+                              torch.cat([net.last_fold] * len(sides)).unsqueeze(1))
     coef = (coef.reshape(-1, coef.shape[-1]) @ w0).view(coef.shape[0], batch, d)
     bound = (offset + torch.einsum("rbd,bd->rb", coef, layers.center)
              - torch.einsum("rbd,bd->rb", coef.abs(), layers.radius))
@@ -217,8 +223,15 @@ def _output_bound(net: BoundNet, layers: _Layers, slopes: tuple[Tensor | None, .
 
 def _assemble(net: BoundNet, layers: _Layers, bound: Tensor, coef: Tensor, offset: Tensor,
               relu_coef: list[Tensor]) -> LinearBounds:
+    """``LinearBounds`` from ``_output_bound``'s rows; from its upper rows alone, the interval bounds stand in for the
+    lower side (a constant linear function, sound) and the upper rows' coefficients for both halves."""
     m = net.weights[-1].shape[0]
     ilo, ihi = interval_layer(net, len(net.weights) - 1, layers.pre_lower[-1], layers.pre_upper[-1])
+    if bound.shape[0] == m:
+        zeros = torch.zeros_like(coef)
+        bound, coef = torch.cat([ilo.T, bound]), torch.cat([zeros, coef])
+        offset = torch.cat([ilo.T, offset])
+        relu_coef = [torch.cat([c, c]) for c in relu_coef]
     return LinearBounds(
         lower=torch.maximum(bound[:m].T, ilo), upper=torch.minimum(-bound[m:].T, ihi),
         pre_lower=layers.pre_lower, pre_upper=layers.pre_upper,
@@ -305,7 +318,7 @@ class _Slopes:
     """The free lower slopes of alpha-CROWN: for the output rows at every ReLU layer, and for the unstable neurons
     of every hidden layer ``k`` at the ReLU layers below it; initialised to CROWN's adaptive slopes."""
 
-    def __init__(self, net: BoundNet, layers: _Layers, hidden: bool = True) -> None:
+    def __init__(self, net: BoundNet, layers: _Layers, hidden: bool = True, out_rows: int | None = None) -> None:
         relu = [ACTIVATIONS[a].piecewise_linear for a in net.activations]
         unstable = [(lo < 0) & (hi > 0) for lo, hi in zip(layers.pre_lower, layers.pre_upper)]
         self.active = [ok and bool(u.any()) for ok, u in zip(relu, unstable)]
@@ -319,7 +332,7 @@ class _Slopes:
         def start(rows: int, j: int) -> torch.nn.Parameter | None:
             return torch.nn.Parameter(layers.relax[j][0].expand(rows, -1, -1).clone()) if self.active[j] else None
 
-        out_rows = 2 * net.weights[-1].shape[0]
+        out_rows = out_rows if out_rows is not None else 2 * net.weights[-1].shape[0]
         self.output = [start(out_rows, j) for j in range(len(unstable))]
         self.hidden = [[start(2 * idx.shape[1], j) for j in range(k)] if idx is not None else []
                        for k, idx in enumerate(self.idx)]
@@ -369,7 +382,8 @@ def _split_terms(phases: tuple[Tensor, ...] | None, betas: list[torch.nn.Paramet
 
 def alpha_crown(net: BoundNet, lower: Tensor, upper: Tensor, known: tuple[tuple[Tensor, Tensor], ...] | None = None,
                 iterations: int = ALPHA_ITERATIONS, lr: float = ALPHA_LR,
-                phases: tuple[Tensor, ...] | None = None, hidden: bool = True) -> LinearBounds:
+                phases: tuple[Tensor, ...] | None = None, hidden: bool = True, upper_only: bool = False
+                ) -> LinearBounds:
     """CROWN bounds with the lower slope of every unstable ReLU a free parameter in [0, 1], per bound row, box and
     neuron, for the output rows and for every intermediate layer's bounds, optimised jointly by projected Adam on
     the sum of the output rows' bounds (alpha-CROWN). With ``phases`` (per hidden layer (B, n_k): +1 for a ReLU
@@ -378,18 +392,19 @@ def alpha_crown(net: BoundNet, lower: Tensor, upper: Tensor, known: tuple[tuple[
     beta >= 0 give sound bounds, and the bounds are recomputed with the final parameters and every margin, then
     intersected with CROWN's: soundness never depends on the optimisation having converged. ``hidden=False``
     keeps the intermediate layers' CROWN bounds and optimises the output rows' parameters only (cheaper: for the
-    children of a branch and bound, whose ``known`` bounds come from their parent)."""
-    base = crown(net, lower, upper, known)
+    children of a branch and bound, whose ``known`` bounds come from their parent); ``upper_only`` bounds the rows
+    from above only (half the work: what proving a property safe needs; the lower side is then IBP's)."""
     if len(net.weights) == 1 or not any(ACTIVATIONS[a].piecewise_linear for a in net.activations):
-        return base
+        return crown(net, lower, upper, known)
     with torch.inference_mode(False), torch.enable_grad():
         lower, upper = lower.clone(), upper.clone()
         known = None if known is None else tuple((lo.clone(), hi.clone()) for lo, hi in known)
         phases = None if phases is None else tuple(p.clone() for p in phases)
         with torch.no_grad():
-            layers = _hidden_layers(net, lower, upper, known)
-        slopes = _Slopes(net, layers, hidden)
-        rows = 2 * net.weights[-1].shape[0]
+            layers = _hidden_layers(net, lower, upper, known, tighten=hidden)
+            base = _assemble(net, layers, *_output_bound(net, layers, upper_only=upper_only))
+        rows = (1 if upper_only else 2) * net.weights[-1].shape[0]
+        slopes = _Slopes(net, layers, hidden, rows)
         betas = [] if phases is None else [
             torch.nn.Parameter(torch.zeros(rows, *p.shape, dtype=DTYPE)) if bool((p != 0).any()) else None
             for p in phases]
@@ -400,7 +415,7 @@ def alpha_crown(net: BoundNet, lower: Tensor, upper: Tensor, known: tuple[tuple[
 
         def bound_with(current: _Layers) -> tuple[Tensor, Tensor, Tensor, list[Tensor]]:
             out = tuple(None if p is None else _with_slopes(current, j, p)[0] for j, p in enumerate(slopes.output))
-            return _output_bound(net, current, out, _split_terms(phases, betas))
+            return _output_bound(net, current, out, _split_terms(phases, betas), upper_only)
 
         def hidden_layers() -> _Layers:
             return _optimised_layers(net, layers, slopes) if hidden else layers
