@@ -6,7 +6,7 @@ import pytest
 import torch
 from onnx import TensorProto, helper
 
-from crop_verify.bounds import BoundNet, crown, ibp
+from crop_verify.bounds import BoundNet, alpha_crown, crown, ibp
 from crop_verify.network import random_network
 from crop_verify.onnx_io import load_onnx, network_to_onnx, onnx_runner
 from crop_verify.properties import LinearConstraint, OutputRegion, Property
@@ -69,6 +69,30 @@ def test_float32_bounds_hold_onnxruntimes_outputs_on_tiny_boxes(tmp_path, seed):
                 else:
                     outside += not inside
     assert outside > 0  # float32 rounding is visible: the float64 bounds alone would not cover it
+
+
+def test_per_box_drift_holds_onnxruntimes_outputs_on_small_boxes(tmp_path):
+    """Boxes of side 1e-6 and 1e-3 inside a wide root box: the drift is taken from each box's own bounds (far smaller
+    than the root's magnitudes), and every rule's float32 bounds still contain what onnxruntime computes."""
+    net = random_network((5, 24, 24, 24, 3), seed=7, scale=2.0)
+    path = tmp_path / "net.onnx"
+    path.write_bytes(network_to_onnx(net).SerializeToString())
+    run, model = onnx_runner(path), load_onnx(path)
+    bnet = BoundNet.from_network(model, -np.full(5, 4.0), np.full(5, 4.0), semantics="float32")
+    rng = np.random.default_rng(0)
+    for side in (1e-6, 1e-3):
+        lo = torch.from_numpy(rng.uniform(0, 1 - side, (16, 5)))
+        hi = lo + side
+        u = lo[:, None] + (hi - lo)[:, None] * torch.from_numpy(rng.random((16, 200, 5)))
+        x = bnet.to_input(u.reshape(-1, 5).numpy()).astype(np.float32).astype(np.float64).reshape(16, 200, 5)
+        box_lo, box_hi = bnet.to_input(lo.numpy())[:, None], bnet.to_input(hi.numpy())[:, None]
+        inside = ((x >= box_lo) & (x <= box_hi)).all(-1)  # float32 points still in their box
+        assert inside.mean() > 0.5
+        y = np.asarray(run(x.reshape(-1, 5)), dtype=np.float64).reshape(16, 200, 3)
+        with torch.inference_mode():
+            for bound in (ibp(bnet, lo, hi), crown(bnet, lo, hi), alpha_crown(bnet, lo, hi, iterations=3)):
+                low, high = bound.lower[:, None].numpy(), bound.upper[:, None].numpy()
+                assert (((y >= low) & (y <= high)).all(-1) | ~inside).all()
 
 
 def test_the_loader_charges_every_operation_of_the_graph(tmp_path):

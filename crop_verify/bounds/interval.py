@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from crop_verify.bounds.activations import ACTIVATIONS
-from crop_verify.bounds.net import BoundNet
+from crop_verify.bounds.net import BoundNet, drift
 
 
 @dataclass(frozen=True)
@@ -29,8 +29,12 @@ def ibp(net: BoundNet, lower: Tensor, upper: Tensor) -> IntervalBounds:
     last = len(net.weights) - 1
     for i, (mat, bias, (clip_lo, clip_hi)) in enumerate(zip(net.interval_weights, net.interval_biases,
                                                            net.interval_clip)):
-        z = torch.addmm(bias, bounds, mat).clamp_(min=clip_lo, max=clip_hi)
+        z = torch.addmm(bias, bounds, mat)
         n = z.shape[1] // 2
+        if net.drift_matrix[i] is not None:
+            moved = drift(net, i, bounds[:, :bounds.shape[1] // 2], bounds[:, bounds.shape[1] // 2:])
+            z = z + torch.cat([-moved, moved], 1)
+        z = z.clamp_(min=clip_lo, max=clip_hi)
         if i == last:
             return IntervalBounds(z[:, :n], z[:, n:], tuple(pre_lower), tuple(pre_upper))
         pre_lower.append(z[:, :n])
@@ -49,7 +53,7 @@ def interval_layer(net: BoundNet, k: int, lo: Tensor, hi: Tensor) -> tuple[Tenso
     """Sound IBP bounds of layer ``k``'s pre-activations from those of layer ``k - 1``, clipped to the root."""
     a_lo, a_hi = ACTIVATIONS[net.activations[k - 1]].interval(lo, hi)
     center = torch.addmm(net.biases[k], (a_lo + a_hi) / 2, net.weights[k].T)
-    rad = ((a_hi - a_lo) / 2) @ net.abs_weights[k].T + net.interval_error[k]
+    rad = ((a_hi - a_lo) / 2) @ net.abs_weights[k].T + net.interval_error[k] + drift(net, k, a_lo, a_hi)
     return clip(net, k, center - rad, center + rad)
 
 

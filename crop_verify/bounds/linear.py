@@ -10,7 +10,7 @@ from torch import Tensor
 
 from crop_verify.bounds.activations import ACTIVATIONS, Relaxation, relaxation_gap
 from crop_verify.bounds.interval import IntervalBounds, clip, interval_layer
-from crop_verify.bounds.net import BoundNet
+from crop_verify.bounds.net import BoundNet, drift
 from crop_verify.bounds.rounding import DTYPE
 
 
@@ -43,7 +43,7 @@ def _margin(net: BoundNet, magnitude: Tensor, bias: Tensor, fold: Tensor | float
     return 2 * net.gamma * (4 * magnitude + bias.abs()) + fold
 
 
-def _first_layer_rows(net: BoundNet, relax: Relaxation, zc0: Tensor, radius: Tensor
+def _first_layer_rows(net: BoundNet, relax: Relaxation, zc0: Tensor, radius: Tensor, own: Tensor | float = 0.0
                       ) -> tuple[Tensor, Tensor, Tensor]:
     """Lower and upper CROWN bounds (R, B) of the pre-activations of layer 1, and their spread (R, B, d).
 
@@ -63,25 +63,29 @@ def _first_layer_rows(net: BoundNet, relax: Relaxation, zc0: Tensor, radius: Ten
     lower_coef = big_p.add_(big_q)
     upper_coef = big_q.mul_(-2).add_(lower_coef)
     spread = lower_coef.abs_()
-    margin = (_margin(net, aw @ net.crown_scale[0], b) + net.perturbation[1]).unsqueeze(1)
+    margin = _margin(net, aw @ net.crown_scale[0], b).unsqueeze(1) + (own.T if isinstance(own, Tensor) else own)
     lower = base + qz + w.clamp(max=0) @ t.T - spread.sum(-1) - margin
     upper = base - qz + w.clamp(min=0) @ t.T + upper_coef.abs_().sum(-1) + margin
     return lower, upper, spread
 
 
 def _substitute(net: BoundNet, coef: Tensor, offset: Tensor, magnitude: Tensor, relax: list[Relaxation], top: int,
-                relu_coefs: list[Tensor] | None = None, beta: tuple[Tensor | None, ...] | None = None
-                ) -> tuple[Tensor, Tensor, Tensor]:
+                relu_coefs: list[Tensor] | None = None, beta: tuple[Tensor | None, ...] | None = None,
+                drifts: tuple[Tensor | float, ...] | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Back-substitute linear lower bounds ``coef . a_top + offset`` ((R, B, n), (R, B)) through the relaxed
     ReLUs of layers ``top .. 0``; returns the coefficient on the pre-activations of layer 0, the offset (without
     layer 0's bias) and ``magnitude`` (R, B) plus each layer's ``|coef| . crown_scale`` (for the margin). Appends
     the coefficient met at each ReLU to ``relu_coefs`` (deepest first). ``beta[j]`` (R, B, n_j), where given, is
-    added to the coefficient on layer ``j``'s pre-activations (beta-CROWN's split terms, see ``_split_terms``)."""
+    added to the coefficient on layer ``j``'s pre-activations (beta-CROWN's split terms, see ``_split_terms``);
+    ``drifts[j]`` (B, n_j), where a tensor, is layer ``j``'s execution drift on each box (``net.drift``), charged
+    at ``|coef|`` (the coefficient on the activation bounds the one on the pre-activation it moves)."""
     for j in range(top, -1, -1):
         alpha, s, t, t_low = relax[j]
         if relu_coefs is not None:
             relu_coefs.append(coef)
         magnitude = magnitude + coef.abs() @ net.crown_scale[j]
+        if drifts is not None and isinstance(drifts[j], Tensor):
+            offset = offset - (coef.abs() * drifts[j]).sum(-1)
         neg = coef.clamp(max=0)
         offset = offset + torch.bmm(neg.transpose(0, 1), t.unsqueeze(-1)).squeeze(-1).T
         if t_low is not None:
@@ -97,8 +101,16 @@ def _substitute(net: BoundNet, coef: Tensor, offset: Tensor, magnitude: Tensor, 
     return coef, offset, magnitude
 
 
+def _own_drift(drifts: tuple[Tensor | float, ...], k: int, idx: Tensor) -> Tensor | float:
+    """Layer ``k``'s drift (``net.drift``) at the rows ``idx`` (B, c), laid out as a lower and an upper half."""
+    if len(drifts) <= k or not isinstance(drifts[k], Tensor):
+        return 0.0
+    rows = drifts[k].gather(1, idx).T
+    return torch.cat([rows, rows])
+
+
 def _unstable_rows(net: BoundNet, k: int, relax: list[Relaxation], lo: Tensor, hi: Tensor, zc0: Tensor,
-                   radius: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+                   radius: Tensor, drifts: tuple[Tensor | float, ...] = ()) -> tuple[Tensor, Tensor, Tensor]:
     """CROWN bounds for the neurons of layer ``k`` that the interval bounds ``lo, hi`` (B, n) leave unstable.
 
     A stable neuron's relaxation is exact whatever its bounds, so only the unstable ones need the costly
@@ -116,11 +128,10 @@ def _unstable_rows(net: BoundNet, k: int, relax: list[Relaxation], lo: Tensor, h
     bias = net.biases[k][idx].T
     zero = torch.zeros(2 * count, batch, dtype=lo.dtype)
     coef, offset, magnitude = _substitute(net, torch.cat([rows, -rows]), torch.cat([bias, -bias]), zero, relax,
-                                          k - 1)
+                                          k - 1, drifts=drifts or None)
     x = (coef.reshape(-1, coef.shape[-1]) @ net.weights[0]).view(coef.shape[0], batch, d).mul_(radius)
     bound = offset + torch.bmm(coef.transpose(0, 1), zc0.unsqueeze(-1)).squeeze(-1).T
-    drift = net.perturbation[k][idx].T
-    bound = bound - _margin(net, magnitude, torch.cat([bias, bias]), torch.cat([drift, drift]))
+    bound = bound - _margin(net, magnitude, torch.cat([bias, bias]), _own_drift(drifts, k, idx))
     low_spread = x[:count].abs_()
     crown_lo = (bound[:count] - low_spread.sum(-1)).T
     crown_hi = (x[count:].abs_().sum(-1) - bound[count:]).T
@@ -141,6 +152,8 @@ class _Layers:
     pre_upper: tuple[Tensor, ...]
     spreads: tuple[Tensor | None, ...]
     relax: tuple[Relaxation, ...]
+    drifts: tuple[Tensor | float, ...] = ()
+    """Per layer (B, n_k), its execution drift on each box (``net.drift``; 0.0 where none), the output layer's too."""
 
 
 def _hidden_layers(net: BoundNet, lower: Tensor, upper: Tensor,
@@ -157,7 +170,11 @@ def _hidden_layers(net: BoundNet, lower: Tensor, upper: Tensor,
     pre_lower, pre_upper = [lo0], [hi0]
     spreads: list[Tensor | None] = [None]
     relax = [ACTIVATIONS[net.activations[0]].relaxation(lo0, hi0)]
-    for k in range(1, last):
+    drifts: list[Tensor | float] = [0.0]
+    for k in range(1, last + 1):
+        drifts.append(drift(net, k, *ACTIVATIONS[net.activations[k - 1]].interval(pre_lower[-1], pre_upper[-1])))
+        if k == last:
+            break
         lo, hi = interval_layer(net, k, pre_lower[-1], pre_upper[-1])
         if known is not None:
             lo, hi = torch.maximum(lo, known[k][0]), torch.minimum(hi, known[k][1])
@@ -165,15 +182,15 @@ def _hidden_layers(net: BoundNet, lower: Tensor, upper: Tensor,
         if not tighten:
             spread = None
         elif k == 1 and ACTIVATIONS[net.activations[0]].piecewise_linear and 2 * unstable > lo.shape[1]:
-            crown_lo, crown_hi, spread = _first_layer_rows(net, relax[0], zc0, radius)
+            crown_lo, crown_hi, spread = _first_layer_rows(net, relax[0], zc0, radius, drifts[1])
             lo, hi, spread = torch.maximum(lo, crown_lo.T), torch.minimum(hi, crown_hi.T), spread.transpose(0, 1)
         else:
-            lo, hi, spread = _unstable_rows(net, k, relax, lo, hi, zc0, radius)
+            lo, hi, spread = _unstable_rows(net, k, relax, lo, hi, zc0, radius, tuple(drifts))
         pre_lower.append(lo)
         pre_upper.append(hi)
         spreads.append(spread)
         relax.append(ACTIVATIONS[net.activations[k]].relaxation(lo, hi))
-    return _Layers(center, radius, tuple(pre_lower), tuple(pre_upper), tuple(spreads), tuple(relax))
+    return _Layers(center, radius, tuple(pre_lower), tuple(pre_upper), tuple(spreads), tuple(relax), tuple(drifts))
 
 
 def _output_bound(net: BoundNet, layers: _Layers, slopes: tuple[Tensor | None, ...] | None = None,
@@ -208,10 +225,16 @@ def _output_bound(net: BoundNet, layers: _Layers, slopes: tuple[Tensor | None, .
     offset = torch.cat(biases).unsqueeze(1) + rows.squeeze(1).clamp(max=0) @ t.T
     if t_low is not None:
         offset = offset + rows.squeeze(1).clamp(min=0) @ t_low.T
+    drifts = layers.drifts
+    if len(drifts) > last and isinstance(drifts[last], Tensor):  # the output rows' own and the layer below's
+        offset = offset - torch.cat([drifts[last].T] * len(sides))
+    if len(drifts) > last - 1 and isinstance(drifts[last - 1], Tensor):
+        offset = offset - (drifts[last - 1] @ rows.squeeze(1).abs().T).T
     if last > 1:
         offset = offset + coef @ net.biases[last - 1]
         coef = coef @ net.weights[last - 1]
-        coef, offset, magnitude = _substitute(net, coef, offset, magnitude, relax, last - 2, relu_coef, beta)
+        coef, offset, magnitude = _substitute(net, coef, offset, magnitude, relax, last - 2, relu_coef, beta,
+                                              drifts or None)
     offset = offset + coef @ b0
     offset = offset - _margin(net, magnitude, torch.cat([b] * len(sides)).unsqueeze(1),
                               torch.cat([net.last_fold] * len(sides)).unsqueeze(1))
@@ -275,8 +298,8 @@ def _with_slopes(layers: _Layers, j: int, slope: Tensor | None, relax: Relaxatio
     return torch.where(unstable, slope, alpha), s, t, t_low
 
 
-def _rows_bound(net: BoundNet, k: int, relax: list[Relaxation], idx: Tensor, zc0: Tensor, radius: Tensor
-                ) -> tuple[Tensor, Tensor]:
+def _rows_bound(net: BoundNet, k: int, relax: list[Relaxation], idx: Tensor, zc0: Tensor, radius: Tensor,
+                drifts: tuple[Tensor | float, ...] = ()) -> tuple[Tensor, Tensor]:
     """CROWN lower and upper bounds (B, c) of the pre-activations ``idx`` (B, c) of layer ``k``, back-substituted
     through ``relax`` (per-row slopes allowed); out of place, so gradients flow to the slopes and the bounds."""
     batch, d = radius.shape
@@ -285,11 +308,10 @@ def _rows_bound(net: BoundNet, k: int, relax: list[Relaxation], idx: Tensor, zc0
     bias = net.biases[k][idx].T
     zero = torch.zeros(2 * count, batch, dtype=zc0.dtype)
     coef, offset, magnitude = _substitute(net, torch.cat([rows, -rows]), torch.cat([bias, -bias]), zero, relax,
-                                          k - 1)
+                                          k - 1, drifts=drifts or None)
     x = (coef.reshape(-1, coef.shape[-1]) @ net.weights[0]).view(coef.shape[0], batch, d) * radius
     bound = offset + torch.bmm(coef.transpose(0, 1), zc0.unsqueeze(-1)).squeeze(-1).T
-    drift = net.perturbation[k][idx].T
-    bound = bound - _margin(net, magnitude, torch.cat([bias, bias]), torch.cat([drift, drift]))
+    bound = bound - _margin(net, magnitude, torch.cat([bias, bias]), _own_drift(drifts, k, idx))
     spread = x.abs().sum(-1)
     return (bound[:count] - spread[:count]).T, (spread[count:] - bound[count:]).T
 
@@ -353,20 +375,25 @@ def _optimised_layers(net: BoundNet, layers: _Layers, slopes: _Slopes) -> _Layer
     zc0 = torch.addmm(b0, layers.center, w0.T)
     pre_lower, pre_upper = [layers.pre_lower[0]], [layers.pre_upper[0]]
     relax = [layers.relax[0]]
-    for k in range(1, len(layers.pre_lower)):
+    drifts: list[Tensor | float] = [0.0]
+    for k in range(1, len(layers.pre_lower) + 1):
+        drifts.append(drift(net, k, *ACTIVATIONS[net.activations[k - 1]].interval(pre_lower[-1], pre_upper[-1])))
+        if k == len(layers.pre_lower):
+            break
         lo, hi = interval_layer(net, k, pre_lower[-1], pre_upper[-1])
         lo, hi = torch.maximum(lo, layers.pre_lower[k]), torch.minimum(hi, layers.pre_upper[k])
         idx = slopes.idx[k]
         if idx is not None:
             current = _Layers(layers.center, layers.radius, tuple(pre_lower), tuple(pre_upper), (), tuple(relax))
             rows_relax = [_with_slopes(current, j, slopes.hidden[k][j], relax[j]) for j in range(k)]
-            c_lo, c_hi = _rows_bound(net, k, rows_relax, idx, zc0, layers.radius)
+            c_lo, c_hi = _rows_bound(net, k, rows_relax, idx, zc0, layers.radius, tuple(drifts))
             lo = lo.scatter(1, idx, torch.maximum(c_lo, lo.gather(1, idx)))
             hi = hi.scatter(1, idx, torch.minimum(c_hi, hi.gather(1, idx)))
         pre_lower.append(lo)
         pre_upper.append(hi)
         relax.append(ACTIVATIONS[net.activations[k]].relaxation(lo, hi))
-    return _Layers(layers.center, layers.radius, tuple(pre_lower), tuple(pre_upper), layers.spreads, tuple(relax))
+    return _Layers(layers.center, layers.radius, tuple(pre_lower), tuple(pre_upper), layers.spreads, tuple(relax),
+                   tuple(drifts))
 
 
 def _split_terms(phases: tuple[Tensor, ...] | None, betas: list[torch.nn.Parameter | None]

@@ -52,10 +52,13 @@ class BoundNet:
     interval_clip: tuple[tuple[Tensor, Tensor], ...]
     last_fold: Tensor
     gamma: float
-    perturbation: tuple[Tensor, ...]
-    """Per layer (n_k,), how far the model's own execution can move each pre-activation (the last: each spec row)
-    from the exact function of its computed inputs: zeros in the float64 semantics, the graph's float32 rounding
-    (``execution``) in the float32 one. Every bound of layer ``k`` is widened by it."""
+    drift_matrix: tuple[Tensor | None, ...]
+    drift_offset: tuple[Tensor | None, ...]
+    """The float32 semantics' execution drift of layers 1..L as ``|a| @ drift_matrix[k].T + drift_offset[k]``
+    for a box whose layer-``k`` inputs are at most ``|a|`` (``drift``); the last layer's carried through
+    ``|spec|``. None for layer 0 (its drift, from the input box, is in ``interval_error[0]``) and in the float64
+    semantics. Computed per box, from its own bounds: the root box's magnitudes on ACAS Xu reach 1e4 in the fifth
+    layer, where the outputs are about 0.02."""
 
     @classmethod
     def from_network(cls, net: Network, lower: np.ndarray, upper: np.ndarray, spec: np.ndarray | None = None,
@@ -92,16 +95,17 @@ class BoundNet:
         bs = tuple(torch.from_numpy(b) for b in biases)
         interval = tuple(torch.cat([torch.cat([w.clamp(min=0).T, w.clamp(max=0).T], 1),
                                     torch.cat([w.clamp(max=0).T, w.clamp(min=0).T], 1)]) for w in ws)
-        base = dict(weights=ws, biases=bs, activations=net.activations, abs_weights=tuple(w.abs() for w in ws),
-                    interval_weights=interval, free=free, x0=lower, width=width, gamma=g)
         drift = _drift(net, lower, upper, spec, semantics)
+        base = dict(weights=ws, biases=bs, activations=net.activations, abs_weights=tuple(w.abs() for w in ws),
+                    interval_weights=interval, free=free, x0=lower, width=width, gamma=g,
+                    **_drift_terms(net, spec, semantics))
 
         def build(lo: list[Tensor], hi: list[Tensor]) -> BoundNet:
-            errors, scales, last_fold, moved = _margins(ws, bs, net.activations, lo, hi, folds, spec_abs, g, drift)
+            errors, scales, last_fold = _margins(ws, bs, net.activations, lo, hi, folds, spec_abs, g, drift)
             return cls(**base, interval_biases=tuple(torch.cat([b - e, b + e]) for b, e in zip(bs, errors)),
                        root_lower=tuple(lo), root_upper=tuple(hi), interval_error=errors, crown_scale=scales,
                        interval_clip=tuple((torch.cat([a, a]), torch.cat([b, b])) for a, b in zip(lo, hi)),
-                       last_fold=last_fold, perturbation=moved)
+                       last_fold=last_fold)
 
         # Margins from a sound interval pass on the root box; CROWN on the root tightens the root bounds, and the
         # margins are recomputed from the tighter magnitudes (every later bound is clipped to these root bounds).
@@ -162,9 +166,35 @@ Drift = Callable[[int, np.ndarray], np.ndarray] | None
 given magnitudes; None in the float64 semantics."""
 
 
+def drift(net: BoundNet, k: int, a_lo: Tensor, a_hi: Tensor) -> Tensor | float:
+    """Layer ``k``'s execution drift (B, n_k) on boxes whose inputs to the layer lie in ``[a_lo, a_hi]`` (B, n_{k-1}):
+    0 where there is none to add (layer 0, whose drift is in the margins, and the float64 semantics)."""
+    matrix = net.drift_matrix[k]
+    if matrix is None:
+        return 0.0
+    return torch.addmm(net.drift_offset[k], torch.maximum(a_lo.abs(), a_hi.abs()), matrix.T)
+
+
+def _drift_terms(net: Network, spec: np.ndarray | None, semantics: str) -> dict[str, tuple[Tensor | None, ...]]:
+    """``BoundNet``'s per-box drift of layers 1..L (``drift``) in the float32 semantics; Nones in the float64 one."""
+    layers = len(net.weights)
+    if semantics == "float64":
+        return {"drift_matrix": (None,) * layers, "drift_offset": (None,) * layers}
+    errors = net.float32_error()
+    matrices, offsets = [None], [None]
+    for k in range(1, layers):
+        E, e = errors[k]
+        if k == layers - 1 and spec is not None:
+            E, e = np.abs(spec) @ E, np.abs(spec) @ e
+        matrices.append(torch.from_numpy(np.ascontiguousarray(E)))
+        offsets.append(torch.from_numpy(np.ascontiguousarray(e)))
+    return {"drift_matrix": tuple(matrices), "drift_offset": tuple(offsets)}
+
+
 def _drift(net: Network, lower: np.ndarray, upper: np.ndarray, spec: np.ndarray | None, semantics: str) -> Drift:
-    """The float32 semantics' per-layer drift (``Network.float32_error`` at the layer's input magnitudes; the first
-    layer's are the input box's, in input space; the last layer's drift is carried through ``|spec|``)."""
+    """The float32 semantics' per-layer drift at the root box's magnitudes, for the root interval pass, and layer
+    0's for the margins (``Network.float32_error`` at the layer's input magnitudes; the first layer's are the input
+    box's, in input space; the last layer's drift is carried through ``|spec|``)."""
     if semantics == "float64":
         return None
     if semantics != "float32":
@@ -201,17 +231,17 @@ def _root_interval(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], activations: 
 
 def _margins(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], activations: tuple[str, ...], lo: list[Tensor],
              hi: list[Tensor], folds: list[np.ndarray], spec_abs: tuple[np.ndarray, ...] | None, g: float,
-             drift: Drift) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...], Tensor, tuple[Tensor, ...]]:
-    """Per-layer rounding bounds from the root magnitudes (see ``BoundNet``): interval errors, CROWN scales, the
-    spec-fold error of the last layer (the last layer's drift in it) and each layer's execution drift. A CROWN
-    margin weighs a layer's scale by ``8 g`` (``linear._margin``), so the drift enters the scale divided by that."""
-    errors, scales, moved = [], [], []
+             drift: Drift) -> tuple[tuple[Tensor, ...], tuple[Tensor, ...], Tensor]:
+    """Per-layer rounding bounds from the root magnitudes (see ``BoundNet``): interval errors, CROWN scales and the
+    spec-fold error of the last layer; the first layer's execution drift (the input box's) in its interval error
+    and, divided by the ``8 g`` a CROWN margin weighs a scale with (``linear._margin``), in its scale. The other
+    layers' drift is added per box (``drift``)."""
+    errors, scales = [], []
     a_prev = torch.ones(ws[0].shape[1], dtype=DTYPE)
     last = len(ws) - 1
     for k, (w, b) in enumerate(zip(ws, bs)):
         terms = w.abs() @ a_prev + b.abs()
-        shift = torch.zeros_like(b) if drift is None else torch.from_numpy(drift(k, a_prev.numpy()))
-        moved.append(shift)
+        shift = torch.from_numpy(drift(0, a_prev.numpy())) if drift is not None and k == 0 else 0.0
         fold = torch.from_numpy(_last_fold(spec_abs, folds, a_prev.numpy(), g) if k == last else folds[k])
         if k == last:
             fold = fold + shift
@@ -222,6 +252,6 @@ def _margins(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], activations: tuple[
                           + shift / (8 * g))
             a_lo, a_hi = act.interval(lo[k], hi[k])
             a_prev = torch.maximum(a_lo.abs(), a_hi.abs()) * (1 + MAGNITUDE_SLACK)
-    return tuple(errors), tuple(scales), fold, tuple(moved)
+    return tuple(errors), tuple(scales), fold
 
 
