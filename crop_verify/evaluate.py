@@ -286,6 +286,8 @@ def evaluate_policy(policy_path: str | Path, env_id: str, episodes: int = EPISOD
     episodes on stderr as they end."""
     if episodes < 1 or samples < 1:
         raise ConfigError(f"episodes and samples must be positive, got {episodes} and {samples}")
+    if not Path(policy_path).is_file():  # before any env is made (and its warnings printed)
+        raise ConfigError(f"{policy_path}: no such file")
     probe = create_env(env_id)
     space, num_actions = probe.observation_space, int(probe.action_space.n)
     probe.close()

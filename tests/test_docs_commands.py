@@ -40,10 +40,12 @@ PLACEHOLDER = re.compile(r"(?<![\w/.-])[A-Z][A-Z_]{2,}(?![a-z])|\.\.\.|\[-")
 
 def _commands(doc: Path) -> list[str]:
     """The runnable commands of ``doc``, comments cut, in order."""
-    commands = []
-    for line in doc.read_text(encoding="utf-8").splitlines():
+    commands, lines = [], iter(doc.read_text(encoding="utf-8").splitlines())
+    for line in lines:
         text = line.strip()
         if line.startswith("    ") and text.startswith(STARTS):
+            while text.endswith("\\"):  # a command continued on the next line
+                text = text[:-1].rstrip() + " " + next(lines, "").strip()
             command = re.sub(r"\s+#\s.*$", "", text)
             if not PLACEHOLDER.search(command):
                 commands.append(command)
@@ -117,6 +119,7 @@ def test_commands_are_found_and_templates_left_out():
     readme = _commands(REPO / "README.md")
     assert readme and all(c.startswith(STARTS) for c in readme)
     assert not PLACEHOLDER.search("crop-verify models/ppo_crop_fixed.onnx hardcoded --time-limit 5")
+    assert all("\\" not in c for doc in DOCS for c in _commands(doc))  # continued lines are joined
     assert all(PLACEHOLDER.search(t) for t in ("crop-verify MODEL PROPS", "crop-verify vnncomp run NET.onnx x",
                                                "crop-verify train ... --resume", "evaluate p --env e [--json PATH]"))
     assert _budgeted("crop-verify train --env e --steps 150000 --out r") == \

@@ -248,8 +248,8 @@ def _margins(ws: tuple[Tensor, ...], bs: tuple[Tensor, ...], activations: tuple[
         errors.append(4 * g * terms + fold + (shift if k < last else 0.0))
         if k < last:
             act = ACTIVATIONS[activations[k]]
-            scales.append(terms + 6 * torch.maximum(lo[k].abs(), hi[k].abs()) + fold + act.intercept_scale
-                          + shift / (8 * g))
+            scale = terms + 6 * torch.maximum(lo[k].abs(), hi[k].abs()) + fold + act.intercept_scale
+            scales.append(scale + shift / (8 * g) if isinstance(shift, Tensor) else scale)
             a_lo, a_hi = act.interval(lo[k], hi[k])
             a_prev = torch.maximum(a_lo.abs(), a_hi.abs()) * (1 + MAGNITUDE_SLACK)
     return tuple(errors), tuple(scales), fold
