@@ -1,11 +1,16 @@
-"""File IO: atomic writes (a reader sees the old file or the new one, never half of one), JSON documents read
-with one-line errors, and folder locks (one writer per run or experiment directory)."""
+"""File IO: atomic writes (a reader sees the old file or the new one, never half of one), bounded reads of regular
+files with one-line errors (JSON documents, UTF-8 text), free text made safe for one line of any output, and folder
+locks (one writer per run or experiment directory)."""
 
 from __future__ import annotations
 
+import csv
 import fcntl
+import io
 import json
 import os
+import re
+import stat
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -13,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from crop_verify.errors import InputError
+from crop_verify.limits import MAX_TEXT_BYTES, size_text
 
 TMP_SUFFIX = ".tmp"
 
@@ -48,15 +54,81 @@ def atomic_write_json(path: str | Path, data: Any) -> None:
     atomic_write_text(path, json.dumps(data, indent=1) + "\n")
 
 
-def read_text(path: str | Path, error: type[Exception]) -> str:
-    """The text of ``path``; an unreadable file raises ``error`` with one line naming it."""
+_KINDS = ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a named pipe"), (stat.S_ISCHR, "a character device"),
+          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def _check_stat(path: Path, info: os.stat_result, error: type[Exception], limit: int) -> None:
+    if not stat.S_ISREG(info.st_mode):
+        kind = next((name for test, name in _KINDS if test(info.st_mode)), "not a regular file")
+        raise error(f"{path}: {kind}, not a regular file")
+    if info.st_size > limit:
+        raise error(f"{path}: {info.st_size} bytes, more than the {size_text(limit)} this file may have")
+
+
+def check_file(path: str | Path, error: type[Exception], limit: int = MAX_TEXT_BYTES) -> Path:
+    """``path`` if it is a regular file of at most ``limit`` bytes; otherwise ``error`` with one line saying why
+    (missing, a folder, a named pipe or device, too large). Every reader goes through it, so none blocks on a pipe or
+    reads ``/dev/zero`` until memory runs out."""
     path = Path(path)
     try:
-        return path.read_text(encoding="utf-8")
+        info = path.stat()
     except FileNotFoundError:
         raise error(f"{path}: no such file") from None
     except OSError as exc:
         raise error(f"{path}: cannot read ({exc.strerror})") from None
+    _check_stat(path, info, error, limit)
+    return path
+
+
+def read_bytes(path: str | Path, error: type[Exception], limit: int = MAX_TEXT_BYTES) -> bytes:
+    """The bytes of the regular file ``path`` (``check_file``), read through a non-blocking descriptor checked again
+    once open, so that a file swapped for a pipe or grown past ``limit`` meanwhile is refused as well."""
+    path = check_file(path, error, limit)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as exc:
+        raise error(f"{path}: cannot read ({exc.strerror})") from None
+    with os.fdopen(fd, "rb") as f:
+        _check_stat(path, os.fstat(fd), error, limit)
+        try:
+            data = f.read(limit + 1)
+        except OSError as exc:
+            raise error(f"{path}: cannot read ({exc.strerror})") from None
+        except MemoryError:
+            raise error(f"{path}: too large to read into memory") from None
+    if len(data) > limit:
+        raise error(f"{path}: more than the {size_text(limit)} this file may have")
+    return data
+
+
+def decode_text(data: bytes, path: str | Path, error: type[Exception]) -> str:
+    """``data`` decoded as UTF-8; anything else raises ``error`` naming ``path`` and the first bad byte."""
+    try:
+        return data.decode("utf-8")
+    except MemoryError:
+        raise error(f"{path}: too large to read into memory") from None
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not UTF-8 text (byte 0x{data[exc.start]:02x} at offset {exc.start})") from None
+
+
+def read_text(path: str | Path, error: type[Exception], limit: int = MAX_TEXT_BYTES) -> str:
+    """The UTF-8 text of the regular file ``path`` of at most ``limit`` bytes; every problem raises ``error`` with
+    one line naming the file."""
+    return decode_text(read_bytes(path, error, limit), path, error)
+
+
+def read_csv(path: str | Path, error: type[Exception], limit: int = MAX_TEXT_BYTES
+             ) -> tuple[list[str], list[dict[str, Any]]]:
+    """The header and rows (``csv.DictReader``'s) of the CSV file ``path``, read by ``read_text``; a malformed file
+    (an unclosed quote, a field over ``csv.field_size_limit()``) raises ``error`` naming the file and the line."""
+    text = read_text(path, error, limit)
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    try:
+        rows = list(reader)
+    except csv.Error as exc:
+        raise error(f"{path}: malformed CSV at line {reader.line_num} ({_first_line(exc)})") from None
+    return list(reader.fieldnames or []), rows
 
 
 def parse_json(text: str, path: str | Path, error: type[Exception]) -> Any:
@@ -67,6 +139,47 @@ def parse_json(text: str, path: str | Path, error: type[Exception]) -> Any:
         raise error(f"{path}: malformed JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
     except RecursionError:
         raise error(f"{path}: JSON nested too deeply to read") from None
+    except ValueError as exc:  # an integer of more digits than int() converts (sys.get_int_max_str_digits)
+        raise error(f"{path}: malformed JSON ({_first_line(exc)})") from None
+    except MemoryError:
+        raise error(f"{path}: too large to read into memory ({len(text)} characters of JSON)") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).splitlines() or [type(exc).__name__])[0][:200]
+
+
+def check_output(path: str | Path, error: type[Exception]) -> Path:
+    """``path`` if a file can be written there: its folder exists and takes a new file (tried, as ``atomic_write``
+    will), and it is not itself a folder. Checked before any work, so a typo fails at once instead of after the
+    work, and no folder is made silently."""
+    path = Path(path)
+    folder = path.parent
+    if path.is_dir():
+        raise error(f"{path}: a folder; give a file name")
+    if not folder.is_dir():
+        raise error(f"{path}: folder {folder} does not exist")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=TMP_SUFFIX, dir=folder)
+    except OSError as exc:
+        raise error(f"{path}: cannot write in {folder} ({exc.strerror})") from None
+    os.close(fd)
+    os.unlink(tmp)
+    return path
+
+
+UNSAFE_CHARS = re.compile(  # controls, line and paragraph separators, bidirectional controls, lone surrogates
+    "[\x00-\x1f\x7f-\x9f\u061c\u200e\u200f\u2028-\u202e\u2066-\u2069\ud800-\udfff]")
+
+
+def single_line(text: Any) -> str:
+    """``text`` on one line that is safe in any output: whitespace runs become one space, and every other control
+    character, line or paragraph separator, bidirectional override or lone surrogate becomes a ``\\uXXXX`` escape.
+
+    The one policy for free text (descriptions, provenance, names) written into a VNN-LIB comment, a CSV cell, a
+    printed line or an error message: nothing in it can end the line, start another statement, or fail to encode.
+    """
+    return UNSAFE_CHARS.sub(lambda m: f"\\u{ord(m.group()):04x}", " ".join(str(text).split()))
 
 
 def check_header(doc: Any, fmt: str, version: int, label: str, error: type[Exception]) -> None:
