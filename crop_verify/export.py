@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from crop_verify.errors import InputError
-from crop_verify.io import atomic_write_text
+from crop_verify.io import atomic_write_text, single_line
 from crop_verify.properties import (
     LinearConstraint,
     OutputRegion,
@@ -29,7 +29,7 @@ from crop_verify.properties import (
     save_properties,
 )
 from crop_verify.registry import PROPERTIES_FILE
-from crop_verify.vnnlib import action_label, flatten, number, one_line, vnnlib_text
+from crop_verify.vnnlib import action_label, flatten, number, vnnlib_text
 
 FORMATS = ("json", "vnnlib", "csv")
 RUN_PROPERTIES = PROPERTIES_FILE
@@ -45,10 +45,13 @@ def load_source(path: str | Path) -> PropertySet:
     return load_properties(path)
 
 
+MAX_STEM = 100  # characters of an exported file's name from its property's name (file systems allow 255 bytes)
+
+
 def _file_names(props: PropertySet) -> list[str]:
     names, seen = [], set()
     for i, p in enumerate(props):
-        stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", p.name).strip("._") or f"property_{i}"
+        stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", p.name)[:MAX_STEM].strip("._") or f"property_{i}"
         if stem.lower() in seen:
             stem = f"{stem}_{i}"
         seen.add(stem.lower())
@@ -63,18 +66,18 @@ def export_json(props: PropertySet, out_dir: Path) -> list[Path]:
 
 
 def export_vnnlib(props: PropertySet, out_dir: Path) -> list[Path]:
-    paths = []
-    for prop, stem in zip(props, _file_names(props)):
-        path = out_dir / f"{stem}.vnnlib"
-        atomic_write_text(path, vnnlib_text(prop, props))
-        paths.append(path)
-    return paths
+    """One query per property; every text is made first, so a property that cannot be written leaves no file."""
+    texts = [(out_dir / f"{stem}.vnnlib", vnnlib_text(prop, props)) for prop, stem in zip(props, _file_names(props))]
+    for path, text in texts:
+        atomic_write_text(path, text)
+    return [path for path, _ in texts]
 
 
 def csv_rows(props: PropertySet) -> tuple[list[str], list[dict[str, str]]]:
     """Header and rows of the CSV export: one row per property, provenance flattened to ``provenance.*``.
 
-    A general property has empty ``decision`` and ``forbidden_actions`` and its region as JSON in ``unsafe``.
+    A general property has empty ``decision`` and ``forbidden_actions`` and its region as JSON in ``unsafe``. Free
+    text is single-line (``io.single_line``), so every row is one line of the file.
     """
     n = props.input_size
     rows = []
@@ -83,7 +86,7 @@ def csv_rows(props: PropertySet) -> tuple[list[str], list[dict[str, str]]]:
                "forbidden_actions": ";".join(map(str, p.forbidden_actions)),
                "forbidden_action_names": ";".join(props.action_names[a] for a in p.forbidden_actions)
                if props.action_names else "",
-               "description": p.description, "source": p.source,
+               "description": single_line(p.description), "source": p.source,
                "unsafe": "" if p.unsafe is None else json.dumps(region_to_dict(p.unsafe))}
         row.update({f"lower_{i}": repr(v) for i, v in enumerate(p.lower)})
         row.update({f"upper_{i}": repr(v) for i, v in enumerate(p.upper)})
@@ -150,7 +153,7 @@ def summarise(props: PropertySet, title: str = "") -> str:
     actions = Counter(a for p in props for a in p.forbidden_actions)
     if actions:
         lines.append("forbidden actions: " + ", ".join(f"{action_label(props, a)} {actions[a]}"
-                                                       for a in range(props.num_actions) if actions[a]))
+                                                       for a in sorted(actions)))
     lower, upper = props.boxes()
     width = upper - lower
     names = props.input_names or tuple(f"X_{i}" for i in range(props.input_size))
@@ -198,8 +201,8 @@ def describe(prop: Property, props: PropertySet) -> str:
     else:
         lines = [f"{prop.name} ({prop.source}): never {region_text(prop.unsafe)}"]
     if prop.description:
-        lines.append(f"  {one_line(prop.description)}")
-    lines += [f"  {key}: {one_line(value)}" for key, value in flatten(prop.provenance, "provenance").items()]
+        lines.append(f"  {single_line(prop.description)}")
+    lines += [f"  {key}: {value}" for key, value in flatten(prop.provenance, "provenance").items()]
     size = max(len(n) for n in names)
     lines += [f"  {n:<{size}} [{number(lo)}, {number(hi)}]" for n, lo, hi in zip(names, prop.lower, prop.upper)]
     return "\n".join(lines)

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import math
+import operator
+from collections import Counter
 from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +19,8 @@ from typing import Any
 import numpy as np
 
 from crop_verify.errors import InputError
-from crop_verify.io import atomic_write_text, check_header, parse_json, read_text
+from crop_verify.io import UNSAFE_CHARS, atomic_write_text, check_header, parse_json, read_text
+from crop_verify.limits import MAX_DATA_BYTES, MAX_NESTING, MAX_SPEC_NUMBERS
 from crop_verify.shipped import resolve_properties
 
 FORMAT = "crop-verify/properties"
@@ -124,13 +127,14 @@ class Property:
         where = f"property {self.name!r}"
         if not isinstance(self.name, str) or not self.name:
             raise PropertyError("property: 'name' must be a non-empty string")
+        check_name(self.name, "property: 'name'")
         lower = _floats(self.lower, f"{where}: 'lower'")
         upper = _floats(self.upper, f"{where}: 'upper'")
         if len(lower) != len(upper):
             raise PropertyError(f"{where}: 'lower' has {len(lower)} values but 'upper' has {len(upper)}")
-        for i, (lo, hi) in enumerate(zip(lower, upper)):
-            if lo > hi:
-                raise PropertyError(f"{where}: lower[{i}] = {lo} is greater than upper[{i}] = {hi}")
+        if any(map(operator.gt, lower, upper)):
+            i = next(i for i, (lo, hi) in enumerate(zip(lower, upper)) if lo > hi)
+            raise PropertyError(f"{where}: lower[{i}] = {lower[i]} is greater than upper[{i}] = {upper[i]}")
         actions = tuple(self.forbidden_actions)
         if self.unsafe is not None:
             if not isinstance(self.unsafe, OutputRegion):
@@ -151,8 +155,10 @@ class Property:
             raise PropertyError(f"{where}: 'source' must be one of {list(SOURCES)}, got {self.source!r}")
         if not isinstance(self.description, str):
             raise PropertyError(f"{where}: 'description' must be a string")
+        check_encodable(self.description, f"{where}: 'description'")
         if not isinstance(self.provenance, Mapping):
             raise PropertyError(f"{where}: 'provenance' must be an object")
+        check_provenance(self.provenance, f"{where}: 'provenance'")
         object.__setattr__(self, "lower", lower)
         object.__setattr__(self, "upper", upper)
         object.__setattr__(self, "forbidden_actions", tuple(int(a) for a in actions))
@@ -176,6 +182,7 @@ class Property:
         bad = [a for a in self.forbidden_actions if not 0 <= a < num_outputs]
         if bad:
             raise PropertyError(f"{where}: 'forbidden_actions' {bad} out of range for {num_outputs} actions")
+        check_region_size(len(self.forbidden_actions), num_outputs - len(self.forbidden_actions), num_outputs, where)
         allowed = [j for j in range(num_outputs) if j not in self.forbidden_actions]
         if not allowed:
             return OutputRegion(((LinearConstraint((0.0,) * num_outputs),),))
@@ -223,8 +230,7 @@ class PropertySet:
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise PropertyError(f"property set: '{key}' must be a positive integer, got {value!r}")
         object.__setattr__(self, "properties", tuple(self.properties))
-        names = [p.name for p in self.properties]
-        duplicates = sorted({n for n in names if names.count(n) > 1})
+        duplicates = sorted(n for n, count in Counter(p.name for p in self.properties).items() if count > 1)
         if duplicates:
             raise PropertyError(f"property set: property names must be unique, repeated: {duplicates}")
         for key, size in (("input_names", self.input_size), ("action_names", self.num_actions)):
@@ -234,6 +240,8 @@ class PropertySet:
             value = tuple(value)
             if len(value) != size or not all(isinstance(v, str) for v in value):
                 raise PropertyError(f"property set: '{key}' must be a list of {size} strings")
+            for i, v in enumerate(value):
+                check_name(v, f"property set: {key}[{i}]")
             object.__setattr__(self, key, value)
         for p in self.properties:
             if p.input_size != self.input_size:
@@ -308,16 +316,79 @@ _SET_KEYS = {"format", "version", "input_size", "num_actions", "input_names", "a
 
 
 def _floats(values: Any, where: str) -> tuple[float, ...]:
+    """``values`` as a tuple of finite floats; anything else raises ``PropertyError`` naming the first bad entry."""
     if isinstance(values, (str, bytes)) or not isinstance(values, Iterable):
         raise PropertyError(f"{where} must be a list of numbers")
+    values = tuple(values)
+    if set(map(type, values)) <= {float, int}:  # JSON's numbers: checked at once, the loop below only names a fault
+        try:
+            out = tuple(map(float, values))
+            if all(map(math.isfinite, out)):
+                return out
+        except OverflowError:
+            pass
     out = []
     for i, v in enumerate(values):
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise PropertyError(f"{where}[{i}] is not a number: {v!r}")
-        if not math.isfinite(float(v)):
-            raise PropertyError(f"{where}[{i}] is not finite: {v!r}")
-        out.append(float(v))
+            raise PropertyError(f"{where}[{i}] is not a number: {v!r}"[:200])
+        try:
+            value = float(v)
+        except OverflowError:
+            value = math.inf
+        if not math.isfinite(value):
+            raise PropertyError(f"{where}[{i}] is not finite: {v!r}"[:200])
+        out.append(value)
     return tuple(out)
+
+
+def check_name(text: str, where: str) -> None:
+    """Refuse a name that is not printable on one line (a control character, line separator, bidirectional
+    override or lone surrogate): names become table rows, file names and CSV columns."""
+    bad = UNSAFE_CHARS.search(text)
+    if bad is not None:
+        raise PropertyError(f"{where} {text!r} holds the unprintable character U+{ord(bad.group()):04X} at "
+                            f"{bad.start()}"[:300])
+
+
+def check_encodable(text: str, where: str) -> None:
+    """Refuse text with a lone surrogate (JSON's ``"\\ud800"``): it cannot be written as UTF-8 or printed."""
+    if text.isascii():
+        return
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as exc:
+        raise PropertyError(f"{where} holds a lone surrogate U+{ord(text[exc.start]):04X} at {exc.start}, which "
+                            "is not text") from None
+
+
+def check_provenance(data: Mapping[str, Any], where: str) -> None:
+    """Require every key of the provenance (nested objects included) to be a string and every string in it
+    (keys and values) to be encodable, at most ``MAX_NESTING`` levels deep; walked without recursion."""
+    todo: list[tuple[Any, int]] = [(data, 1)]
+    while todo:
+        value, depth = todo.pop()
+        if depth > MAX_NESTING:
+            raise PropertyError(f"{where} is nested more than {MAX_NESTING} levels deep")
+        if isinstance(value, (int, float, bool)) or value is None:
+            continue
+        if isinstance(value, str):
+            check_encodable(value, where)
+        elif isinstance(value, (dict, Mapping)):
+            for key, item in value.items():
+                if not isinstance(key, str):
+                    raise PropertyError(f"{where} has a key {key!r} that is not a string")
+                check_encodable(key, where)
+                todo.append((item, depth + 1))
+        elif isinstance(value, (list, tuple)):
+            todo.extend((item, depth + 1) for item in value)
+
+
+def check_region_size(clauses: int, rows: int, outputs: int, where: str) -> None:
+    """Refuse, before it is built, an unsafe region of ``clauses`` clauses of ``rows`` constraints over ``outputs``
+    outputs with more than ``MAX_SPEC_NUMBERS`` coefficients in all."""
+    if clauses * max(rows, 1) * outputs > MAX_SPEC_NUMBERS:
+        raise PropertyError(f"{where}: its unsafe region would have {clauses} clauses of {rows} constraints over "
+                            f"{outputs} outputs, more than the {MAX_SPEC_NUMBERS:,} coefficients supported")
 
 
 def region_to_dict(region: OutputRegion) -> dict[str, Any]:
@@ -421,7 +492,7 @@ def load_properties(path: str | Path) -> PropertySet:
     """Read and validate a property-set JSON file, or the shipped set of a bare name (``hardcoded``); every problem
     raises ``PropertyError`` with one clear line."""
     path = resolve_properties(path, PropertyError)
-    data = parse_json(read_text(path, PropertyError), path, PropertyError)
+    data = parse_json(read_text(path, PropertyError, MAX_DATA_BYTES), path, PropertyError)
     try:
         return property_set_from_dict(data)
     except PropertyError as exc:

@@ -27,12 +27,14 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from crop_verify.io import read_text
+from crop_verify.io import read_text, single_line
+from crop_verify.limits import MAX_NESTING, MAX_SPEC_NUMBERS
 from crop_verify.properties import LinearConstraint, OutputRegion, Property, PropertyError, PropertySet
 
 MAX_CLAUSES = 100_000
 _NUMBER = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?")
 _VARIABLE = re.compile(r"([XY])_(\d+)")
+_INDEX = re.compile(r"0|[1-9]\d{0,8}")  # written as the competition writes them: no leading zeros, < 10**9
 _IGNORED = ("check-sat", "get-model", "exit")
 _UNSUPPORTED = {"<": "strict '<' is not supported (ties are unsafe here: write '<=')",
                 ">": "strict '>' is not supported (ties are unsafe here: write '>=')"}
@@ -92,6 +94,8 @@ def _sexps(text: str) -> list[_Atom | _List]:
     stack: list[tuple[list[_Atom | _List], int]] = [([], 0)]
     for token in _tokens(text):
         if token.text == "(":
+            if len(stack) > MAX_NESTING:
+                raise VnnlibError(f"line {token.line}: parentheses nested more than {MAX_NESTING} deep")
             stack.append(([], token.line))
         elif token.text == ")":
             if len(stack) == 1:
@@ -145,7 +149,11 @@ class _Reader:
         name, sort = args[0].text, args[1].text
         match = _VARIABLE.fullmatch(name)
         if match is None:
-            raise VnnlibError(f"line {e.line}: variable {name!r} is neither X_<i> (an input) nor Y_<j> (an output)")
+            raise VnnlibError(f"line {e.line}: variable {_show(args[0])!r} is neither X_<i> (an input) nor Y_<j> "
+                              "(an output)")
+        if not _INDEX.fullmatch(match.group(2)):
+            raise VnnlibError(f"line {e.line}: variable {_show(args[0])!r}: an index is written without leading "
+                              "zeros and below 10**9")
         if sort != "Real":
             raise VnnlibError(f"line {e.line}: {name} has sort {sort!r}; only Real is supported")
         if name in self.declared:
@@ -226,21 +234,25 @@ class _Reader:
         if e.text in self.declared:
             return e.text
         if _VARIABLE.fullmatch(e.text):
-            raise VnnlibError(f"line {e.line}: undeclared variable {e.text}")
-        raise VnnlibError(f"line {e.line}: unknown symbol {e.text!r}")
+            raise VnnlibError(f"line {e.line}: undeclared variable {_show(e)}")
+        raise VnnlibError(f"line {e.line}: unknown symbol {_show(e)!r}")
 
     def sizes(self) -> tuple[int, int]:
+        """The input and output counts; the indices of each must be 0, 1, ... without a gap."""
         for letter, indices in (("X", self.inputs), ("Y", self.outputs)):
             if not indices:
                 raise VnnlibError(f"no {letter}_<i> variable is declared")
-            missing = sorted(set(range(max(indices) + 1)) - indices)
-            if missing:
-                raise VnnlibError(f"{letter}_{max(indices)} is declared but {letter}_{missing[0]} is not")
+            if max(indices) + 1 != len(indices):  # then some index below the largest is missing
+                missing = next(i for i, j in enumerate(sorted(indices)) if i != j)
+                raise VnnlibError(f"{letter}_{max(indices)} is declared but {letter}_{missing} is not")
         return len(self.inputs), len(self.outputs)
 
     def boxes(self, n: int) -> list[tuple[tuple[float, ...], tuple[float, ...]]]:
         """The input boxes: the input asserts' conjunction, one box per clause of its disjunctive form."""
         combos = _product(self.input_dnfs)
+        if 2 * n * len(combos) > MAX_SPEC_NUMBERS:
+            raise VnnlibError(f"{len(combos)} input boxes of {n} inputs: more than the {MAX_SPEC_NUMBERS:,} bounds "
+                              "supported")
         out = []
         for b, combo in enumerate(combos):
             lower, upper = [-math.inf] * n, [math.inf] * n
@@ -264,8 +276,12 @@ class _Reader:
         """The unsafe outputs: the output asserts' conjunction in disjunctive form."""
         if not self.output_dnfs:
             raise VnnlibError("no assert constrains the outputs Y; the unsafe output region is missing")
+        combos = _product(self.output_dnfs)
+        if len(combos) * max(map(len, combos)) * m > MAX_SPEC_NUMBERS:
+            raise VnnlibError(f"the unsafe region has {len(combos)} clauses over {m} outputs: more than the "
+                              f"{MAX_SPEC_NUMBERS:,} coefficients supported")
         clauses = []
-        for combo in _product(self.output_dnfs):
+        for combo in combos:
             clause = []
             for row in combo:
                 coefficients = [0.0] * m
@@ -283,8 +299,13 @@ def _check_clauses(count: int, line: int) -> None:
 
 
 def _product(dnfs: Sequence[list[list[Any]]], line: int = 0) -> list[list[Any]]:
-    """The conjunction of disjunctive forms, in disjunctive form (one clause per choice of a clause from each)."""
-    _check_clauses(math.prod(len(d) for d in dnfs), line)
+    """The conjunction of disjunctive forms, in disjunctive form (one clause per choice of a clause from each);
+    at most ``MAX_CLAUSES`` clauses and ``MAX_SPEC_NUMBERS`` terms in all, checked before it is built."""
+    count = math.prod(len(d) for d in dnfs)
+    _check_clauses(count, line)
+    if count * sum(max(map(len, d), default=0) for d in dnfs) > MAX_SPEC_NUMBERS:
+        at = f"line {line}: " if line else ""
+        raise VnnlibError(f"{at}the formula expands to more than {MAX_SPEC_NUMBERS:,} comparisons")
     return [[a for clause in combo for a in clause] for combo in itertools.product(*dnfs)]
 
 
@@ -342,20 +363,21 @@ def number(x: float) -> str:
     return np.format_float_positional(float(x), unique=True, trim="0")
 
 
-def one_line(text: Any) -> str:
-    """``text`` on one line, whitespace runs collapsed (for ``;`` comments)."""
-    return " ".join(str(text).split())
-
-
 def flatten(data: Mapping[str, Any], prefix: str) -> dict[str, str]:
-    """Nested ``data`` as ``prefix.key.sub`` -> text (JSON for non-strings), for comments and CSV columns."""
+    """Nested ``data`` as ``prefix.key.sub`` -> text (JSON for non-strings), keys and values single-line
+    (``io.single_line``), for comments and CSV columns; two keys that become one name raise ``PropertyError``."""
     out: dict[str, str] = {}
-    for key, value in data.items():
-        name = f"{prefix}.{key}"
-        if isinstance(value, Mapping):
-            out.update(flatten(value, name))
-        else:
-            out[name] = value if isinstance(value, str) else json.dumps(value)
+    todo = [(prefix, data)]
+    while todo:  # without recursion: provenance may nest up to MAX_NESTING levels
+        prefix, node = todo.pop(0)
+        for key, value in node.items():
+            name = f"{prefix}.{single_line(key)}"
+            if isinstance(value, Mapping):
+                todo.append((name, value))
+                continue
+            if name in out:
+                raise PropertyError(f"provenance keys collide as {name!r} in a flat export")
+            out[name] = single_line(value if isinstance(value, str) else json.dumps(value))
     return out
 
 
@@ -386,19 +408,20 @@ def vnnlib_text(prop: Property, props: PropertySet) -> str:
     """One property as a VNN-LIB query whose satisfying points are exactly the violations."""
     n, m = props.input_size, props.num_actions
     region = prop.region(m)
-    lines = [f"; crop-verify property {one_line(prop.name)}"]
+    lines = [f"; crop-verify property {single_line(prop.name)}"]
     if prop.unsafe is None:
         lines.append(f"; source: {prop.source}; decision: {prop.decision}; "
                      f"forbidden actions: {', '.join(action_label(props, a) for a in prop.forbidden_actions)}")
     else:
         lines.append(f"; source: {prop.source}; general unsafe region of {len(region.clauses)} clauses")
     if prop.description:
-        lines.append(f"; description: {one_line(prop.description)}")
-    lines += [f"; {key}: {one_line(value)}" for key, value in flatten(prop.provenance, "provenance").items()]
+        lines.append(f"; description: {single_line(prop.description)}")
+    lines += [f"; {key}: {value}" for key, value in flatten(prop.provenance, "provenance").items()]
     if props.input_names:
-        lines.append("; inputs: " + ", ".join(f"X_{i} = {one_line(v)}" for i, v in enumerate(props.input_names)))
+        lines.append("; inputs: " + ", ".join(f"X_{i} = {single_line(v)}" for i, v in enumerate(props.input_names)))
     if props.action_names:
-        lines.append("; outputs: " + ", ".join(f"Y_{j} = {one_line(v)}" for j, v in enumerate(props.action_names)))
+        lines.append("; outputs: " + ", ".join(f"Y_{j} = {single_line(v)}"
+                                               for j, v in enumerate(props.action_names)))
     lines.append("")
     lines += [f"(declare-const X_{i} Real)" for i in range(n)] + [""]
     lines += [f"(declare-const Y_{j} Real)" for j in range(m)] + ["", "; input box"]
