@@ -19,7 +19,8 @@ from __future__ import annotations
 import contextvars
 import math
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,12 +32,13 @@ from onnx import TensorProto, helper, numpy_helper
 
 from crop_verify import execution
 from crop_verify.errors import InputError
-from crop_verify.io import atomic_write_bytes
+from crop_verify.io import atomic_write_bytes, read_bytes
+from crop_verify.limits import MAX_DATA_BYTES
 from crop_verify.network import Network
 
 MIN_OPSET = 8
 MAX_INPUTS = 4096  # values per input point: input splitting is for low-dimensional observations
-MAX_ELEMENTS = 100_000_000  # elements of one tensor (800 MB as float64): larger ones are refused before loading
+MAX_ELEMENTS = 100_000_000  # elements of one tensor (800 MB as float64): larger ones are refused before computing
 
 
 class OnnxError(InputError):
@@ -77,6 +79,7 @@ _ACTIVATIONS = {"Relu": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid"}
 _ON_CONSTANTS = {"Relu": lambda v: np.maximum(v, 0.0), "Tanh": np.tanh,
                  "Sigmoid": lambda v: 0.5 * (1.0 + np.tanh(0.5 * v))}
 _REDUCE_OPS = {"ReduceLogSumExp", "ReduceMax", "ReduceMin", "ReduceMean", "ReduceSum"}
+_TAIL_STARTS = {"Softmax", "LogSoftmax", *_REDUCE_OPS}
 
 
 _SHAPE_OPS = {"Identity", "Flatten", "Reshape", "Squeeze", "Unsqueeze"}
@@ -103,14 +106,25 @@ def _rounded(A: np.ndarray, c: np.ndarray, E: np.ndarray, e: np.ndarray, shape: 
     return _Affine(A, c, shape, base, *execution.elementwise(A, c, E, e, _PRECISION.get(), ops))
 
 
-def _read_model(path: str | Path) -> onnx.ModelProto:
-    """Load the model with its external data resolved strictly inside the model's folder."""
-    path = Path(path)
-    if not path.is_file():
-        raise OnnxError(f"{path}: no such file")
+@contextmanager
+def _naming(path: str | Path) -> Iterator[None]:
+    """Every ``OnnxError`` raised inside names the model file first."""
     try:
-        model = onnx.load(str(path), load_external_data=False)
-    except Exception as exc:
+        yield
+    except OnnxError as exc:
+        if str(exc).startswith(f"{path}: "):
+            raise
+        raise OnnxError(f"{path}: {exc}") from None
+
+
+def _read_model(path: str | Path) -> onnx.ModelProto:
+    """Load the model (a regular file of at most ``MAX_DATA_BYTES``) with its external data resolved strictly
+    inside the model's folder."""
+    path = Path(path)
+    data = read_bytes(path, OnnxError, MAX_DATA_BYTES)
+    try:
+        model = onnx.load_model_from_string(data)
+    except Exception as exc:  # protobuf's DecodeError and onnx's own errors, without a common base
         raise OnnxError(f"{path}: not a readable ONNX model ({type(exc).__name__})") from None
     folder = path.resolve().parent
     tensors = list(model.graph.initializer)
@@ -197,7 +211,7 @@ def _attrs(node: onnx.NodeProto) -> dict:
 def _constant_node(node: onnx.NodeProto) -> np.ndarray:
     attrs = _attrs(node)
     if "value" in attrs:
-        return numpy_helper.to_array(attrs["value"])
+        return _initializer(attrs["value"], f"Constant node {node.name!r}: value")
     for key, dtype in (("value_float", np.float32), ("value_floats", np.float32),
                        ("value_int", np.int64), ("value_ints", np.int64)):
         if key in attrs:
@@ -205,28 +219,58 @@ def _constant_node(node: onnx.NodeProto) -> np.ndarray:
     raise OnnxError(f"Constant node {node.name!r}: unsupported value attribute {sorted(attrs)}")
 
 
-def _new_shape(op: str, shape: tuple[int, ...], attrs: dict, extra: np.ndarray | None) -> tuple[int, ...]:
-    """Shape after a shape-only node (the batch dimension is 1)."""
+_MAX_RANK = 64  # numpy's limit on dimensions
+
+
+def _integers(extra: np.ndarray, what: str, label: str) -> list[int]:
+    """The entries of a constant shape or axes argument, which ONNX defines as integers (at most ``_MAX_RANK``)."""
+    extra = np.asarray(extra)
+    if extra.dtype.kind not in "iu" or extra.size > _MAX_RANK:
+        raise OnnxError(f"{label}: its {what} must be at most {_MAX_RANK} integers, got {extra.size} of {extra.dtype}")
+    return [int(v) for v in extra.reshape(-1)]
+
+
+def _new_shape(op: str, shape: tuple[int, ...], attrs: dict, extra: np.ndarray | None, label: str) -> tuple[int, ...]:
+    """Shape after a shape-only node (the batch dimension is 1); malformed arguments raise ``OnnxError``."""
     rank = len(shape)
     if op == "Identity":
         return shape
     if op == "Flatten":
-        axis = attrs.get("axis", 1) % (rank + 1) if rank else 0
+        axis = _int_attr(attrs, "axis", 1, label)
+        if not -rank <= axis <= rank:
+            raise OnnxError(f"{label}: axis {axis} is out of range for rank {rank}")
+        axis %= rank + 1
         return (math.prod(shape[:axis]), math.prod(shape[axis:]))
     if op == "Reshape":
-        target = [int(v) for v in np.asarray(extra).reshape(-1)]
+        if extra is None:
+            raise OnnxError(f"{label}: needs the target shape as its second input")
+        target = _integers(extra, "target shape", label)
+        if any(v < -1 for v in target) or target.count(-1) > 1 or any(v == 0 and i >= rank for i, v in
+                                                                      enumerate(target)):
+            raise OnnxError(f"{label}: invalid target shape {target} for shape {shape}")
         out = [shape[i] if v == 0 and not attrs.get("allowzero", 0) else v for i, v in enumerate(target)]
         if out.count(-1) == 1:
             known = math.prod(v for v in out if v != -1)
             out[out.index(-1)] = math.prod(shape) // known if known else 0
+        if math.prod(out) != math.prod(shape):
+            raise OnnxError(f"{label}: cannot reshape {shape} to {target}")
         return tuple(out)
-    axes = attrs.get("axes") if extra is None else [int(v) for v in np.asarray(extra).reshape(-1)]
+    axes = attrs.get("axes") if extra is None else _integers(extra, "axes", label)
+    if axes is not None and (not isinstance(axes, (list, tuple)) or len(axes) > _MAX_RANK
+                             or not all(isinstance(a, int) for a in axes)):
+        raise OnnxError(f"{label}: 'axes' must be a list of integers")
     if op == "Squeeze":
         if axes is None:
             return tuple(d for d in shape if d != 1)
+        if any(not -rank <= a < rank or shape[a] != 1 for a in axes):
+            raise OnnxError(f"{label}: cannot squeeze axes {list(axes)} of shape {shape}")
         axes = {a % rank for a in axes}
         return tuple(d for i, d in enumerate(shape) if i not in axes)
+    if axes is None:
+        raise OnnxError(f"{label}: needs 'axes'")
     out_rank = rank + len(axes)
+    if any(not -out_rank <= a < out_rank for a in axes) or out_rank > _MAX_RANK:
+        raise OnnxError(f"{label}: axes {list(axes)} are out of range for rank {out_rank}")
     axes = sorted(a % out_rank for a in axes)
     out = list(shape)
     for a in axes:
@@ -235,23 +279,29 @@ def _new_shape(op: str, shape: tuple[int, ...], attrs: dict, extra: np.ndarray |
 
 
 def load_onnx(path: str | Path) -> Network:
-    """Extract the feed-forward network of an ONNX file; anything else raises ``OnnxError`` naming the node."""
+    """Extract the feed-forward network of an ONNX file; anything else raises ``OnnxError`` naming the file and
+    the node."""
     path = Path(path)
     model = _read_model(path)
-    try:
+    with _naming(path):
         return _extract(model)[0]
-    except OnnxError as exc:
-        raise OnnxError(f"{path}: {exc}") from None
 
 
-def _initializer(tensor: TensorProto) -> np.ndarray:
-    """An initializer as an array (float64 unless int64), its size checked before it is allocated."""
+_INTEGERS = {TensorProto.INT64, TensorProto.INT32, TensorProto.INT16, TensorProto.INT8, TensorProto.UINT8}
+
+
+def _initializer(tensor: TensorProto, what: str = "") -> np.ndarray:
+    """A constant tensor as an array (float64, or int64 for integer types), its size checked before it is
+    allocated; one holding no data, or data of the wrong size or type, raises ``OnnxError``."""
+    what = what or f"initializer {tensor.name!r}"
     _tensor_bytes(tensor)
     try:
         array = numpy_helper.to_array(tensor)
-    except (ValueError, TypeError) as exc:
-        raise OnnxError(f"initializer {tensor.name!r} is malformed ({_first_line(exc)})") from None
-    return array if tensor.data_type == TensorProto.INT64 else array.astype(np.float64)
+    except Exception as exc:  # numpy and onnx raise ValueError, TypeError, KeyError... for malformed data
+        raise OnnxError(f"{what} is malformed ({_first_line(exc)})") from None
+    if array.dtype.kind not in "biuf":
+        raise OnnxError(f"{what} has data type {array.dtype}; only numbers are supported")
+    return array.astype(np.int64) if tensor.data_type in _INTEGERS else array.astype(np.float64)
 
 
 def _first_line(exc: Exception) -> str:
@@ -270,12 +320,12 @@ def _scores_before_argmax(model: onnx.ModelProto) -> onnx.ModelProto:
     producer = {out: node for node in graph.node for out in node.output}
     node = producer.get(graph.output[0].name) if graph.output else None
     while node is not None and node.op_type in ("Cast", "Identity", "Reshape", "Squeeze", "Unsqueeze", "Flatten"):
-        node = producer.get(node.input[0])
-    if node is None or node.op_type != "ArgMax" or _attrs(node).get("axis", 0) not in (1, -1):
+        node = producer.get(node.input[0]) if node.input else None
+    if node is None or node.op_type != "ArgMax" or not node.input or _attrs(node).get("axis", 0) not in (1, -1):
         return model
     scores = node.input[0]
     elem = next((v.type.tensor_type.elem_type for v in graph.value_info if v.name == scores),
-                graph.input[0].type.tensor_type.elem_type)
+                graph.input[0].type.tensor_type.elem_type if graph.input else TensorProto.FLOAT)
     cut = _with_output(model, scores)  # a copy: the first output is the ArgMax's, not the scores
     cut.graph.output[0].type.tensor_type.elem_type = elem
     return cut
@@ -300,21 +350,17 @@ def _extract(model: onnx.ModelProto) -> tuple[Network, str]:
     _PRECISION.set(_PRECISIONS.get(inp.type.tensor_type.elem_type, execution.FLOAT32))
 
     for node in graph.node:
-        label = f"node {node.name or node.output[0]!r} ({node.op_type})"
+        label = f"node {(node.name or (node.output[0] if node.output else ''))[:100]!r} ({node.op_type[:100]})"
         if node.domain not in ("", "ai.onnx"):
-            raise OnnxError(f"unsupported op {node.domain}.{node.op_type} in {label}")
+            raise OnnxError(f"unsupported op {node.domain[:100]}.{node.op_type[:100]} in {label}")
+        if not node.output or not node.output[0]:
+            raise OnnxError(f"{label} has no output")
         args = []
         for name in node.input:
             if name and name not in values:
-                raise OnnxError(f"{label} reads {name!r}, which no earlier node produces")
+                raise OnnxError(f"{label} reads {name[:100]!r}, which no earlier node produces")
             args.append(values[name] if name else None)
-        first = args[0] if args else None
-        if any(isinstance(a, _Monotone | _RowScalar) for a in args) or (
-                isinstance(first, _Affine) and node.op_type in _TAIL_STARTS):
-            out = _tail(node, args, opset, label)
-        else:
-            out = _apply(node, args, opset, label, layers, activations, errors)
-        values[node.output[0]] = out
+        values[node.output[0]] = _evaluate(node, args, opset, label, layers, activations, errors)
 
     if len(graph.output) != 1:
         raise OnnxError(f"expected one graph output, found {len(graph.output)}: {[o.name for o in graph.output]}")
@@ -338,15 +384,142 @@ def _extract(model: onnx.ModelProto) -> tuple[Network, str]:
         raise OnnxError(str(exc)) from None
 
 
+def _evaluate(node: onnx.NodeProto, args: list, opset: int, label: str, layers: list[tuple[np.ndarray, np.ndarray]],
+              activations: list[str], errors: list[tuple[np.ndarray, np.ndarray]]
+              ) -> np.ndarray | _Affine | _Monotone | _RowScalar:
+    """One node's value: a folded constant (``_fold``), a step of the decision-preserving tail (``_tail``) or of
+    the pending affine layer (``_apply``).
+
+    The graph is untrusted input: numpy's errors on its constants and attributes (a ``ValueError``, ``TypeError``,
+    ``IndexError`` or ``ArithmeticError`` that no check above caught) are refused as ``OnnxError`` naming the
+    node, and overflow ends in a one-line error (non-finite weights) rather than a printed warning.
+    """
+    _check_arity(node.op_type, args, label)
+    first = args[0] if args else None
+    try:
+        with np.errstate(all="ignore"):
+            if any(isinstance(a, _Monotone | _RowScalar) for a in args) or (
+                    isinstance(first, _Affine) and node.op_type in _TAIL_STARTS):
+                return _tail(node, args, opset, label)
+            if args and all(isinstance(a, np.ndarray) for a in args):
+                return _fold(node, args, label)
+            return _apply(node, args, opset, label, layers, activations, errors)
+    except OnnxError:
+        raise
+    except (ValueError, TypeError, IndexError, ArithmeticError) as exc:
+        raise OnnxError(f"{label}: cannot be evaluated ({_first_line(exc)})") from None
+
+
+_INPUTS_READ = {**dict.fromkeys(("Shape", "Cast", "Dropout", "Concat", *_SHAPE_OPS, *_ACTIVATIONS, *_TAIL_STARTS), 1),
+                **dict.fromkeys(("Reshape", "Gather", "MatMul", "Gemm", *_ARITH_OPS), 2), "BatchNormalization": 5}
+"""The inputs each op needs at least (an op not listed is refused further on, or needs none: Constant)."""
+
+
+def _check_arity(op: str, args: list, label: str) -> None:
+    """Refuse a node without the inputs its op reads (an absent input is ``None``)."""
+    need = _INPUTS_READ.get(op, 0)
+    if len(args) < need or any(a is None for a in args[:need]):
+        raise OnnxError(f"{label}: expected {need} inputs, got {sum(a is not None for a in args)}")
+
+
+def _check_elements(count: int, label: str, what: str = "its result") -> None:
+    """Refuse, before it is computed, a tensor of more than ``MAX_ELEMENTS`` elements."""
+    if count > MAX_ELEMENTS:
+        raise OnnxError(f"{label}: {what} would have {count} elements; at most {MAX_ELEMENTS} are supported")
+
+
+def _int_attr(attrs: dict, key: str, default: int | None, label: str) -> int | None:
+    value = attrs.get(key, default)
+    if value is not None and (not isinstance(value, int) or isinstance(value, bool)):
+        raise OnnxError(f"{label}: attribute {key!r} must be an integer, got {value!r}"[:300])
+    return value
+
+
+def _float_attr(attrs: dict, key: str, default: float, label: str) -> float:
+    value = attrs.get(key, default)
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+        raise OnnxError(f"{label}: attribute {key!r} must be a finite number, got {value!r}"[:300])
+    return float(value)
+
+
+def _axis(attrs: dict, rank: int, label: str, default: int = 0) -> int:
+    axis = _int_attr(attrs, "axis", default, label)
+    if not -max(rank, 1) <= axis < max(rank, 1):
+        raise OnnxError(f"{label}: axis {axis} is out of range for rank {rank}")
+    return axis % max(rank, 1)
+
+
+def _fold(node: onnx.NodeProto, args: list[np.ndarray], label: str) -> np.ndarray:
+    """A node whose inputs are all constants, evaluated: shape arithmetic of exporters and constant maths.
+
+    Every result's size is checked before it is computed (``MAX_ELEMENTS``: 40 ``Concat(c, c)`` would otherwise
+    double a constant 40 times), its inputs are checked as ONNX defines them (integer indices in range, matching
+    shapes), and a non-finite float result is refused; each problem raises ``OnnxError`` naming the node.
+    """
+    out = _fold_op(node.op_type, args, _attrs(node), label)
+    if out.dtype.kind == "f" and not np.all(np.isfinite(out)):
+        raise OnnxError(f"{label}: its constant result is not finite (overflow or division by zero)")
+    return out
+
+
+def _fold_op(op: str, args: list[np.ndarray], attrs: dict, label: str) -> np.ndarray:
+    first = args[0] if args else None
+    if op == "Shape":
+        return _shape_of(first.shape, attrs, label)
+    if op == "Gather":
+        data, indices = args
+        if indices.dtype.kind not in "iu":
+            raise OnnxError(f"{label}: indices must be integers, got {indices.dtype}")
+        axis = _axis(attrs, data.ndim, label)
+        if data.ndim == 0:
+            raise OnnxError(f"{label}: cannot gather from a scalar")
+        dim = data.shape[axis]
+        if indices.size and not (-dim <= indices.min() and indices.max() < dim):
+            raise OnnxError(f"{label}: an index is out of range for dimension {axis} of size {dim}")
+        _check_elements(indices.size * (data.size // max(dim, 1)), label)
+        return np.asarray(np.take(data, indices, axis=axis))
+    if op == "Concat":
+        parts = [np.atleast_1d(a) for a in args]
+        axis = _axis(attrs, parts[0].ndim, label)
+        if any(p.ndim != parts[0].ndim or p.shape[:axis] + p.shape[axis + 1:] != parts[0].shape[:axis]
+               + parts[0].shape[axis + 1:] for p in parts):
+            raise OnnxError(f"{label}: inputs of shapes {[p.shape for p in parts]} do not concatenate on axis {axis}")
+        _check_elements(sum(p.size for p in parts), label)
+        return np.concatenate(parts, axis=axis)
+    if op == "Cast":
+        to = _int_attr(attrs, "to", None, label)
+        if to not in _FLOATS and to not in _INTEGERS:
+            raise OnnxError(f"{label}: unsupported 'to' type {to!r} for a constant")
+        return first.astype(helper.tensor_dtype_to_np_dtype(to))
+    if op in _SHAPE_OPS:
+        return first.reshape(_new_shape(op, first.shape, attrs, args[1] if len(args) > 1 else None, label))
+    if op in _ARITH_OPS:
+        a, b = args
+        _check_elements(math.prod(_broadcast(label, a.shape, b.shape)), label)
+        if op == "Div" and a.dtype.kind in "iu" and b.dtype.kind in "iu":  # ONNX: truncated towards zero
+            if np.any(b == 0):
+                raise OnnxError(f"{label}: integer division by zero")
+            return np.where((a % b != 0) & ((a < 0) != (b < 0)), a // b + 1, a // b)
+        return {"Add": np.add, "Sub": np.subtract, "Mul": np.multiply, "Div": np.divide}[op](a, b)
+    if op in _ACTIVATIONS:
+        return _ON_CONSTANTS[op](first.astype(np.float64))
+    raise OnnxError(f"unsupported op {op} on constants in {label}")
+
+
+def _shape_of(shape: tuple[int, ...], attrs: dict, label: str) -> np.ndarray:
+    start, end = _int_attr(attrs, "start", 0, label), _int_attr(attrs, "end", None, label)
+    return np.array(shape[start:end], dtype=np.int64)
+
+
 def _apply(node: onnx.NodeProto, args: list, opset: int, label: str, layers: list[tuple[np.ndarray, np.ndarray]],
            activations: list[str], errors: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray | _Affine:
+    """A node with an input-dependent input (an ``_Affine``): composed into the pending layer, or closing it."""
     op, attrs = node.op_type, _attrs(node)
     first = args[0] if args else None
     if op == "Constant":
         return _constant_node(node)
     if op == "Shape":
-        start, end = attrs.get("start", 0), attrs.get("end", None)
-        return np.array(first.shape[start:end], dtype=np.int64)
+        return _shape_of(first.shape, attrs, label)
     if op == "Cast" and isinstance(first, _Affine) and attrs.get("to") in _FLOATS:
         coarser = _PRECISIONS[attrs["to"]]
         if coarser.unit > _PRECISION.get().unit:
@@ -354,24 +527,15 @@ def _apply(node: onnx.NodeProto, args: list, opset: int, label: str, layers: lis
             return _rounded(first.A, first.c, *_error(first), first.shape, first.base)
         return first
     if op in _CONSTANT_OPS:
-        if not all(isinstance(a, np.ndarray) for a in args):
-            raise OnnxError(f"unsupported op {op} on an input-dependent tensor in {label}")
-        if op == "Gather":
-            return np.asarray(np.take(args[0], args[1].astype(np.int64), axis=attrs.get("axis", 0)))
-        if op == "Concat":
-            return np.concatenate([np.atleast_1d(a) for a in args], axis=attrs.get("axis", 0))
-        return first.astype(helper.tensor_dtype_to_np_dtype(attrs["to"]))
-    if op in _SHAPE_OPS:
-        if isinstance(first, np.ndarray):
-            return first.reshape(_new_shape(op, first.shape, attrs, _shape_argument(args, label)))
+        raise OnnxError(f"unsupported op {op} on an input-dependent tensor in {label}")
+    if op in _SHAPE_OPS and isinstance(first, _Affine):
         return _Affine(first.A, first.c, _reshaped(op, first.shape, attrs, args, label), first.base, first.E, first.e)
     if op in _ARITH_OPS:
         return _arith(op, args, label)
-    if op in _ACTIVATIONS:
-        if isinstance(first, np.ndarray):
-            return _ON_CONSTANTS[op](first)
+    if op in _ACTIVATIONS and isinstance(first, _Affine):
         if first.base != len(layers):
             raise OnnxError(f"{label}: its input skips an activation; only a chain of layers is supported")
+        _check_elements(len(first.c) ** 2, label, f"the identity map of its {len(first.c)} units")
         layers.append((first.A, first.c))
         errors.append(_error(first))
         activations.append(_ACTIVATIONS[op])
@@ -398,13 +562,11 @@ def _shape_argument(args: list, label: str) -> np.ndarray | None:
 
 def _reshaped(op: str, shape: tuple[int, ...], attrs: dict, args: list, label: str) -> tuple[int, ...]:
     """The new shape of an input-dependent tensor after a shape-only node, checked to keep every element."""
-    new = _new_shape(op, shape, attrs, _shape_argument(args, label))
+    new = _new_shape(op, shape, attrs, _shape_argument(args, label), label)
     if math.prod(new) != math.prod(shape) or any(d < 1 for d in new):
         raise OnnxError(f"{label}: cannot reshape {shape} to {new}")
     return new
 
-
-_TAIL_STARTS = {"Softmax", "LogSoftmax", *_REDUCE_OPS}
 
 
 def _tail(node: onnx.NodeProto, args: list, opset: int, label: str) -> _Monotone | _RowScalar:
@@ -432,7 +594,7 @@ def _tail(node: onnx.NodeProto, args: list, opset: int, label: str) -> _Monotone
     if op in ("Softmax", "LogSoftmax") and scores(first, 0) is not None:
         m = scores(first, 0)
         shape = m.value.shape
-        axis = attrs.get("axis", -1 if opset >= 13 else 1) % len(shape)
+        axis = _axis(attrs, len(shape), label, -1 if opset >= 13 else 1)
         span = shape[axis] if opset >= 13 else math.prod(shape[axis:])
         if span != len(m.value.c):
             raise OnnxError(f"{label}: must act on the whole output vector, not axis {axis} of {shape}")
@@ -484,7 +646,7 @@ def _reduced_shape(shape: tuple[int, ...], attrs: dict, args: list, opset: int, 
         given = args[1] if len(args) > 1 else None
         if given is not None and not isinstance(given, np.ndarray):
             raise OnnxError(f"{label}: the axes depend on the input")
-        axes = None if given is None or given.size == 0 else [int(v) for v in given.reshape(-1)]
+        axes = None if given is None or given.size == 0 else _integers(given, "axes", label)
     if axes is None and attrs.get("noop_with_empty_axes", 0):
         axes = []
     rank = len(shape)
@@ -506,11 +668,8 @@ def _broadcast(label: str, *shapes: tuple[int, ...]) -> tuple[int, ...]:
         raise OnnxError(f"{label}: shapes {' and '.join(map(str, shapes))} do not broadcast") from None
 
 
-def _arith(op: str, args: list, label: str) -> np.ndarray | _Affine:
+def _arith(op: str, args: list, label: str) -> _Affine:
     a, b = args
-    if isinstance(a, np.ndarray) and isinstance(b, np.ndarray):
-        _broadcast(label, a.shape, b.shape)
-        return {"Add": np.add, "Sub": np.subtract, "Mul": np.multiply, "Div": np.divide}[op](a, b)
     if isinstance(a, _Affine) and isinstance(b, _Affine):
         if op not in ("Add", "Sub") or a.base != b.base or a.shape != b.shape:
             raise OnnxError(f"unsupported op {op} of two input-dependent tensors in {label}")
@@ -542,11 +701,11 @@ def _batch_norm(args: list, attrs: dict, label: str) -> _Affine:
     """Inference-mode batch normalisation over the features: ``scale * (x - mean) / sqrt(var + eps) + bias``."""
     value, *params = args
     m = len(value.c)
-    per_feature = all(isinstance(p, np.ndarray) and p.size == m for p in params)
+    per_feature = len(params) == 4 and all(isinstance(p, np.ndarray) and p.size == m for p in params)
     if len(value.shape) < 2 or value.shape[1] != m or not per_feature:
         raise OnnxError(f"{label}: only constant per-feature normalisation of a vector of shape (1, m) is supported")
     scale, bias, mean, var = (p.reshape(-1) for p in params)
-    k = scale / np.sqrt(var + float(attrs.get("epsilon", 1e-5)))
+    k = scale / np.sqrt(var + _float_attr(attrs, "epsilon", 1e-5, label))
     # onnxruntime may subtract, divide, multiply and add in turn: four roundings, charged on the largest of the
     # magnitudes involved (the centred value's, bounded through |value| + |mean|)
     E, e = execution.scaled(k, *_error(value))
@@ -567,9 +726,13 @@ def _gemm(args: list, attrs: dict, label: str) -> _Affine:
     weight = b.T if attrs.get("transB", 0) else b
     if weight.ndim != 2 or weight.shape[0] != m:
         raise OnnxError(f"{label}: weights of shape {b.shape} do not fit an input of {m} values")
-    alpha, beta = float(attrs.get("alpha", 1.0)), float(attrs.get("beta", 1.0))
+    alpha, beta = _float_attr(attrs, "alpha", 1.0, label), _float_attr(attrs, "beta", 1.0, label)
     k = weight.shape[1]
-    bias = np.zeros(k) if c is None else beta * np.broadcast_to(c, (1, k)).reshape(-1)
+    _check_elements(k * a.A.shape[1], label, "its composed weights")
+    try:
+        bias = np.zeros(k) if c is None else beta * np.broadcast_to(c, (1, k)).reshape(-1)
+    except ValueError:
+        raise OnnxError(f"{label}: bias of shape {c.shape} does not fit {k} outputs") from None
     w = alpha * weight.T
     E, e = execution.product(w, bias, a.A, a.c, *_error(a), _PRECISION.get(), extra=2)
     return _Affine(w @ a.A, w @ a.c + bias, (1, k), a.base, E, e)
@@ -583,6 +746,7 @@ def _matmul(args: list, label: str) -> _Affine:
     if a.shape[-1] != m or b.ndim not in (1, 2) or b.shape[0] != m:
         raise OnnxError(f"{label}: cannot multiply an input of shape {a.shape} by weights of shape {b.shape}")
     weight = b.reshape(m, -1)
+    _check_elements(weight.shape[1] * a.A.shape[1], label, "its composed weights")
     shape = a.shape[:-1] + ((weight.shape[1],) if b.ndim == 2 else ())
     E, e = execution.product(weight.T, None, a.A, a.c, *_error(a), _PRECISION.get())
     return _Affine(weight.T @ a.A, weight.T @ a.c, shape or (1,), a.base, E, e)
@@ -665,7 +829,9 @@ def _runner(model: onnx.ModelProto) -> tuple[Callable[[np.ndarray], np.ndarray],
 def onnx_runner(path: str | Path) -> Callable[[np.ndarray], np.ndarray]:
     """A function from points (k, n) to the outputs (k, m) of the whole model at ``path``, run by onnxruntime
     (as a competition checks a counterexample: every node, its own input type)."""
-    return _runner(_read_model(path))[0]
+    model = _read_model(path)
+    with _naming(path):
+        return _runner(model)[0]
 
 
 def run_onnxruntime(model: onnx.ModelProto, x: np.ndarray) -> np.ndarray:
@@ -703,30 +869,58 @@ def check_against_onnxruntime(path: str | Path, net: Network, lower: np.ndarray,
     (at least 1); raises ``OnnxError`` when it exceeds ``rtol`` (the network must not be verified then).
     """
     model = _scores_before_argmax(_read_model(path))
-    try:
-        model = _with_output(model, _extract(model)[1])
-    except OnnxError as exc:
-        raise OnnxError(f"{path}: {exc}") from None
+    with _naming(path):
+        return _check(path, model, net, lower, upper, points, seed, rtol)
+
+
+CHECK_ROWS = 1 << 20  # points compared per chunk in ``check_against_onnxruntime``: bounds its memory on large sets
+
+
+def _check(path: str | Path, model: onnx.ModelProto, net: Network, lower: np.ndarray, upper: np.ndarray,
+           points: int, seed: int, rtol: float) -> float:
+    """``check_against_onnxruntime`` on the loaded ``model``, the points compared ``CHECK_ROWS`` at a time."""
+    model = _with_output(model, _extract(model)[1])
     lower = np.atleast_2d(np.asarray(lower, dtype=np.float64))
     upper = np.atleast_2d(np.asarray(upper, dtype=np.float64))
     rng = np.random.default_rng(seed)
     u = rng.random((points, lower.shape[1]))
-    x = np.concatenate([lower, upper, (lower + upper) / 2,
-                        (lower[:, None, :] + (upper - lower)[:, None, :] * u).reshape(-1, lower.shape[1])])
+    count = len(lower) * (3 + points)  # corners, centres, then ``points`` random points per box, box after box
     run, batched = _runner(model)
-    if not batched and len(x) > MAX_UNBATCHED:
-        x = x[np.sort(rng.choice(len(x), MAX_UNBATCHED, replace=False))]
+    chosen = np.sort(rng.choice(count, MAX_UNBATCHED, replace=False)) if not batched and count > MAX_UNBATCHED \
+        else None
     inp, _ = _graph_input(model)
-    x = x.astype(_NUMPY_DTYPES.get(inp.type.tensor_type.elem_type, np.float64)).astype(np.float64)
-    expected = net.forward(x)
-    got = run(x)
-    if got.shape != expected.shape:
-        raise OnnxError(f"{path}: onnxruntime gives {got.shape[1]} outputs, the extracted network {net.output_size}")
-    error = float(np.max(np.abs(got - expected)) / max(1.0, float(np.max(np.abs(expected)))))
+    dtype = _NUMPY_DTYPES.get(inp.type.tensor_type.elem_type, np.float64)
+    total = count if chosen is None else len(chosen)
+    difference, scale = 0.0, 1.0
+    for start in range(0, total, CHECK_ROWS):
+        index = np.arange(start, min(total, start + CHECK_ROWS)) if chosen is None else chosen[start:start + CHECK_ROWS]
+        x = _check_points(lower, upper, u, index).astype(dtype).astype(np.float64)
+        expected = net.forward(x)
+        got = run(x)
+        if got.shape != expected.shape:
+            raise OnnxError(f"{path}: onnxruntime gives {got.shape[1]} outputs, the extracted network "
+                            f"{net.output_size}")
+        difference = max(difference, float(np.max(np.abs(got - expected))))
+        scale = max(scale, float(np.max(np.abs(expected))))
+    error = difference / scale
     if not error <= rtol:
         raise OnnxError(f"{path}: the extracted network disagrees with onnxruntime "
                         f"(max relative error {error:.3g} > {rtol:g}); refusing to verify it")
     return error
+
+
+def _check_points(lower: np.ndarray, upper: np.ndarray, u: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """The check's points number ``index``: the lower corners, the upper corners and the centres of the B boxes
+    (0 to 3B - 1), then box ``b``'s random point ``k`` (``lower + (upper - lower) * u[k]``) at 3B + b * len(u) + k."""
+    boxes = len(lower)
+    x = np.empty((len(index), lower.shape[1]))
+    for part, values in enumerate((lower, upper, (lower + upper) / 2)):
+        at = (index >= part * boxes) & (index < (part + 1) * boxes)
+        x[at] = values[index[at] - part * boxes]
+    at = index >= 3 * boxes
+    box, k = np.divmod(index[at] - 3 * boxes, len(u)) if len(u) else (index[at], index[at])
+    x[at] = lower[box] + (upper[box] - lower[box]) * u[k]
+    return x
 
 
 def network_to_onnx(net: Network, input_name: str = "obs", output_name: str = "logits",
