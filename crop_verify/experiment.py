@@ -28,14 +28,17 @@ from typing import Any
 from crop_verify.backend import check_backend, map_jobs
 from crop_verify.errors import ConfigError, InputError
 from crop_verify.io import (
+    UNSAFE_CHARS,
     atomic_write_json,
     document,
     locked_dir,
     parse_json,
+    read_csv,
     read_document,
     read_text,
     remove_stale_tmp,
 )
+from crop_verify.limits import MAX_EPISODES, MAX_SAMPLES, MAX_SEED, MAX_SEEDS
 from crop_verify.progress import Progress
 from crop_verify.registry import (
     CONFIG_FILE,
@@ -43,12 +46,12 @@ from crop_verify.registry import (
     COST_LIMITS_FILE,
     COST_LIMITS_FORMAT,
     DOCUMENT_VERSION,
-    DONE_FILE,
     ENVS,
     EVALUATION_ENV,
     EVALUATION_FILE,
     EXPERIMENT_FILE,
     EXPERIMENT_FORMAT,
+    FINISHED_FILES,
     METHODS,
     METRICS_FILE,
     PENALTY_METHODS,
@@ -59,6 +62,7 @@ from crop_verify.registry import (
     TIMING_FORMAT,
     TRAIN_LOG,
     VERIFICATION_FILE,
+    is_finished,
     verification_file,
 )
 from crop_verify.rl.config import config_from_options, option_kinds
@@ -87,6 +91,10 @@ def _is_int(v: Any) -> bool:
 
 def _is_number(v: Any) -> bool:
     return (isinstance(v, (int, float)) and not isinstance(v, bool)) and math.isfinite(v)
+
+
+def _is_seed(v: Any) -> bool:
+    return _is_int(v) and 0 <= v <= MAX_SEED
 
 
 def _check_options(options: Any, where: str) -> dict[str, Scalar]:
@@ -118,9 +126,10 @@ class VerificationOptions:
                  and len({set_key(a) for a in self.also} | {set_key(self.properties)}) == len(self.also) + 1,
                  "'verification.also' must be a list of further property sets with distinct names")
         object.__setattr__(self, "also", tuple(self.also))
-        _require(_is_int(self.samples) and self.samples >= 1,
-                 f"'verification.samples' must be a positive integer, got {self.samples!r}")
-        _require(_is_int(self.seed), f"'verification.seed' must be an integer, got {self.seed!r}")
+        _require(_is_int(self.samples) and 1 <= self.samples <= MAX_SAMPLES,
+                 f"'verification.samples' must be a positive integer of at most {MAX_SAMPLES:,}, got "
+                 f"{self.samples!r}")
+        _require(_is_seed(self.seed), f"'verification.seed' must be an integer in [0, {MAX_SEED}], got {self.seed!r}")
         try:
             self.verify_options()
         except InputError as exc:  # "verify options: 'tolerance_pct' must ..." -> "'verification.tolerance' must ..."
@@ -146,9 +155,11 @@ class EvaluationOptions:
 
     def __post_init__(self) -> None:
         _require(self.env in ENVS, f"'evaluation.env' must be one of {list(ENVS)}, got {self.env!r}")
-        _require(_is_int(self.episodes) and self.episodes >= 1,
-                 f"'evaluation.episodes' must be a positive integer, got {self.episodes!r}")
-        _require(_is_int(self.seed), f"'evaluation.seed' must be an integer, got {self.seed!r}")
+        _require(_is_int(self.episodes) and 1 <= self.episodes <= MAX_EPISODES,
+                 f"'evaluation.episodes' must be a positive integer of at most {MAX_EPISODES:,}, got "
+                 f"{self.episodes!r}")
+        _require(_is_int(self.seed) and 0 <= self.seed <= MAX_SEED - MAX_EPISODES,
+                 f"'evaluation.seed' must be an integer in [0, {MAX_SEED - MAX_EPISODES}], got {self.seed!r}")
         _require(isinstance(self.properties, str) and bool(self.properties),
                  "'evaluation.properties' must be a file path or a shipped set's name")
 
@@ -169,8 +180,11 @@ class ExperimentConfig:
     evaluation: EvaluationOptions = field(default_factory=EvaluationOptions)
 
     def __post_init__(self) -> None:
-        _require(isinstance(self.name, str) and bool(self.name) and "/" not in self.name,
-                 f"'name' must be a non-empty string without '/', got {self.name!r}")
+        _require(isinstance(self.name, str) and self.name not in ("", ".", "..") and not any(c in self.name for c in
+                                                                                          "/\\")
+                 and UNSAFE_CHARS.search(self.name) is None,
+                 f"'name' must be a folder name (not '.' or '..', no '/', '\\' or control characters), got "
+                 f"{self.name!r}"[:300])
         for key, allowed in (("methods", METHODS), ("envs", ENVS)):
             values = getattr(self, key)
             _require(isinstance(values, (list, tuple)) and bool(values), f"'{key}' must be a non-empty list")
@@ -180,10 +194,12 @@ class ExperimentConfig:
             object.__setattr__(self, key, tuple(values))
         seeds = self.seeds
         if _is_int(seeds):
-            _require(seeds >= 1, f"'seeds' must be a positive count or a list of seeds, got {seeds!r}")
+            _require(1 <= seeds <= MAX_SEEDS, f"'seeds' must be a positive count of at most {MAX_SEEDS:,} or a list "
+                     f"of seeds, got {seeds!r}")
             seeds = tuple(range(seeds))
-        _require(isinstance(seeds, (list, tuple)) and bool(seeds) and all(_is_int(s) and s >= 0 for s in seeds),
-                 f"'seeds' must be a positive count or a list of non-negative integers, got {seeds!r}")
+        _require(isinstance(seeds, (list, tuple)) and 1 <= len(seeds) <= MAX_SEEDS and all(map(_is_seed, seeds)),
+                 f"'seeds' must be a positive count or a list of at most {MAX_SEEDS:,} integers in [0, {MAX_SEED}], "
+                 f"got {seeds!r}"[:300])
         _require(len(set(seeds)) == len(seeds), f"'seeds' has repeated entries {list(seeds)}")
         object.__setattr__(self, "seeds", tuple(seeds))
         _require(_is_int(self.steps) and self.steps >= 1, f"'steps' must be a positive integer, got {self.steps!r}")
@@ -277,15 +293,16 @@ def load_config(path: str | Path, check_files: bool = True) -> ExperimentConfig:
     ``check_files`` they must exist.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from None
+    text = read_text(path, ConfigError)
     if path.suffix == ".toml":
         try:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{path}: malformed TOML ({exc})") from None
+        except RecursionError:
+            raise ConfigError(f"{path}: malformed TOML (nested too deeply to read)") from None
+        except ValueError as exc:  # an integer of more digits than int() converts
+            raise ConfigError(f"{path}: malformed TOML ({str(exc).splitlines()[0][:200]})") from None
     else:
         data = parse_json(text, path, ConfigError)
     try:
@@ -370,11 +387,13 @@ class Outcome:
 
 
 def converged_cost(metrics: Path) -> float:
-    """Mean ``mean_episode_cost`` over the last ``CONVERGENCE_FRACTION`` of a metrics.csv's updates (NaN if none)."""
-    import csv
-
-    with metrics.open(encoding="utf-8", newline="") as f:
-        values = [float(row["mean_episode_cost"]) for row in csv.DictReader(f) if row.get("mean_episode_cost")]
+    """Mean ``mean_episode_cost`` over the last ``CONVERGENCE_FRACTION`` of a metrics.csv's updates (NaN if none);
+    an unreadable file or a cell that is not a number raises ``ConfigError`` naming it."""
+    try:
+        values = [float(row["mean_episode_cost"]) for row in read_csv(metrics, ConfigError)[1]
+                  if row.get("mean_episode_cost")]
+    except (ValueError, TypeError):
+        raise ConfigError(f"{metrics}: 'mean_episode_cost' holds a value that is not a number") from None
     tail = values[-max(1, math.ceil(len(values) * CONVERGENCE_FRACTION)):]
     return sum(tail) / len(tail) if tail else math.nan
 
@@ -387,7 +406,7 @@ def derive_cost_limits(config: ExperimentConfig, runs: Sequence[Run]) -> dict[st
     for env in (e for e in config.envs if e not in config.cost_limits):
         methods = {}
         for m in (m for m in config.methods if m in PENALTY_METHODS):
-            costs = [c for r in runs if r.env == env and r.method == m and (r.dir / DONE_FILE).exists()
+            costs = [c for r in runs if r.env == env and r.method == m and is_finished(r.dir)
                      for c in [converged_cost(r.dir / METRICS_FILE)] if math.isfinite(c)]
             if costs:
                 methods[m] = {"mean": sum(costs) / len(costs), "seeds": len(costs)}
@@ -403,16 +422,18 @@ def output_ok(path: Path) -> bool:
     its step is redone."""
     try:
         return isinstance(parse_json(read_text(path, InputError), path, InputError), dict)
-    except (InputError, UnicodeDecodeError):
+    except InputError:
         return False
 
 
 def is_complete(run: Run) -> bool:
-    return (run.dir / DONE_FILE).exists() and all(output_ok(run.dir / f) for f in POST_STEPS.values())
+    return is_finished(run.dir) and all(output_ok(run.dir / f) for f in POST_STEPS.values())
 
 
 def _last_env_steps(metrics: Path) -> int:
     """``env_steps`` of the last complete row of a metrics.csv, 0 when there is none yet."""
+    if not metrics.is_file():  # not yet written (or not a file this runner would read)
+        return 0
     try:
         with metrics.open("rb") as f:
             header = f.readline().decode().strip().split(",")
@@ -441,7 +462,7 @@ def _add_seconds(run: Run, step: str, seconds: float) -> None:
         return
     try:
         timing = read_timing(path)
-    except (ConfigError, UnicodeDecodeError):
+    except ConfigError:
         timing = {}  # none yet, or corrupt: the times of this attempt on
     timing[step] = timing.get(step, 0.0) + seconds
     atomic_write_json(path, document(TIMING_FORMAT, DOCUMENT_VERSION, {"seconds": timing}))
@@ -455,6 +476,24 @@ def read_timing(path: Path, error: type[Exception] = ConfigError) -> dict[str, f
     if not isinstance(seconds, dict) or not all(_is_number(v) for v in seconds.values()):
         raise error(f"{path}: 'seconds' must map each step to its wall seconds")
     return dict(seconds)
+
+
+_EXIT_LINE = re.compile(r"^# exit status -?\d+ after (\d+(?:\.\d*)?) s$", re.MULTILINE)
+
+
+def _adopt_staged_log(run: Run, staged: Path) -> None:
+    """Finish the bookkeeping a runner killed right after a trainer ended left undone: a log still staged beside
+    the run dir is appended to ``train.log`` and the train time of each attempt that ended in it (its ``# exit
+    status`` lines) is added to ``timing.json``. A log without such a line (the trainer died with its runner) is
+    left for the next attempt to continue, unless the run is finished."""
+    if not staged.is_file() or not run.dir.is_dir():
+        return
+    text = staged.read_text(encoding="utf-8", errors="replace")
+    seconds = [float(s) for s in _EXIT_LINE.findall(text)]
+    if seconds or is_finished(run.dir):
+        _keep_log(staged, run.dir / TRAIN_LOG)
+        if seconds:
+            _add_seconds(run, "train", sum(seconds))
 
 
 def _keep_log(staged: Path, log: Path) -> Path:
@@ -528,6 +567,7 @@ class _Runner:
         with log.open("a", encoding="utf-8") as out:
             out.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%S')} $ {subprocess.list2cmdline(command)}\n")
             out.flush()
+            began = time.monotonic()
             proc = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=self.env, cwd=self.cwd,
                                     start_new_session=True, preexec_fn=_die_with_parent())
             while True:
@@ -543,29 +583,32 @@ class _Runner:
                         self.on_steps(run, _last_env_steps(run.dir / METRICS_FILE))
                     else:
                         self.on_steps(None, 0)  # nothing to count: the progress line is still due
-            out.write(f"# exit status {rc}\n")
+            out.write(f"# exit status {rc} after {time.monotonic() - began:.3f} s\n")
         return rc
 
     def execute(self, run: Run) -> Outcome:
         start = time.monotonic()
+        staged = run.dir.with_name(f"{run.dir.name}.train.log")
+        _adopt_staged_log(run, staged)
         if is_complete(run):
             return Outcome(run, "skipped")
-        if not (run.dir / DONE_FILE).exists():
+        if not is_finished(run.dir):
             resume = (run.dir / CONFIG_FILE).exists()
-            staged = run.dir.with_name(f"{run.dir.name}.train.log")
             began = time.monotonic()
             if run.method == CONSTRAINED_METHOD and run.env not in {**self.config.cost_limits, **self.cost_limits}:
                 return Outcome(run, "failed", "train", "no cost limit: no penalty-based run of this env finished")
             self.on_phase(run, "train", None)
             rc = self._call(self.train_command + train_args(self.config, run, resume, self.cost_limits), staged, run)
             self.on_phase(run, "train", time.monotonic() - began)
+            log = _keep_log(staged, run.dir / TRAIN_LOG)  # first: a log still staged holds an unrecorded time
             _add_seconds(run, "train", time.monotonic() - began)
-            log = _keep_log(staged, run.dir / TRAIN_LOG)
             if self.stop.is_set():
                 return Outcome(run, "failed", "train", "interrupted", time.monotonic() - start)
-            if rc != 0 or not (run.dir / DONE_FILE).exists():
-                why = f"exit status {rc}" if rc else "the trainer exited without writing 'done'"
-                return Outcome(run, "failed", "train", f"{why}; see {log}: {_log_tail(log)}", time.monotonic() - start)
+            if rc != 0 or not is_finished(run.dir):
+                why = f"exit status {rc}" if rc else \
+                    f"the trainer exited without writing {' and '.join(FINISHED_FILES)}"
+                return Outcome(run, "failed", "train", f"{why}; see {log}: {_log_tail(log)}",
+                               time.monotonic() - start)
         self.on_steps(run, self.config.steps)
         remove_stale_tmp(run.dir)  # the trainer has finished; only this runner writes here now
         for step, file in POST_STEPS.items():
@@ -750,8 +793,8 @@ def read_experiment(path: str | Path) -> tuple[ExperimentConfig, str]:
         data = read_document(path, EXPERIMENT_FORMAT, DOCUMENT_VERSION, ConfigError)
         return config_from_dict(data["config"]), data.get("command", "")
     except (KeyError, TypeError, ConfigError) as exc:
-        raise ConfigError(f"{path}: not a readable experiment record ({exc}); move it away, or choose another "
-                          f"--out") from None
+        raise ConfigError(f"{path}: not a readable experiment record ({exc}); move it away, or use another runs "
+                          f"dir") from None
 
 
 def set_key(ref: str) -> str:

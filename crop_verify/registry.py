@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from enum import StrEnum
+from pathlib import Path
 
 BOUNDS = ("ibp", "crown", "alpha-crown")  # bound rules: crop_verify.bounds.RULES
 BRANCHINGS = ("smart", "influence", "widest")  # split-dimension rules: crop_verify.branching.split_dims
@@ -114,6 +115,16 @@ TIMING_FORMAT = "crop-verify/timing"  # timing.json
 EXPERIMENT_FORMAT = "crop-verify/experiment"  # experiment.json
 SUMMARY_FORMAT = "crop-verify/summary"  # summary.json
 COST_LIMITS_FORMAT = "crop-verify/cost-limits"  # cost_limits.json
+
+
+FINISHED_FILES = (POLICY_FILE, DONE_FILE)
+"""What a finished training run holds (``done`` is the last file the trainer writes, ``policy.onnx`` its product):
+a ``done`` marker alone does not make a run finished."""
+
+
+def is_finished(run_dir: str | Path) -> bool:
+    """Whether the run dir holds a finished training run (every file of ``FINISHED_FILES``)."""
+    return all((Path(run_dir) / name).is_file() for name in FINISHED_FILES)
 
 
 def verification_file(set_name: str = "") -> str:

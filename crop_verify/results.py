@@ -22,6 +22,7 @@ import numpy as np
 from crop_verify.errors import InputError
 from crop_verify.estimate import Estimate
 from crop_verify.io import atomic_write_json, check_header, parse_json, read_text
+from crop_verify.limits import MAX_DATA_BYTES
 from crop_verify.properties import PropertySet
 from crop_verify.registry import BOUNDS, DEFAULT_SEMANTICS, SEMANTICS, Status, Stop
 from crop_verify.verify import VerificationResult
@@ -165,7 +166,7 @@ def save_results(doc: Mapping[str, Any], path: str | Path) -> None:
 
 def load_results(path: str | Path) -> dict[str, Any]:
     """Read and validate a results document; problems raise ``ResultsError`` naming the file."""
-    data = parse_json(read_text(path, ResultsError), path, ResultsError)
+    data = parse_json(read_text(path, ResultsError, MAX_DATA_BYTES), path, ResultsError)
     try:
         return validate_results(data)
     except ResultsError as exc:

@@ -82,7 +82,7 @@ def test_a_crafted_checkpoint_cannot_run_code(killed, tmp_path):
 def test_a_corrupt_or_empty_checkpoint_is_one_line_not_an_interrupt(killed, content):
     (killed / "checkpoint.pt").write_bytes(content)
     _one_line_error(run(killed, "--resume"), f"{killed / 'checkpoint.pt'}: not a readable checkpoint",
-                    "delete it to start this run over with --resume")
+                    "delete it and metrics.csv to train this run again from update 0")
 
 
 @pytest.mark.slow

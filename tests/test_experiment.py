@@ -301,7 +301,7 @@ def test_cli_experiment_summarises_and_fails_with_status_1(tmp_path, fakes, monk
     recorded = json.loads((tmp_path / "runs/experiment.json").read_text())["command"]
     assert recorded == f"crop-verify experiment {config} --out {tmp_path / 'runs'} --jobs 2"
     bad = CliRunner().invoke(cli, ["experiment", str(tmp_path / "missing.toml")])
-    assert bad.exit_code == 2 and "missing.toml: cannot read" in bad.output and len(bad.output.splitlines()) == 1
+    assert bad.exit_code == 2 and "missing.toml: no such file" in bad.output and len(bad.output.splitlines()) == 1
 
 
 @pytest.mark.slow

@@ -7,7 +7,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from crop_verify.errors import ConfigError
 from crop_verify.experiment import POST_STEPS, read_experiment
 from crop_verify.io import atomic_write_text, read_document
 from crop_verify.registry import (
@@ -106,15 +105,21 @@ def timing_section(ctx: Context) -> list[str]:
     if not any(r.timing for r in ctx.found):
         return []
     table = table_timing(ctx.found, ctx.envs, ctx.methods)
-    lines = ["## Wall time", ""]
+    return ["## Wall time", "", *_last_call(ctx.runs_dir / SUMMARY_FILE), *ctx.table(table)]
+
+
+def _last_call(path: Path) -> list[str]:
+    """What the last experiment call did, from its ``summary.json`` (nothing without one); a malformed file
+    raises ``ReportError`` naming it."""
+    if not path.exists():
+        return []
+    last = read_document(path, SUMMARY_FORMAT, DOCUMENT_VERSION, ReportError, legacy=True)
     try:
-        last = read_document(ctx.runs_dir / SUMMARY_FILE, SUMMARY_FORMAT, DOCUMENT_VERSION, ReportError, legacy=True)
         done = sum(o["status"] == "complete" for o in last["outcomes"])
-        lines += [f"The last `crop-verify experiment` call processed {done} of {len(last['outcomes'])} runs in "
-                  f"{last['wall_seconds'] / 60:.1f} min with {last['jobs']} at once.", ""]
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
-    return lines + ctx.table(table)
+        return [f"The last `crop-verify experiment` call processed {done} of {len(last['outcomes'])} runs in "
+                f"{float(last['wall_seconds']) / 60:.1f} min with {int(last['jobs'])} at once.", ""]
+    except (KeyError, TypeError, ValueError):
+        raise ReportError(f"{path}: needs 'outcomes' (each with a 'status'), 'wall_seconds' and 'jobs'") from None
 
 
 SECTIONS: tuple[Section, ...] = (header_section, protocol_section, runs_section, table_i_section, table_ii_section,
@@ -139,10 +144,8 @@ def build_report(runs_dir: str | Path, out_dir: str | Path, command: str = "", w
         raise ReportError(f"{runs_dir}: no run dirs (<env>/<method>/seed<k>) found")
     if not 0 < fraction <= 1 or window < 1:
         raise ReportError(f"need 0 < fraction <= 1 and window >= 1, got {fraction}, {window}")
-    try:
-        config, experiment_command = read_experiment(runs_dir / EXPERIMENT_FILE)
-    except ConfigError:
-        config, experiment_command = None, ""
+    record = runs_dir / EXPERIMENT_FILE
+    config, experiment_command = read_experiment(record) if record.exists() else (None, "")
     ctx = Context(runs_dir, out, tuple(found), tuple(complete(found)),
                   tuple(ordered([r.env for r in found], ENVS)), tuple(ordered([r.method for r in found], METHODS)),
                   config, experiment_command, command, window, fraction, seed, _derived_limits(runs_dir),

@@ -3,7 +3,6 @@ that tables, checks and claims share (a metric at convergence, an evaluation met
 
 from __future__ import annotations
 
-import csv
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -14,17 +13,19 @@ import numpy as np
 
 from crop_verify.errors import InputError
 from crop_verify.experiment import read_timing
-from crop_verify.io import read_document
+from crop_verify.io import read_csv, read_document
 from crop_verify.registry import (
+    CONFIG_FILE,
     DOCUMENT_VERSION,
-    DONE_FILE,
     ENVS,
     EVALUATION_FILE,
     EVALUATION_FORMAT,
     METHODS,
     METRICS_FILE,
     TIMING_FILE,
+    TRAIN_CONFIG_FORMAT,
     VERIFICATION_FILE,
+    is_finished,
     verification_file,
 )
 from crop_verify.results import load_results
@@ -97,8 +98,9 @@ def short_env(env: str) -> str:
 
 
 def read_metrics(path: Path) -> dict[str, np.ndarray]:
-    with path.open(newline="", encoding="utf-8") as f:
-        rows = list(csv.DictReader(f))
+    """A metrics.csv as column -> values (NaN where a cell is empty or not a number); an unreadable or malformed
+    file raises ``ReportError`` naming it."""
+    header, rows = read_csv(path, ReportError)
     if not rows:
         return {}
 
@@ -108,7 +110,24 @@ def read_metrics(path: Path) -> dict[str, np.ndarray]:
         except ValueError:
             return math.nan
 
-    return {key: np.array([number(r.get(key)) for r in rows]) for key in rows[0]}
+    return {key: np.array([number(r.get(key)) for r in rows]) for key in header}
+
+
+def _check_rows(run: Path, metrics: Mapping[str, np.ndarray]) -> None:
+    """Refuse a finished run whose metrics.csv does not hold one row per update its config.json trained (cut short
+    or edited): every number at convergence would silently come from other updates."""
+    config = run / CONFIG_FILE
+    if not config.is_file():
+        return
+    options = read_document(config, TRAIN_CONFIG_FORMAT, DOCUMENT_VERSION, ReportError, legacy=True)
+    try:
+        updates = -(-int(options["steps"]) // (int(options["num_envs"]) * int(options["num_steps"])))
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        return  # a config without the rollout sizes (written by hand or by another tool): nothing to compare
+    rows = len(next(iter(metrics.values()), ()))
+    if rows != updates:
+        raise ReportError(f"{run / METRICS_FILE}: holds {rows} rows, but the finished run trained {updates} updates "
+                          f"({CONFIG_FILE}); restore it, or train the run again")
 
 
 def load_runs(runs_dir: str | Path) -> list[RunRecord]:
@@ -120,15 +139,17 @@ def load_runs(runs_dir: str | Path) -> list[RunRecord]:
         if not path.is_dir() or not path.name[4:].isdigit():
             continue
         env, method, seed = env_id(path.parent.parent.name), path.parent.name, int(path.name[4:])
-        metrics = read_metrics(path / METRICS_FILE) if (path / METRICS_FILE).is_file() else {}
-        verification = load_results(path / VERIFICATION_FILE) if (path / VERIFICATION_FILE).is_file() else None
+        metrics = read_metrics(path / METRICS_FILE) if (path / METRICS_FILE).exists() else {}
+        done = is_finished(path)
+        if done:
+            _check_rows(path, metrics)
+        verification = load_results(path / VERIFICATION_FILE) if (path / VERIFICATION_FILE).exists() else None
         evaluation = (read_document(path / EVALUATION_FILE, EVALUATION_FORMAT, DOCUMENT_VERSION, ReportError,
-                                    legacy=True) if (path / EVALUATION_FILE).is_file() else None)
-        timing = read_timing(path / TIMING_FILE, ReportError) if (path / TIMING_FILE).is_file() else {}
+                                    legacy=True) if (path / EVALUATION_FILE).exists() else None)
+        timing = read_timing(path / TIMING_FILE, ReportError) if (path / TIMING_FILE).exists() else {}
         also = {f.stem.removeprefix("verification_"): load_results(f)
                 for f in sorted(path.glob(verification_file("*")))}
-        runs.append(RunRecord(method, env, seed, path, (path / DONE_FILE).exists(), metrics, verification, evaluation,
-                              timing, also))
+        runs.append(RunRecord(method, env, seed, path, done, metrics, verification, evaluation, timing, also))
     methods, envs = {m: i for i, m in enumerate(METHODS)}, {e: i for i, e in enumerate(ENVS)}
     return sorted(runs, key=lambda r: (methods.get(r.method, len(methods)), r.method, envs.get(r.env, len(envs)),
                                        r.env, r.seed))

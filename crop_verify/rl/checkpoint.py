@@ -2,8 +2,10 @@
 
 ``config.json`` (every option), ``metrics.csv`` (one row per update), ``checkpoint.pt`` (atomic), and at the end
 ``policy.onnx``, ``properties.json`` and the ``done`` marker. A resumed run truncates ``metrics.csv`` to the rows of
-its last checkpoint, so rows are neither lost nor duplicated. ``RunDir`` is a context manager that locks the folder:
-a second trainer on the same directory is refused instead of interleaving rows with the first.
+its last checkpoint, so rows are neither lost nor duplicated, and only once the checkpoint has been loaded into the
+trainer: a checkpoint that does not fit leaves every file as it was. A run whose checkpoint is missing although its
+rows show one was written is refused, not restarted. ``RunDir`` is a context manager that locks the folder: a second
+trainer on the same directory is refused instead of interleaving rows with the first.
 
 Checkpoints hold tensors and JSON-able values only and are read with ``torch.load(weights_only=True)``, so a
 crafted file cannot run code; numpy arrays of the trainer's state travel as tagged tensors.
@@ -29,9 +31,12 @@ from crop_verify.io import (
     atomic_write_text,
     document,
     locked_dir,
+    read_bytes,
+    read_csv,
     read_document,
     remove_stale_tmp,
 )
+from crop_verify.limits import MAX_DATA_BYTES
 from crop_verify.onnx_io import export_onnx
 from crop_verify.properties import save_properties
 from crop_verify.registry import (
@@ -43,12 +48,14 @@ from crop_verify.registry import (
     POLICY_FILE,
     PROPERTIES_FILE,
     TRAIN_CONFIG_FORMAT,
+    is_finished,
 )
 from crop_verify.rl.config import TrainConfig
 from crop_verify.rl.ppo import DIAGNOSTIC_COLUMNS, METRIC_COLUMNS, Trainer
 
 DONE = DONE_FILE
 _ARRAY_TAG = "__ndarray__"
+START_OVER = f"delete it and {METRICS_FILE} to train this run again from update 0"
 
 
 class RunError(InputError):
@@ -87,9 +94,10 @@ def decode_state(value: Any) -> Any:
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """The trainer state in a ``checkpoint.pt``, read weights-only; a corrupt or foreign file raises ``RunError``."""
-    what_to_do = "delete it to start this run over with --resume, or restore a good copy"
+    what_to_do = f"restore a good copy, or {START_OVER}"
+    data = read_bytes(path, RunError, MAX_DATA_BYTES)
     try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
+        state = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many kinds (UnpicklingError, RuntimeError, EOFError) for bad files
         reason = (str(exc).splitlines() or [type(exc).__name__])[0][:120]
         raise RunError(f"{path}: not a readable checkpoint ({reason}); {what_to_do}") from None
@@ -115,6 +123,7 @@ class RunDir:
         self.metrics_file = self.path / METRICS_FILE
         self.checkpoint_file = self.path / CHECKPOINT_FILE
         self._stack = ExitStack()
+        self._kept: list[dict[str, Any]] = []  # the rows ``restore`` keeps, checked by ``prepare``
 
     def __enter__(self) -> RunDir:
         """Lock the directory for this process (``InUseError`` if another holds it) and drop stale temporaries."""
@@ -127,7 +136,8 @@ class RunDir:
 
     @property
     def finished(self) -> bool:
-        return (self.path / DONE).exists()
+        """Whether the run is finished (``registry.is_finished``: a ``done`` marker alone is not enough)."""
+        return is_finished(self.path)
 
     def _content(self) -> list[Path]:
         return list(self.path.iterdir()) if self.path.is_dir() else []
@@ -136,8 +146,10 @@ class RunDir:
         """Start a new run or reopen this one; return the checkpoint to resume from (None: from scratch).
 
         Raises ``RunError`` for a directory holding another run (a different config), an unfinished run of the
-        same config without ``resume``, other files, or a checkpoint or metrics file that is corrupt or does not
-        match the other. A finished run is left as it is (check ``finished``).
+        same config without ``resume``, other files, a checkpoint or metrics file that is corrupt or does not
+        match the other, or a missing checkpoint where the metrics show one was written. A finished run is left as
+        it is (check ``finished``). Nothing is changed before ``restore`` has loaded the checkpoint: its rows are
+        only checked here.
         """
         wanted = config.to_dict()
         if self.config_file.exists():
@@ -150,48 +162,63 @@ class RunDir:
                 return None
             if not resume:
                 raise RunError(f"{self.path} holds an unfinished run with these options; pass --resume to continue")
-            state = self._load_checkpoint() if self.checkpoint_file.exists() else None
-            self._truncate_metrics(state["update"] if state else 0)
-            return state
+            if self.checkpoint_file.exists():
+                state = self._load_checkpoint()
+                self._kept = self._metric_rows(state["update"])
+                return state
+            written = self._metric_rows(None)
+            if len(written) >= config.checkpoint_every:
+                raise RunError(f"{self.checkpoint_file}: missing, but {self.metrics_file.name} holds {len(written)} "
+                               f"updates and a checkpoint is written every {config.checkpoint_every}; restore it, or "
+                               f"delete {self.metrics_file.name} too to train this run again from update 0")
+            self._write_metrics([])  # killed before its first checkpoint: those rows are trained again
+            return None
         if self._content():
             raise RunError(f"{self.path} is not empty and holds no training run")
         atomic_write_json(self.config_file, document(TRAIN_CONFIG_FORMAT, DOCUMENT_VERSION, wanted))
-        self._truncate_metrics(0)
+        self._write_metrics([])
         return None
 
     def _load_checkpoint(self) -> dict[str, Any]:
         return read_checkpoint(self.checkpoint_file)
 
     def restore(self, trainer: Trainer, state: dict[str, Any]) -> None:
-        """Load a checkpoint from ``prepare`` into ``trainer``; one that does not fit raises ``RunError``."""
+        """Load a checkpoint from ``prepare`` into ``trainer``, then keep the rows of its updates in metrics.csv;
+        one that does not fit raises ``RunError`` and changes no file."""
         try:
             trainer.load_state_dict(state)
-        except (KeyError, TypeError, ValueError, RuntimeError, IndexError) as exc:
+        except (KeyError, TypeError, ValueError, RuntimeError, IndexError, AttributeError) as exc:
             raise RunError(f"{self.checkpoint_file}: does not fit this run ({type(exc).__name__}: "
-                           f"{str(exc)[:120]}); delete it to start this run over with --resume") from None
+                           f"{' '.join(str(exc).split())[:120]}); {START_OVER}") from None
+        self._write_metrics(self._kept)
 
-    def _truncate_metrics(self, updates: int) -> None:
-        """Keep the rows of updates 1..``updates``; fewer complete rows than that (a truncated file) raise.
+    def _metric_rows(self, updates: int | None) -> list[dict[str, Any]]:
+        """The complete rows of updates 1..``updates`` (``None``: every complete row from update 1 on, in order); a
+        file with fewer than ``updates`` of them (truncated or edited) raises ``RunError``. Reads only.
 
-        A file written before the ``DIAGNOSTIC_COLUMNS`` existed keeps its rows with those cells empty, under the
-        current header.
+        A file written before the ``DIAGNOSTIC_COLUMNS`` existed has its rows with those cells empty.
         """
-        rows, header = [], []
-        if self.metrics_file.exists():
-            with self.metrics_file.open(newline="", encoding="utf-8") as f:
-                reader = csv.DictReader(f)
-                rows = [r for r in reader if r.get("update", "").isdigit() and int(r["update"]) <= updates]
-                header = reader.fieldnames or []
+        header, rows = read_csv(self.metrics_file, RunError) if self.metrics_file.exists() else ([], [])
         required = [c for c in METRIC_COLUMNS if c in header or c not in DIAGNOSTIC_COLUMNS]
-        complete = [r for r in rows if None not in r and all(r.get(c) is not None for c in required)]
-        if [int(r["update"]) for r in complete] != list(range(1, updates + 1)):
+        complete = []
+        for r in rows:  # the rows 1, 2, ... while they are complete
+            if r.get("update") != str(len(complete) + 1) or None in r or any(r.get(c) is None for c in required):
+                break
+            complete.append(r)
+        if updates is None:
+            return complete
+        if len(complete) < updates:
             raise RunError(f"{self.metrics_file}: holds {len(complete)} complete rows of the {updates} updates in "
                            f"{self.checkpoint_file.name} (truncated or edited); restore it, or delete {self.path} "
                            f"to train this run again")
+        return complete[:updates]
+
+    def _write_metrics(self, rows: list[dict[str, Any]]) -> None:
+        """Rewrite metrics.csv atomically: the current header and ``rows`` (a missing cell left empty)."""
         out = io.StringIO()
         writer = csv.DictWriter(out, METRIC_COLUMNS, restval="", lineterminator="\n", extrasaction="ignore")
         writer.writeheader()
-        writer.writerows(complete)
+        writer.writerows(rows)
         atomic_write_text(self.metrics_file, out.getvalue())
 
     def append(self, row: dict[str, Any]) -> None:
