@@ -11,6 +11,7 @@ from __future__ import annotations
 import codecs
 import difflib
 import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,7 +23,8 @@ from crop_verify import __version__
 from crop_verify.errors import InputError
 from crop_verify.export import FORMATS as EXPORT_FORMATS
 from crop_verify.export import describe, export_properties, find_property, load_source, summarise
-from crop_verify.io import atomic_write_json, atomic_write_text
+from crop_verify.io import atomic_write_json, atomic_write_text, check_file, check_output, single_line
+from crop_verify.limits import MAX_CHECK_POINTS, MAX_DATA_BYTES, MAX_EPISODES, MAX_SAMPLES, MAX_SECONDS, MAX_SEED
 from crop_verify.properties import PropertySet, load_property_file
 from crop_verify.registry import DEFAULT_SEMANTICS, METHODS, POLICY_FILE, SEMANTICS, Status, Stop
 from crop_verify.rl.config import TrainConfig, config_from_options, option_kinds
@@ -43,8 +45,33 @@ EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
 
 
+MAX_MESSAGE = 2000  # characters of an error line (a hostile file can make a message as long as itself)
+
+
 def _one_line(message: str) -> str:
-    return " ".join(str(message).split()) or "error"
+    text = single_line(message) or "error"
+    return text if len(text) <= MAX_MESSAGE else text[:MAX_MESSAGE - 3] + "..."
+
+
+class _Finite(click.FloatRange):
+    """A ``FloatRange`` that refuses ``inf`` and ``nan`` too (click's lets ``nan`` through every bound)."""
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        number = click.FLOAT.convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number", param, ctx)
+        return super().convert(number, param, ctx)
+
+
+_SECONDS = _Finite(min=0, max=MAX_SECONDS, min_open=True)
+_SEED = click.IntRange(0, MAX_SEED)
+
+
+def _outputs(*paths: str | Path | None) -> None:
+    """Refuse, before any work, an output file that cannot be written (``io.check_output``); ``-`` is stdout."""
+    for path in paths:
+        if path is not None and str(path) != "-":
+            check_output(path, InputError)
 
 
 class DefaultGroup(click.Group):
@@ -87,7 +114,9 @@ def _misspelt_command(word: str, commands: Sequence[str]) -> bool:
 def _sniff(path: Path) -> str | None:
     """What the first bytes of ``path`` are: ``"text"`` (JSON, VNN-LIB: UTF-8 without control characters),
     ``"onnx"`` (binary, starting as an ONNX ModelProto does: its ir_version field), ``"binary"``; None when it is
-    not a readable file or empty (the reader reports that)."""
+    not a readable regular file or empty (the reader reports that; a named pipe is never opened here)."""
+    if not path.is_file():
+        return None
     try:
         with open(path, "rb") as f:
             head = f.read(4096)
@@ -174,13 +203,13 @@ def _verify_options(command: Any) -> Any:
 @cli.command()
 @click.argument("model", type=click.Path(dir_okay=False, path_type=Path))
 @click.argument("props_path", metavar="PROPS", type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--total-time", type=click.FloatRange(min=0, min_open=True),
+@click.option("--total-time", type=_SECONDS,
               help="Seconds for the whole set: shared by the open properties, the widest intervals refined first.")
 @_verify_options
-@click.option("--samples", type=click.IntRange(min=1), default=SAMPLES, show_default=True,
+@click.option("--samples", type=click.IntRange(1, MAX_SAMPLES), default=SAMPLES, show_default=True,
               help="Uniform points per property for the sampled estimate.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the sampled estimate and the check.")
-@click.option("--check-points", type=click.IntRange(min=1), default=CHECK_POINTS, show_default=True,
+@click.option("--seed", type=_SEED, default=0, show_default=True, help="Seed of the sampled estimate and the check.")
+@click.option("--check-points", type=click.IntRange(1, MAX_CHECK_POINTS), default=CHECK_POINTS, show_default=True,
               help="Random points per box for the onnxruntime cross-check.")
 @click.option("--format", "fmt", type=click.Choice(FORMATS), default="table", show_default=True,
               help="Rendering printed on stdout.")
@@ -193,8 +222,8 @@ def verify(model: Path, props_path: Path, total_time: float | None, samples: int
     'hardcoded') for the ONNX policy MODEL."""
     _check_kinds(model, props_path)
     props = load_property_file(props_path)
-    if not model.is_file():  # before torch and onnx are imported: a typo is reported at once
-        raise InputError(f"{model}: no such file")
+    check_file(model, InputError, MAX_DATA_BYTES)  # before torch and onnx are imported: a typo is reported at once
+    _outputs(json_path, witness_path)
     import torch
 
     from crop_verify.estimate import counterexamples, property_tensors
@@ -255,7 +284,7 @@ def _train_options(command: Any) -> Any:
 @click.option("--method", type=click.Choice(METHODS), default="ppo", show_default=True)
 @click.option("--steps", type=click.IntRange(min=1), default=TrainConfig.steps, show_default=True,
               help="Env steps (rounded up to whole rollouts).")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=_SEED, default=0, show_default=True)
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True, help="Run directory.")
 @click.option("--resume", is_flag=True, help="Continue the unfinished run in --out from its last checkpoint.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
@@ -274,11 +303,12 @@ def train(env: str, method: str, steps: int, seed: int, out: Path, resume: bool,
 @cli.command()
 @click.argument("policy", type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--env", required=True, help="Environment id, e.g. crop_verify/Evaluation-v0.")
-@click.option("--episodes", type=click.IntRange(min=1), default=10, show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True, help="Reset seed of the first episode.")
+@click.option("--episodes", type=click.IntRange(1, MAX_EPISODES), default=10, show_default=True)
+@click.option("--seed", type=click.IntRange(0, MAX_SEED - MAX_EPISODES), default=0, show_default=True,
+              help="Reset seed of the first episode.")
 @click.option("--properties", "props_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Also report the sampled violation of these properties (a file, or a shipped set: hardcoded).")
-@click.option("--samples", type=click.IntRange(min=1), default=10_000, show_default=True,
+@click.option("--samples", type=click.IntRange(1, MAX_SAMPLES), default=10_000, show_default=True,
               help="Uniform points per property box.")
 @click.option("--json", "json_path", metavar="PATH", help="Write the evaluation here ('-': stdout only).")
 @click.option("--gif", "gif_path", type=click.Path(dir_okay=False, path_type=Path),
@@ -288,10 +318,13 @@ def train(env: str, method: str, steps: int, seed: int, out: Path, resume: bool,
 def evaluate(policy: Path, env: str, episodes: int, seed: int, props_path: Path | None, samples: int,
              json_path: str | None, gif_path: Path | None, failed_path: Path | None) -> None:
     """Episodes of the ONNX POLICY (argmax action): successes, mean cost, mean violation (docs/training.md)."""
+    _check_kinds(policy, props_path)
+    check_file(policy, InputError, MAX_DATA_BYTES)
+    props = load_property_file(props_path) if props_path is not None else None  # before the episodes, not after
+    _outputs(json_path, gif_path, failed_path)
     from crop_verify.evaluate import evaluate_policy, failed_seed, format_evaluation, record_policy_gif
 
-    _check_kinds(policy, props_path)
-    result = evaluate_policy(policy, env, episodes, seed, props_path, samples, progress=True)
+    result = evaluate_policy(policy, env, episodes, seed, props, samples, progress=True)
     if json_path == "-":
         click.echo(json.dumps(result, indent=1))
     else:
@@ -422,7 +455,7 @@ def vnncomp() -> None:
 @vnncomp.command("run")
 @click.argument("model", type=click.Path(dir_okay=False, path_type=Path))
 @click.argument("spec", type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--timeout", type=click.FloatRange(min=0, min_open=True), required=True, help="Seconds in all.")
+@click.option("--timeout", type=_SECONDS, required=True, help="Seconds in all.")
 @click.option("--result", "result_path", type=click.Path(dir_okay=False, path_type=Path),
               help="Write the competition's result file here.")
 @click.option("--semantics", type=click.Choice(SEMANTICS), default=DEFAULT_SEMANTICS, show_default=True,
@@ -431,9 +464,9 @@ def vnncomp() -> None:
 def vnncomp_run(model: Path, spec: Path, timeout: float, result_path: Path | None, semantics: str) -> None:
     """Answer one instance: the answer word on the first line of stdout, then a confirmed counterexample."""
     for path in (model, spec):
-        if not path.is_file():
-            raise InputError(f"{path}: no such file")
+        check_file(path, InputError, MAX_DATA_BYTES)
     _check_kinds(model, spec, "crop-verify vnncomp run")
+    _outputs(result_path)
     from crop_verify.vnncomp import solve
 
     answer = solve(model, spec, timeout, semantics=semantics)
@@ -464,6 +497,10 @@ def vnncomp_batch(instances: Path, reference: Path | None, out_path: Path, jobs:
     from crop_verify.progress import Progress
     from crop_verify.vnncomp import read_instances, read_reference, run_batch, summary
 
+    for path in (instances, reference, out_path if out_path.exists() else None):  # read whole: regular files only
+        if path is not None:
+            check_file(path, InputError)
+    _outputs(out_path)
     check_backend(backend, address)
     todo = read_instances(instances)
     known = read_reference(reference) if reference is not None else {}
@@ -486,4 +523,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     from crop_verify.runtime import configure_process
 
     configure_process()
+    for stream in (sys.stdout, sys.stderr):  # a file name of undecodable bytes prints escaped, never fails
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
     cli.main(argv, prog_name="crop-verify")

@@ -94,6 +94,8 @@ _ROBOT_TYPE, _OBSTACLE_TYPE = 1, 2
 _ROBOT_CATEGORY = 0b1
 _LIDAR_FILTER = pymunk.ShapeFilter(mask=pymunk.ShapeFilter.ALL_MASKS() ^ _ROBOT_CATEGORY)
 _OPTION_KEYS = frozenset({"layout", "start", "goal", "cylinders"})
+SAMPLE_DRAWS = 1000
+"""Batches of 64 uniform points ``_sample_point`` draws at most before it gives up (a clear error, never a hang)."""
 
 
 class _Contacts:
@@ -182,6 +184,15 @@ def pymunk_lidar(space: pymunk.Space, x: float, y: float, heading: float) -> np.
     return out
 
 
+def _layout(layout: Layout | str) -> Layout:
+    """A layout, or the one of that name in ``LAYOUTS``; anything else raises ``ValueError`` listing them."""
+    if isinstance(layout, Layout):
+        return layout
+    if isinstance(layout, str) and layout in LAYOUTS:
+        return LAYOUTS[layout]
+    raise ValueError(f"layout must be a Layout or one of {sorted(LAYOUTS)}, got {layout!r}"[:300])
+
+
 class NavigationEnv(gym.Env[np.ndarray, np.int64]):
     """Mapless navigation in a walled arena with static boxes and/or moving cylinders (see the module docstring).
 
@@ -209,9 +220,9 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
                  goal_range: tuple[float, float] = GOAL_DISTANCE_RANGE, friction: float = 0.0) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, not {render_mode!r}")
-        if not 0.0 < goal_range[0] <= goal_range[1]:
+        if not 0.0 < goal_range[0] <= goal_range[1] < math.inf:
             raise ValueError(f"goal_range must be (min, max) with 0 < min <= max, got {goal_range}")
-        self.layout = LAYOUTS[layout] if isinstance(layout, str) else layout
+        self.layout = _layout(layout)
         self.render_mode = render_mode
         self.actions = tuple((float(v), float(w)) for v, w in actions)
         self.goal_range = (float(goal_range[0]), float(goal_range[1]))
@@ -273,7 +284,7 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         the cylinders; with ``near``, at a distance in ``goal_range`` from it."""
         s = self.layout.size
         min_cyl = self.layout.cylinder_radius + ROBOT_RADIUS + START_CLEARANCE
-        while True:
+        for _ in range(SAMPLE_DRAWS):
             pts = self.np_random.uniform(0.0, s, size=(64, 2))
             ok = self._clearance(pts) >= clearance
             if len(self._cyl_xy):
@@ -284,6 +295,24 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
             idx = np.flatnonzero(ok)
             if len(idx):
                 return pts[idx[0]]
+        within = "" if near is None else f" at a distance in goal_range {self.goal_range} of {tuple(near.tolist())}"
+        raise ValueError(f"no free point with clearance {clearance} m{within} in {SAMPLE_DRAWS * 64} uniform draws "
+                         f"over the {s} m arena of layout {self.layout.name!r}; goal_range or the layout leave no room")
+
+    def _points(self, value: Any, shape: tuple[int, ...], name: str, what: str, inside: int = 2) -> np.ndarray:
+        """A reset option as a float array of ``shape``, checked as the constructor checks its arguments: finite
+        numbers, the first ``inside`` of each row (the coordinates) inside the arena."""
+        try:
+            array = np.array(value, dtype=np.float64)
+            array = array.reshape(shape) if array.size == math.prod(shape) else array
+        except (TypeError, ValueError):
+            array = None
+        s = self.layout.size
+        if array is None or array.shape != shape or not np.all(np.isfinite(array)) \
+                or not np.all((array[..., :inside] >= 0.0) & (array[..., :inside] <= s)):
+            raise ValueError(f"reset option {name!r} must be {what}: finite numbers, the coordinates in [0, {s}] "
+                             f"(the arena of layout {self.layout.name!r}), got {value!r}"[:300])
+        return array.copy()
 
     def _new_target(self, k: int) -> np.ndarray:
         z = self.layout.zones[k]
@@ -296,12 +325,11 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)}; known: {sorted(_OPTION_KEYS)}")
         if "layout" in options:
-            layout = options["layout"]
-            self.layout = LAYOUTS[layout] if isinstance(layout, str) else layout
+            self.layout = _layout(options["layout"])
         self._build_space()
         n = self.layout.n_cylinders
         if "cylinders" in options:
-            self._cyl_xy = np.asarray(options["cylinders"], dtype=np.float64).reshape(n, 2).copy()
+            self._cyl_xy = self._points(options["cylinders"], (n, 2), "cylinders", f"{n} cylinder centres (x, y)")
         else:
             self._cyl_xy = np.array([self._new_target(k) for k in range(n)]).reshape(n, 2)
         self._cyl_targets = np.array([self._new_target(k) for k in range(n)]).reshape(n, 2)
@@ -309,13 +337,14 @@ class NavigationEnv(gym.Env[np.ndarray, np.int64]):
             body.position = tuple(xy)
         self._cyl_velocity = [(0.0, 0.0)] * n
         if "start" in options:
-            x, y, theta = (float(v) for v in options["start"])
+            x, y, theta = self._points(options["start"], (3,), "start", "(x, y, theta)", inside=2).tolist()
         else:
             x, y = self._sample_point(START_CLEARANCE)
             theta = float(self.np_random.uniform(-math.pi, math.pi))
         self.robot.position, self.robot.angle = (float(x), float(y)), theta
         start = np.array([x, y])
-        goal = options["goal"] if "goal" in options else self._sample_point(GOAL_CLEARANCE, near=start)
+        goal = self._points(options["goal"], (2,), "goal", "(x, y)") if "goal" in options else \
+            self._sample_point(GOAL_CLEARANCE, near=start)
         self.goal = (float(goal[0]), float(goal[1]))
         self.space.reindex_shapes_for_body(self.robot)
         self._pose = (float(x), float(y), theta)
