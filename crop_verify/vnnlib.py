@@ -229,7 +229,7 @@ class _Reader:
         if _NUMBER.fullmatch(e.text):
             value = float(e.text)
             if not math.isfinite(value):
-                raise VnnlibError(f"line {e.line}: number {e.text} is out of range")
+                raise VnnlibError(f"line {e.line}: number {_show(e)} is out of range")
             return value
         if e.text in self.declared:
             return e.text

@@ -61,14 +61,50 @@ EVAL_FIELDS = {"eval_success_rate": "success_rate", "sampled_success_rate": "sam
 """Where an evaluation metric is in ``evaluation.json`` when not under its own name (``a.b``: key ``b`` of ``a``)."""
 
 
-def evaluation_value(evaluation: Mapping[str, Any] | None, metric: str) -> float | None:
-    """An evaluation metric of one run's ``evaluation.json`` (``EVAL_FIELDS``), None where it is absent."""
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def check_evaluation(doc: Mapping[str, Any], path: Path) -> Mapping[str, Any]:
+    """``doc`` if the fields of an ``evaluation.json`` that the report reads are of their kind, else
+    ``ReportError`` naming the file: ``env`` a string; every metric (``EVAL_FIELDS``), ``episodes`` and the pinned
+    rule numbers; ``sampled`` an object; ``ci95`` intervals pairs of numbers; ``per_episode`` lists."""
+    def require(ok: bool, what: str) -> None:
+        if not ok:
+            raise ReportError(f"{path}: {what}")
+
+    require(isinstance(doc.get("env"), str), "'env' must name the evaluation env")
+    require(isinstance(doc.get("sampled", {}), Mapping), "'sampled' must be an object")
+    for name in (*EVAL_METRICS, *PAPER_EVAL_METRICS, "episodes", "pinned_steps", "pinned_radius"):
+        field_name = EVAL_FIELDS.get(name, name)
+        value = _evaluation_field(doc, name)
+        require(value is None or _number(value), f"'{field_name}' must be a number, got {value!r}"[:200])
+    for summary in (doc, doc.get("sampled", {})):
+        intervals = summary.get("ci95", {})
+        require(isinstance(intervals, Mapping) and all(
+            isinstance(v, list) and len(v) == 2 and all(map(_number, v)) for v in intervals.values()),
+            "'ci95' must map each metric to its interval [low, high]")
+    per = doc.get("per_episode", {})
+    require(isinstance(per, Mapping) and all(isinstance(v, list) for v in per.values())
+            and ("seed" not in per or len(per["seed"]) == len(per.get("success", ()))),
+            "'per_episode' must map each field to a list, one entry per episode")
+    return doc
+
+
+def _evaluation_field(evaluation: Mapping[str, Any] | None, metric: str) -> Any:
+    """The stored value of an evaluation metric (``EVAL_FIELDS``), None where it is absent."""
     node: Any = evaluation
     for key in EVAL_FIELDS.get(metric, metric).split("."):
         if not isinstance(node, Mapping) or key not in node:
             return None
         node = node[key]
-    return float(node)
+    return node
+
+
+def evaluation_value(evaluation: Mapping[str, Any] | None, metric: str) -> float | None:
+    """An evaluation metric of one run's ``evaluation.json`` (``EVAL_FIELDS``), None where it is absent."""
+    value = _evaluation_field(evaluation, metric)
+    return None if value is None else float(value)
 
 
 @dataclass(frozen=True)
@@ -144,8 +180,9 @@ def load_runs(runs_dir: str | Path) -> list[RunRecord]:
         if done:
             _check_rows(path, metrics)
         verification = load_results(path / VERIFICATION_FILE) if (path / VERIFICATION_FILE).exists() else None
-        evaluation = (read_document(path / EVALUATION_FILE, EVALUATION_FORMAT, DOCUMENT_VERSION, ReportError,
-                                    legacy=True) if (path / EVALUATION_FILE).exists() else None)
+        evaluation = (check_evaluation(read_document(path / EVALUATION_FILE, EVALUATION_FORMAT, DOCUMENT_VERSION,
+                                                     ReportError, legacy=True), path / EVALUATION_FILE)
+                      if (path / EVALUATION_FILE).exists() else None)
         timing = read_timing(path / TIMING_FILE, ReportError) if (path / TIMING_FILE).exists() else {}
         also = {f.stem.removeprefix("verification_"): load_results(f)
                 for f in sorted(path.glob(verification_file("*")))}
