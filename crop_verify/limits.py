@@ -26,6 +26,14 @@ MAX_SECONDS = 10**7
 MAX_EPISODES = 10**6
 """Evaluation episodes of one call."""
 
+MAX_ENVS = 1024
+"""Environments one trainer steps at once (each its own physics space)."""
+MAX_ROLLOUT = 2**20
+"""Steps of one rollout (``num_envs * num_steps``): the trainer holds every observation of it."""
+MAX_UNITS = 4096
+"""Units of one hidden layer (as many as the verifier takes inputs), and at most ``MAX_LAYERS`` layers."""
+MAX_LAYERS = 64
+
 MAX_SPEC_NUMBERS = 10**7
 """Numbers one specification may expand to, checked before they are built: the coefficients of a property's unsafe
 region (clauses x constraints x outputs: forbidden actions over many outputs expand multiplicatively), and the

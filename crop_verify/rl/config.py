@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from crop_verify.errors import ConfigError
+from crop_verify.limits import MAX_ENVS, MAX_LAYERS, MAX_ROLLOUT, MAX_SAMPLES, MAX_UNITS
 from crop_verify.registry import (
     COST_LIMITS,
     CROP_BETA,
@@ -88,6 +89,10 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+        for name, value, limit in (("num_envs", self.num_envs, MAX_ENVS), ("samples", self.samples, MAX_SAMPLES),
+                                   ("num_envs * num_steps", self.batch_size, MAX_ROLLOUT)):
+            if value > limit:
+                raise ConfigError(f"{name} must be at most {limit:,}, got {value:,}")
         if self.batch_size % self.num_minibatches:
             raise ConfigError(f"num_minibatches ({self.num_minibatches}) must divide num_envs * num_steps "
                               f"({self.batch_size})")
@@ -103,8 +108,10 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be a non-negative number, got {getattr(self, name)}")
         if self.cost_limit is not None and not _finite(self.cost_limit):
             raise ConfigError(f"cost_limit must be a number, got {self.cost_limit}")
-        if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
-            raise ConfigError(f"hidden must be a list of positive layer sizes, got {list(self.hidden)}")
+        if not 0 < len(self.hidden) <= MAX_LAYERS or any(not isinstance(h, int) or not 0 < h <= MAX_UNITS
+                                                         for h in self.hidden):
+            raise ConfigError(f"hidden must be a list of at most {MAX_LAYERS} layer sizes in [1, {MAX_UNITS}], got "
+                              f"{list(self.hidden)}"[:300])
         if len(self.crop_psi) != 2 or not self.crop_psi[0] <= self.crop_psi[1]:
             raise ConfigError(f"crop_psi must be an interval lo,hi with lo <= hi, got {list(self.crop_psi)}")
         if self.crop_match not in CROP_MATCHES:
