@@ -1080,6 +1080,12 @@ def probe(case: Case, fixtures: Fixtures, folder: Path) -> Verdict:
     return judge(case, folder, run_command(args, folder), before, rows)
 
 
+def _configure(source: Path, time_cap: float) -> None:
+    """The checkout the commands run and their time cap, for the whole probe."""
+    global SOURCE, TIME_CAP
+    SOURCE, TIME_CAP = source.resolve(), time_cap
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--group", action="append", help="only this class (repeatable)")
@@ -1090,8 +1096,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--time-cap", type=float, default=TIME_CAP, help="seconds per command")
     parser.add_argument("--source", type=Path, default=REPO, help="the checkout whose crop_verify the commands run")
     args = parser.parse_args(argv)
-    global SOURCE, TIME_CAP
-    SOURCE, TIME_CAP = args.source.resolve(), args.time_cap
+    _configure(args.source, args.time_cap)
     cases = [c for c in CASES if not args.group or c.group in args.group]
     if args.list:
         for c in cases:
