@@ -180,8 +180,7 @@ class ExperimentConfig:
     evaluation: EvaluationOptions = field(default_factory=EvaluationOptions)
 
     def __post_init__(self) -> None:
-        _require(isinstance(self.name, str) and self.name not in ("", ".", "..") and not any(c in self.name for c in
-                                                                                          "/\\")
+        _require(isinstance(self.name, str) and self.name not in ("", ".", "..") and not set(self.name) & set("/\\")
                  and UNSAFE_CHARS.search(self.name) is None,
                  f"'name' must be a folder name (not '.' or '..', no '/', '\\' or control characters), got "
                  f"{self.name!r}"[:300])
