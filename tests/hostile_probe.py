@@ -185,7 +185,7 @@ class Case:
     exit: int = 2
     check: Check | None = None  # more to check after the command; a message when something is wrong
     cheap: bool = True  # no pipe, device, huge file or slow fixture: safe to run in the test process itself
-    error: str = ""  # a part the error line must contain (the file or option, the limit)
+    error: str = ""  # a part the error line must contain (the file or option, the limit); " | " between choices
 
 
 CASES: list[Case] = []
@@ -231,14 +231,18 @@ def zero(path: Path) -> Path:
 
 
 def huge(path: Path, size: int = 5 * 2**30) -> Path:
-    """A sparse regular file of ``size`` bytes (nothing on disk)."""
+    """A sparse regular file of ``size`` bytes (nothing on disk); but a model, it starts as text (4 KiB of spaces),
+    so that what the command checks of a file's kind passes it on to the size limit."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("wb") as f:
+        if path.suffix not in (".onnx", ".pt"):
+            f.write(b" " * 4096)
         f.truncate(size)
     return path
 
 
 BAD_UTF8 = b"\xff\xfe\x00garbage \xc3\x28"
+NOT_TEXT = "not UTF-8 | a binary file, not a property file"  # the CLI's own check of what a file is comes first
 
 
 def verify_args(fx: Fixtures, d: Path, props: Path | str | None = None, model: Path | None = None,
@@ -338,18 +342,18 @@ case("a lone surrogate in a name, verified then printed", "injection", error="un
 
 # utf8 (item 2): every reader of text refuses bytes that are not UTF-8 with one line naming the file
 
-case("non-UTF-8 property JSON to verify", "utf8", error="not UTF-8")(
+case("non-UTF-8 property JSON to verify", "utf8", error=NOT_TEXT)(
     lambda fx, d: verify_args(fx, d, write(d / "p.json", BAD_UTF8)))
-case("non-UTF-8 property JSON to properties show", "utf8", error="not UTF-8")(
+case("non-UTF-8 property JSON to properties show", "utf8", error=NOT_TEXT)(
     lambda fx, d: ["properties", "show", str(write(d / "p.json", BAD_UTF8))])
-case("non-UTF-8 property JSON to properties export", "utf8", error="not UTF-8")(
+case("non-UTF-8 property JSON to properties export", "utf8", error=NOT_TEXT)(
     lambda fx, d: ["properties", "export", str(write(d / "p.json", BAD_UTF8)), "--format", "csv", "--out",
                    str(d / "o")])
 case("non-UTF-8 properties.json of a run dir", "utf8", error="not UTF-8")(
     lambda fx, d: ["properties", "show", str(write(d / "run" / "properties.json", BAD_UTF8).parent)])
-case("non-UTF-8 .vnnlib to verify", "utf8", error="not UTF-8")(
+case("non-UTF-8 .vnnlib to verify", "utf8", error=NOT_TEXT)(
     lambda fx, d: verify_args(fx, d, write(d / "s.vnnlib", SPEC.encode() + BAD_UTF8)))
-case("non-UTF-8 .vnnlib to vnncomp run", "utf8", error="not UTF-8")(
+case("non-UTF-8 .vnnlib to vnncomp run", "utf8", error=NOT_TEXT)(
     lambda fx, d: ["vnncomp", "run", str(shutil.copy(fx.model, d)), str(write(d / "s.vnnlib", BAD_UTF8)),
                    "--timeout", "5"])
 case("non-UTF-8 TOML config", "utf8", error="not UTF-8")(
@@ -691,7 +695,7 @@ VNNLIB_BAD = {
     "a symbol 10k characters long": (SPEC + "(assert (>= Y_0 " + "a" * 10_000 + "))\n", "unknown symbol"),
     "2^17 clauses": (SPEC + "".join(f"(assert (or (>= Y_0 {k}) (>= Y_1 {k})))\n" for k in range(17)),
                      "more than 100000 clauses"),
-    "NUL bytes": (SPEC + "\x00\x00\n", "expected a command"),
+    "NUL bytes": (SPEC + "\x00\x00\n", "expected a command | a binary file"),
     "a lone '-' term": (SPEC + "(assert (>= Y_0 (- Y_1)))\n", "unsupported term"),
     "(assert) with two formulas": (SPEC + "(assert (>= Y_0 1) (>= Y_1 1))\n", "takes one formula"),
     "no inputs at all": ("(declare-const Y_0 Real)\n(assert (>= Y_0 0))\n", "no X_<i> variable"),
@@ -883,7 +887,7 @@ PROPS_BAD = {
     "a top-level list": ("[]", "must be a JSON object"),
     "an empty file": ("", "malformed JSON"),
     "a UTF-8 BOM": ("\ufeff" + json.dumps(PROPS), "malformed JSON"),
-    "UTF-16": (json.dumps(PROPS).encode("utf-16"), "not UTF-8"),
+    "UTF-16": (json.dumps(PROPS).encode("utf-16"), NOT_TEXT),
     "NaN bounds": (json.dumps(PROPS).replace("1.0]", "NaN]", 1), "not finite"),
     "Infinity input_size": (json.dumps(PROPS).replace('"input_size": 2', '"input_size": Infinity'),
                             "positive integer"),
@@ -1046,7 +1050,7 @@ def judge(case: Case, folder: Path, result: Result, before: dict, rows: dict[Pat
         lines = result.stderr.splitlines()
         if len(lines) != 1 or not lines[0].startswith("crop-verify: error: "):
             v.problems.append(f"{len(lines)} lines on stderr")
-        elif case.error and case.error not in lines[0]:
+        elif case.error and not any(part in lines[0] for part in case.error.split(" | ")):
             v.problems.append(f"the error line lacks {case.error!r}")
         changed = sorted(str(p.relative_to(folder)) for p, state in before.items() if snapshot_one(p) != state)
         if changed:
