@@ -10,6 +10,7 @@ from dataclasses import MISSING, Field, dataclass, field, fields
 from typing import Any
 
 from crop_verify.errors import InputError
+from crop_verify.limits import MAX_SECONDS
 from crop_verify.registry import (
     BOUNDS,
     BRANCHINGS,
@@ -60,9 +61,9 @@ class VerifyOptions:
         if not _real(self.tolerance_pct) or not 0 <= self.tolerance_pct <= 100:
             raise InputError(f"verify options: 'tolerance_pct' must be in [0, 100] percentage points, "
                              f"got {self.tolerance_pct!r}")
-        if not _real(self.time_limit) or not math.isfinite(self.time_limit) or self.time_limit <= 0:
-            raise InputError(f"verify options: 'time_limit' must be a positive, finite number of seconds, "
-                             f"got {self.time_limit!r}")
+        if not _real(self.time_limit) or not math.isfinite(self.time_limit) or not 0 < self.time_limit <= MAX_SECONDS:
+            raise InputError(f"verify options: 'time_limit' must be a positive, finite number of seconds (at most "
+                             f"{MAX_SECONDS:g}), got {self.time_limit!r}")
         for key, low in (("batch_size", 2), ("max_boxes", 1)):
             value = getattr(self, key)
             if isinstance(value, bool) or not isinstance(value, int) or value < low:

@@ -245,6 +245,12 @@ BAD_UTF8 = b"\xff\xfe\x00garbage \xc3\x28"
 NOT_TEXT = "not UTF-8 | a binary file, not a property file"  # the CLI's own check of what a file is comes first
 
 
+def option_error(option: str) -> str:
+    """What a refused verify option's line names: the option, or the ``VerifyOptions`` field it is generated from."""
+    field_name = {"--tolerance": "tolerance_pct"}.get(option, option[2:].replace("-", "_"))
+    return f"{option} | '{field_name}'"
+
+
 def verify_args(fx: Fixtures, d: Path, props: Path | str | None = None, model: Path | None = None,
                 *extra: str) -> list[str]:
     model = model or shutil.copy(fx.model, d / "model.onnx")
@@ -484,7 +490,7 @@ case("seeds = 10000000000 in a TOML", "bounded", error="at most 10,000")(
                    "--out", str(d / "runs")])
 for _option, _value in (("--check-points", str(10**12)), ("--samples", str(10**13)), ("--time-limit", "1e300"),
                         ("--total-time", "1e12")):
-    case(f"{_option} {_value}", "bounded", error=_option)(
+    case(f"{_option} {_value}", "bounded", error=option_error(_option))(
         lambda fx, d, o=_option, v=_value: verify_args(fx, d, None, None, o, v))
 case("evaluate --episodes 10^12", "bounded", error="--episodes")(
     lambda fx, d: ["evaluate", str(shutil.copy(fx.model, d)), "--env", ENV_V1, "--episodes", str(10**12)])
@@ -548,7 +554,7 @@ case("an oversized metrics.csv field to train --resume", "small", cheap=False, e
                                 + "\n").parent))
 for _option, _value in (("--seed", "-5"), ("--seed", str(2**70)), ("--time-limit", "inf"), ("--time-limit", "nan"),
                         ("--total-time", "inf"), ("--tolerance", "nan"), ("--tolerance", "inf")):
-    case(f"verify {_option} {_value}", "small", error=_option)(
+    case(f"verify {_option} {_value}", "small", error=option_error(_option))(
         lambda fx, d, o=_option, v=_value: verify_args(fx, d, None, None, o, v))
 for _value in ("inf", "nan", "-1", "1e400"):
     case(f"vnncomp run --timeout {_value}", "small", error="--timeout")(
@@ -718,7 +724,8 @@ _OPTIONS = [("--batch-size", "1"), ("--batch-size", "x"), ("--max-boxes", "0"), 
             ("--branching", "magic"), ("--format", "pdf"), ("--tolerance", "-1"), ("--tolerance", "101"),
             ("--seed", "1.5"), ("--unknown", "1")]
 for _option, _value in _OPTIONS:
-    case(f"verify {_option} {_value}", "options", error=_option if _option != "--unknown" else "No such option")(
+    case(f"verify {_option} {_value}", "options",
+         error=option_error(_option) if _option != "--unknown" else "No such option")(
         lambda fx, d, o=_option, v=_value: verify_args(fx, d, None, None, o, v))
 for _args, _part in (
         (["report", "{d}/missing", "--out", "{d}/r"], "does not exist"),
