@@ -3,7 +3,6 @@ that tables, checks and claims share (a metric at convergence, an evaluation met
 
 from __future__ import annotations
 
-import csv
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -14,17 +13,19 @@ import numpy as np
 
 from crop_verify.errors import InputError
 from crop_verify.experiment import read_timing
-from crop_verify.io import read_document
+from crop_verify.io import read_csv, read_document
 from crop_verify.registry import (
+    CONFIG_FILE,
     DOCUMENT_VERSION,
-    DONE_FILE,
     ENVS,
     EVALUATION_FILE,
     EVALUATION_FORMAT,
     METHODS,
     METRICS_FILE,
     TIMING_FILE,
+    TRAIN_CONFIG_FORMAT,
     VERIFICATION_FILE,
+    is_finished,
     verification_file,
 )
 from crop_verify.results import load_results
@@ -60,14 +61,50 @@ EVAL_FIELDS = {"eval_success_rate": "success_rate", "sampled_success_rate": "sam
 """Where an evaluation metric is in ``evaluation.json`` when not under its own name (``a.b``: key ``b`` of ``a``)."""
 
 
-def evaluation_value(evaluation: Mapping[str, Any] | None, metric: str) -> float | None:
-    """An evaluation metric of one run's ``evaluation.json`` (``EVAL_FIELDS``), None where it is absent."""
+def _number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def check_evaluation(doc: Mapping[str, Any], path: Path) -> Mapping[str, Any]:
+    """``doc`` if the fields of an ``evaluation.json`` that the report reads are of their kind, else
+    ``ReportError`` naming the file: ``env`` a string; every metric (``EVAL_FIELDS``), ``episodes`` and the pinned
+    rule numbers; ``sampled`` an object; ``ci95`` intervals pairs of numbers; ``per_episode`` lists."""
+    def require(ok: bool, what: str) -> None:
+        if not ok:
+            raise ReportError(f"{path}: {what}")
+
+    require(isinstance(doc.get("env"), str), "'env' must name the evaluation env")
+    require(isinstance(doc.get("sampled", {}), Mapping), "'sampled' must be an object")
+    for name in (*EVAL_METRICS, *PAPER_EVAL_METRICS, "episodes", "pinned_steps", "pinned_radius"):
+        field_name = EVAL_FIELDS.get(name, name)
+        value = _evaluation_field(doc, name)
+        require(value is None or _number(value), f"'{field_name}' must be a number, got {value!r}"[:200])
+    for summary in (doc, doc.get("sampled", {})):
+        intervals = summary.get("ci95", {})
+        require(isinstance(intervals, Mapping) and all(
+            isinstance(v, list) and len(v) == 2 and all(map(_number, v)) for v in intervals.values()),
+            "'ci95' must map each metric to its interval [low, high]")
+    per = doc.get("per_episode", {})
+    require(isinstance(per, Mapping) and all(isinstance(v, list) for v in per.values())
+            and ("seed" not in per or len(per["seed"]) == len(per.get("success", ()))),
+            "'per_episode' must map each field to a list, one entry per episode")
+    return doc
+
+
+def _evaluation_field(evaluation: Mapping[str, Any] | None, metric: str) -> Any:
+    """The stored value of an evaluation metric (``EVAL_FIELDS``), None where it is absent."""
     node: Any = evaluation
     for key in EVAL_FIELDS.get(metric, metric).split("."):
         if not isinstance(node, Mapping) or key not in node:
             return None
         node = node[key]
-    return float(node)
+    return node
+
+
+def evaluation_value(evaluation: Mapping[str, Any] | None, metric: str) -> float | None:
+    """An evaluation metric of one run's ``evaluation.json`` (``EVAL_FIELDS``), None where it is absent."""
+    value = _evaluation_field(evaluation, metric)
+    return None if value is None else float(value)
 
 
 @dataclass(frozen=True)
@@ -97,8 +134,9 @@ def short_env(env: str) -> str:
 
 
 def read_metrics(path: Path) -> dict[str, np.ndarray]:
-    with path.open(newline="", encoding="utf-8") as f:
-        rows = list(csv.DictReader(f))
+    """A metrics.csv as column -> values (NaN where a cell is empty or not a number); an unreadable or malformed
+    file raises ``ReportError`` naming it."""
+    header, rows = read_csv(path, ReportError)
     if not rows:
         return {}
 
@@ -108,7 +146,24 @@ def read_metrics(path: Path) -> dict[str, np.ndarray]:
         except ValueError:
             return math.nan
 
-    return {key: np.array([number(r.get(key)) for r in rows]) for key in rows[0]}
+    return {key: np.array([number(r.get(key)) for r in rows]) for key in header}
+
+
+def _check_rows(run: Path, metrics: Mapping[str, np.ndarray]) -> None:
+    """Refuse a finished run whose metrics.csv does not hold one row per update its config.json trained (cut short
+    or edited): every number at convergence would silently come from other updates."""
+    config = run / CONFIG_FILE
+    if not config.is_file():
+        return
+    options = read_document(config, TRAIN_CONFIG_FORMAT, DOCUMENT_VERSION, ReportError, legacy=True)
+    try:
+        updates = -(-int(options["steps"]) // (int(options["num_envs"]) * int(options["num_steps"])))
+    except (KeyError, TypeError, ValueError, ZeroDivisionError):
+        return  # a config without the rollout sizes (written by hand or by another tool): nothing to compare
+    rows = len(next(iter(metrics.values()), ()))
+    if rows != updates:
+        raise ReportError(f"{run / METRICS_FILE}: holds {rows} rows, but the finished run trained {updates} updates "
+                          f"({CONFIG_FILE}); restore it, or train the run again")
 
 
 def load_runs(runs_dir: str | Path) -> list[RunRecord]:
@@ -120,15 +175,18 @@ def load_runs(runs_dir: str | Path) -> list[RunRecord]:
         if not path.is_dir() or not path.name[4:].isdigit():
             continue
         env, method, seed = env_id(path.parent.parent.name), path.parent.name, int(path.name[4:])
-        metrics = read_metrics(path / METRICS_FILE) if (path / METRICS_FILE).is_file() else {}
-        verification = load_results(path / VERIFICATION_FILE) if (path / VERIFICATION_FILE).is_file() else None
-        evaluation = (read_document(path / EVALUATION_FILE, EVALUATION_FORMAT, DOCUMENT_VERSION, ReportError,
-                                    legacy=True) if (path / EVALUATION_FILE).is_file() else None)
-        timing = read_timing(path / TIMING_FILE, ReportError) if (path / TIMING_FILE).is_file() else {}
+        metrics = read_metrics(path / METRICS_FILE) if (path / METRICS_FILE).exists() else {}
+        done = is_finished(path)
+        if done:
+            _check_rows(path, metrics)
+        verification = load_results(path / VERIFICATION_FILE) if (path / VERIFICATION_FILE).exists() else None
+        evaluation = (check_evaluation(read_document(path / EVALUATION_FILE, EVALUATION_FORMAT, DOCUMENT_VERSION,
+                                                     ReportError, legacy=True), path / EVALUATION_FILE)
+                      if (path / EVALUATION_FILE).exists() else None)
+        timing = read_timing(path / TIMING_FILE, ReportError) if (path / TIMING_FILE).exists() else {}
         also = {f.stem.removeprefix("verification_"): load_results(f)
                 for f in sorted(path.glob(verification_file("*")))}
-        runs.append(RunRecord(method, env, seed, path, (path / DONE_FILE).exists(), metrics, verification, evaluation,
-                              timing, also))
+        runs.append(RunRecord(method, env, seed, path, done, metrics, verification, evaluation, timing, also))
     methods, envs = {m: i for i, m in enumerate(METHODS)}, {e: i for i, e in enumerate(ENVS)}
     return sorted(runs, key=lambda r: (methods.get(r.method, len(methods)), r.method, envs.get(r.env, len(envs)),
                                        r.env, r.seed))
