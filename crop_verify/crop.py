@@ -150,11 +150,12 @@ class CropArchive:
     def __len__(self) -> int:
         return len(self.action)
 
-    def extend(self, buffer: CropBuffer) -> None:
-        self.lower.extend(buffer.lower)
-        self.upper.extend(buffer.upper)
-        self.action.extend(buffer.action)
-        self.provenance.extend(buffer.provenance)
+    def extend(self, part: CropBuffer | CropArchive) -> None:
+        """Append the properties of a buffer or of another archive."""
+        self.lower.extend(part.lower)
+        self.upper.extend(part.upper)
+        self.action.extend(part.action)
+        self.provenance.extend(part.provenance)
 
     def to_property_set(self, input_size: int, num_actions: int, input_names: tuple[str, ...] | None = None,
                         action_names: tuple[str, ...] | None = None) -> PropertySet:
@@ -181,16 +182,48 @@ class CropArchive:
 
 @dataclass
 class CropCollector:
-    """CROP over a vector of environments: one buffer per environment and the shared archive."""
+    """CROP over a vector of environments: one buffer per environment and the shared archive.
+
+    The trainer-agnostic core of Alg. 1: ``step`` takes one step of every environment (the states ``s_{t-1}`` the
+    actions were taken in, the actions, the step's costs) and ``end_episode`` an episode's end. The collector numbers
+    episodes (run-wide, in the order they start), their steps (1-based) and env steps, which go into every property's
+    provenance; ``observe`` adds one unsafe step with a provenance of the caller's.
+    """
 
     rule: CropRule
     num_envs: int
     archive: CropArchive = field(default_factory=CropArchive)
     buffers: list[CropBuffer] = field(init=False)
+    episode: np.ndarray = field(init=False)
+    length: np.ndarray = field(init=False)
+    started: int = field(init=False)
+    env_steps: int = field(default=0, init=False)
 
     def __post_init__(self) -> None:
         clock = itertools.count()
         self.buffers = [CropBuffer(self.rule, clock) for _ in range(self.num_envs)]
+        self._restart(0)
+
+    def _restart(self, started: int) -> None:
+        """New episodes in every environment, numbered from ``started``."""
+        self.episode = np.arange(started, started + self.num_envs)
+        self.length = np.zeros(self.num_envs, dtype=np.int64)
+        self.started = started + self.num_envs
+
+    def step(self, states: np.ndarray, actions: np.ndarray, costs: np.ndarray,
+             stepped: np.ndarray | None = None) -> np.ndarray:
+        """One step of every environment (of those where ``stepped``, bool (N,), is True): from ``states`` (N, n)
+        with ``actions`` (N,), whose steps cost ``costs`` (N,). A property is made from every step with cost > 0;
+        return those environments' indices, ascending."""
+        stepped = np.ones(self.num_envs, dtype=bool) if stepped is None else np.asarray(stepped, dtype=bool)
+        self.length += stepped
+        rank = np.cumsum(stepped)
+        unsafe = np.flatnonzero(stepped & (np.asarray(costs) > 0))
+        for i in unsafe:
+            self.observe(int(i), states[i], int(actions[i]), {"episode": int(self.episode[i]),
+                         "step": int(self.length[i]), "env_steps": self.env_steps + int(rank[i])})
+        self.env_steps += int(stepped.sum())
+        return unsafe
 
     def observe(self, env: int, state: np.ndarray, action: int, provenance: dict[str, Any]) -> int:
         """An unsafe step of environment ``env`` reached from ``(state, action)``; return the property's index."""
@@ -200,6 +233,8 @@ class CropCollector:
         """Archive environment ``env``'s buffer and empty it for the next episode."""
         self.archive.extend(self.buffers[env])
         self.buffers[env].reset()
+        self.episode[env], self.length[env] = self.started, 0
+        self.started += 1
 
     def end_all(self) -> None:
         for env in range(self.num_envs):
@@ -208,17 +243,25 @@ class CropCollector:
     def live_size(self) -> int:
         return sum(len(b) for b in self.buffers)
 
+    def collected(self) -> CropArchive:
+        """Every property so far: the archive, then the live buffers' (episodes in progress), as a new archive."""
+        out = CropArchive()
+        for part in (self.archive, *self.buffers):
+            out.extend(part)
+        return out
+
     def state_dict(self) -> dict[str, Any]:
-        """Archive and live buffers (a resumed run archives the live buffers: its episodes restart)."""
+        """Archive, live buffers and counters (a resumed run archives the live buffers: its episodes restart)."""
         live = CropArchive()
         for b in self.buffers:
             live.extend(b)
-        return {"archive": self.archive.state_dict(), "live": live.state_dict()}
+        return {"archive": self.archive.state_dict(), "live": live.state_dict(), "started": self.started,
+                "env_steps": self.env_steps}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.archive = CropArchive.from_state_dict(state["archive"])
-        live = CropArchive.from_state_dict(state["live"])
-        for key in ("lower", "upper", "action", "provenance"):
-            getattr(self.archive, key).extend(getattr(live, key))
+        self.archive.extend(CropArchive.from_state_dict(state["live"]))
         for b in self.buffers:
             b.reset()
+        self._restart(int(state["started"]))
+        self.env_steps = int(state["env_steps"])

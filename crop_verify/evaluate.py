@@ -46,8 +46,8 @@ from crop_verify.estimate import property_tensors, to_estimates, violation_count
 from crop_verify.progress import Progress
 from crop_verify.properties import PropertySet, load_properties
 from crop_verify.registry import DOCUMENT_VERSION, EVALUATION_FORMAT
-from crop_verify.rl.penalties import CropViolation
 from crop_verify.stats import mean_ci
+from crop_verify.violation import RolloutViolation, ViolationCounter
 
 EPISODES = 50
 """Default evaluation episodes per policy (issue 9: at least 50, so that one hard episode moves a rate by 2 %)."""
@@ -108,15 +108,6 @@ class OnnxPolicy:
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         return torch.from_numpy(self.logits(x.detach().cpu().numpy()))
-
-
-class _SampledCropViolation(CropViolation):
-    """CROP's violation with every box sampled through the ONNX policy (no linear bounds: the network may not be
-    ReLU)."""
-
-    def _counts(self, policy: OnnxPolicy, lower: np.ndarray, upper: np.ndarray, forbidden: np.ndarray) -> np.ndarray:
-        lo, hi = torch.as_tensor(lower, dtype=torch.float32), torch.as_tensor(upper, dtype=torch.float32)
-        return violation_counts(policy, lo, hi, torch.as_tensor(forbidden), self.samples, self.generator).numpy()
 
 
 def contact_runs(costs: Sequence[float]) -> tuple[int, int]:
@@ -229,18 +220,18 @@ def crop_violations(policy: OnnxPolicy, episodes: Sequence[Episode], low: np.nda
     """CROP's violation of every unsafe step of every episode (module docstring), one batched pass for all: per
     episode the share ``(L,)`` of its buffer's boxes (at that step) where the argmax is forbidden, 0 where safe."""
     collector = CropCollector(CropRule(tuple(low.tolist()), tuple(high.tolist())), num_envs=len(episodes))
-    violation = _SampledCropViolation(coef=1.0, samples=samples, seed=seed, num_actions=num_actions)
-    length = max((len(e.costs) for e in episodes), default=0)
+    violation = RolloutViolation(num_actions, ViolationCounter(samples, seed))  # sampled: onnxruntime, any network
+    unsafe = []
     for i, e in enumerate(episodes):
         for t in np.flatnonzero(e.costs > 0):
             collector.observe(i, e.states[t], int(e.actions[t]), {"episode": i, "step": int(t) + 1})
-            violation.record(int(t), i, e.states[t], collector.buffers[i])
+            violation.record(collector.buffers[i])
+            unsafe.append((i, t))
         collector.end_episode(i)
-    costs = np.zeros((length, len(episodes)))
-    for i, e in enumerate(episodes):
-        costs[:len(e.costs), i] = e.costs
-    shares, _ = violation.penalties(policy, costs)
-    return [shares[:len(e.costs), i] for i, e in enumerate(episodes)]
+    shares = [np.zeros(len(e.costs)) for e in episodes]
+    for (i, t), share in zip(unsafe, violation.compute(policy.logits)[0]):
+        shares[i][t] = share
+    return shares
 
 
 def summarise(episodes: Sequence[Episode], violations: Sequence[np.ndarray], decision: str) -> dict[str, Any]:

@@ -5,17 +5,8 @@ import pytest
 import torch
 
 from crop_verify.crop import CropBuffer, CropRule
-from crop_verify.estimate import violation_counts
 from crop_verify.properties import Property, PropertySet
-from crop_verify.rl.penalties import (
-    BufferedMLP,
-    CostPenalty,
-    CropViolation,
-    HardcodedViolation,
-    Lagrange,
-    Penalty,
-    bound_decisions,
-)
+from crop_verify.rl.penalties import CostPenalty, CropViolation, HardcodedViolation, Lagrange, Penalty
 from crop_verify.rl.ppo import mlp
 
 N, A = 23, 6
@@ -105,22 +96,7 @@ def test_crop_violation_snapshots_a_property_before_and_after_a_merge():
     out, _ = pen.penalties(half_policy(), np.ones((2, 1)))
     assert out[0, 0] == 0.0
     assert out[1, 0] == pytest.approx(0.4 / 0.61, abs=0.04)
-    assert (pen.bounded, pen.sampled) == (2, 1)  # the first box is decided by the bounds, only the merged one sampled
-
-
-@pytest.mark.slow
-def test_bound_decisions_agree_with_sampling():
-    torch.manual_seed(0)
-    net = mlp((N, 32, 32, A), 1.0)
-    lower = torch.rand(300, N)
-    upper = lower + 0.05 * torch.rand(300, 1) * torch.rand(300, N)
-    forbidden = torch.zeros(300, A, dtype=torch.bool)
-    forbidden[torch.arange(300), torch.randint(0, A, (300,))] = True
-    forbidden[:100, 5] = True
-    safe, violated = bound_decisions(net, lower, upper, forbidden)
-    counts = violation_counts(net, lower, upper, forbidden, 500)
-    assert (safe | violated).any() and not (safe & violated).any()
-    assert (counts[safe] == 0).all() and (counts[violated] == 500).all()
+    assert (pen.counter.bounded, pen.counter.sampled) == (2, 1)  # the first box bounded, the merged one sampled
 
 
 @pytest.mark.slow
@@ -153,22 +129,3 @@ def test_lagrange_actor_advantage():
     lag = Lagrange(init=1.0, lr=0.1, limit=0.0)
     adv = lag.actor_advantage(torch.tensor([2.0, 0.0]), torch.tensor([1.0, -2.0]))
     assert adv.tolist() == [0.5, 1.0]
-
-
-def test_buffered_mlp_gives_the_layers_values_and_the_same_counts():
-    torch.manual_seed(0)
-    actor = mlp((23, 16, 16, 6), 1.0)
-    fast = BufferedMLP(actor)
-    lower = torch.rand(5, 23) * 0.5
-    upper = lower + 0.3
-    forbidden = torch.zeros(5, 6, dtype=torch.bool)
-    forbidden[:, 2] = True
-    with torch.no_grad():
-        for rows in (300, 300, 7):  # a reused buffer, then a new size
-            x = torch.rand(rows, 23)
-            assert torch.equal(fast(x).clone(), actor(x))
-    counts = [violation_counts(policy, lower, upper, forbidden, 500, torch.Generator().manual_seed(1), chunk_points=500)
-              for policy in (actor, BufferedMLP(actor))]
-    assert torch.equal(*counts)
-    with pytest.raises(TypeError, match="Linear and ReLU"):
-        BufferedMLP(torch.nn.Sequential(torch.nn.ReLU(), torch.nn.Linear(2, 2)))

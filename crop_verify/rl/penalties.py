@@ -1,9 +1,9 @@
 """What each method adds to PPO: a per-step penalty shaped into the reward, or the Lagrangian constraint.
 
 The policy is fixed during a rollout, so the violation penalties of a whole rollout come from one batched pass at its
-end (``crop_verify.estimate.violation_counts``: shared unit points scaled into every box). A box on which the
-verifier's sound bounds (``bounds.decide_boxes``) already decide the policy's action (every point violates, or none
-does) is counted exactly (``m`` or 0) and is not sampled; most unmerged CROP boxes are small enough for that.
+end (``crop_verify.violation``: shared unit points scaled into every box). A box on which the verifier's sound
+bounds (``bounds.decide_boxes``) already decide the policy's action (every point violates, or none does) is counted
+exactly (``m`` or 0) and is not sampled; most unmerged CROP boxes are small enough for that.
 A step's violation is the share of violating points over the properties it uses (a fraction in [0, 1]); its penalty
 is ``violation_coef * violation``. ``ppo_cost``'s penalty is ``cost_coef * cost``.
 """
@@ -18,54 +18,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from crop_verify.bounds import decide_boxes
 from crop_verify.crop import CropBuffer
 from crop_verify.errors import ConfigError
-from crop_verify.estimate import violation_counts
-from crop_verify.network import Network
 from crop_verify.properties import PropertySet, load_properties
 from crop_verify.registry import CONSTRAINED_METHOD
 from crop_verify.rl.config import TrainConfig
-
-CHUNK_POINTS = 1 << 14
-"""Points per forward pass: small batches keep the hidden activations in cache (about 3x faster than 1M points)."""
-
-
-def bound_decisions(layers: torch.nn.Sequential, lower: torch.Tensor, upper: torch.Tensor,
-                    forbidden: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Boxes (R, n) on which the argmax never (``safe``) or always (``violated``) is a forbidden action (R, A):
-    the verifier's sound bounds (``bounds.decide_boxes``) on the policy's current weights."""
-    safe, violated = decide_boxes(Network.from_torch(layers), lower.double().numpy(), upper.double().numpy(),
-                                  forbidden.numpy())
-    return torch.from_numpy(safe), torch.from_numpy(violated)
-
-
-class BufferedMLP:
-    """``layers(x)`` for a Linear/ReLU stack without autograd, into output buffers reused from call to call.
-
-    The sampled violations run the policy on batches of the same size (``samples`` points) hundreds of times per
-    rollout; a fresh tensor per layer and call (2.5 MB for 10,000 x 64) costs page faults, and with the ReLUs in
-    place this halves the time of the pass. The same values as ``layers(x)``; the result is overwritten by the next
-    call, so use it before calling again (as ``violation_counts`` does).
-    """
-
-    def __init__(self, layers: torch.nn.Sequential) -> None:
-        if not isinstance(layers[0], torch.nn.Linear) or not all(
-                isinstance(layer, (torch.nn.Linear, torch.nn.ReLU)) for layer in layers):
-            raise TypeError("BufferedMLP takes Linear and ReLU layers, a Linear first (it runs the ReLUs in place)")
-        self.layers = layers
-        self.buffers: dict[tuple[int, int], torch.Tensor] = {}
-
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        for i, layer in enumerate(self.layers):
-            if isinstance(layer, torch.nn.ReLU):
-                x = x.relu_()
-                continue
-            out = self.buffers.get((i, len(x)))
-            if out is None:
-                out = self.buffers[i, len(x)] = x.new_empty(len(x), layer.out_features)
-            x = torch.addmm(layer.bias, x, layer.weight.t(), out=out)
-        return x
+from crop_verify.violation import RolloutViolation, ViolationCounter
 
 
 class Penalty:
@@ -123,73 +81,38 @@ class PenaltySum(Penalty):
 
 @dataclass
 class ViolationPenalty(Penalty):
-    """Sampled violation at unsafe steps. Subclasses say which boxes (rows) each recorded step uses.
-
-    ``bounded`` and ``sampled`` count the boxes since construction: all of them go through the bounds, the
-    undecided ones are sampled (``samples`` points each), which is where the method's time goes.
-    """
+    """Sampled violation at unsafe steps (``violation.ViolationCounter``, whose ``bounded`` and ``sampled`` count the
+    boxes). Subclasses say which boxes each recorded step uses."""
 
     coef: float
     samples: int
     seed: int
     steps: list[tuple[int, int]] = field(default_factory=list, init=False)
-    generator: torch.Generator = field(init=False)
-    bounded: int = field(default=0, init=False)
-    sampled: int = field(default=0, init=False)
+    counter: ViolationCounter = field(init=False)
 
     def __post_init__(self) -> None:
-        self.generator = torch.Generator().manual_seed(self.seed)
+        self.counter = ViolationCounter(self.samples, self.seed)
 
-    def _boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``lower``, ``upper`` (R, n) and ``forbidden`` (R, A) of every box the rollout's steps use."""
+    def _violations(self, policy: torch.nn.Sequential) -> tuple[np.ndarray, np.ndarray]:
+        """The violation of every recorded step and the properties it uses (``ViolationCounter.per_step``)."""
         raise NotImplementedError
-
-    def _rows(self) -> tuple[np.ndarray, np.ndarray]:
-        """Flat ``(step, row)`` pairs: recorded step ``step`` uses box ``row``."""
-        raise NotImplementedError
-
-    def _clear(self) -> None:
-        self.steps.clear()
 
     def penalties(self, policy: torch.nn.Sequential, costs: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
         out = np.zeros_like(costs)
         if not self.steps:
             return out, {}
-        lower, upper, forbidden = self._boxes()
-        step, row = self._rows()
-        violation = np.zeros(len(self.steps))
-        used = np.bincount(step, minlength=len(self.steps))
-        if len(row):
-            counts = self._counts(policy, lower, upper, forbidden)
-            share = np.bincount(step, weights=counts[row] / self.samples, minlength=len(self.steps))
-            violation = np.divide(share, used, out=violation, where=used > 0)
+        violation, used = self._violations(policy)
         t, env = np.array(self.steps).T
         out[t, env] = self.coef * violation
         stats = {"mean_violation": 100.0 * float(violation.mean()), "properties_used": float(used.mean())}
-        self._clear()
+        self.steps.clear()
         return out, stats
 
-    def _counts(self, policy: torch.nn.Sequential, lower: np.ndarray, upper: np.ndarray,
-                forbidden: np.ndarray) -> np.ndarray:
-        """Violating points of ``samples`` per box; boxes decided by the linear bounds are not sampled."""
-        dtype = next(iter(policy.parameters())).dtype
-        lo, hi = torch.as_tensor(lower, dtype=dtype), torch.as_tensor(upper, dtype=dtype)
-        mask = torch.as_tensor(forbidden)
-        safe, violated = bound_decisions(policy, lo, hi, mask)
-        counts = violated.long() * self.samples
-        open_ = ~(safe | violated)
-        self.bounded += len(open_)
-        self.sampled += int(open_.sum())
-        if open_.any():
-            counts[open_] = violation_counts(BufferedMLP(policy), lo[open_], hi[open_], mask[open_], self.samples,
-                                             self.generator, chunk_points=CHUNK_POINTS)
-        return counts.numpy()
-
     def state_dict(self) -> dict[str, Any]:
-        return {"generator": self.generator.get_state()}
+        return self.counter.state_dict()
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.generator.set_state(state["generator"])
+        self.counter.load_state_dict(state)
 
 
 @dataclass
@@ -208,64 +131,33 @@ class HardcodedViolation(ViolationPenalty):
         self.steps.append((t, env))
         self.states.append(np.asarray(state, dtype=np.float64))
 
-    def _boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return (*self.properties.boxes(), self.properties.forbidden_mask())
-
-    def _rows(self) -> tuple[np.ndarray, np.ndarray]:
+    def _violations(self, policy: torch.nn.Sequential) -> tuple[np.ndarray, np.ndarray]:
         lower, upper = self.properties.boxes()
         x = np.stack(self.states)[:, None, :]
-        inside = np.all((x >= lower) & (x <= upper), axis=-1)
-        return np.nonzero(inside)
-
-    def _clear(self) -> None:
-        super()._clear()
+        step, row = np.nonzero(np.all((x >= lower) & (x <= upper), axis=-1))
         self.states.clear()
+        return self.counter.per_step(policy, lower, upper, self.properties.forbidden_mask(), step, row,
+                                     len(self.steps))
 
 
 @dataclass
 class CropViolation(ViolationPenalty):
-    """``ppo_crop``: the properties of the environment's CROP buffer at the unsafe step (after adding or merging).
+    """``ppo_crop``: the properties of the environment's CROP buffer at the unsafe step (after adding or merging),
+    through ``violation.RolloutViolation``."""
 
-    Every box version (a property after each add or merge) that a step uses is evaluated once per rollout.
-    """
-
-    lower: list[np.ndarray] = field(default_factory=list, init=False)
-    upper: list[np.ndarray] = field(default_factory=list, init=False)
-    action: list[int] = field(default_factory=list, init=False)
-    row_of: dict[int, int] = field(default_factory=dict, init=False)
-    pairs: list[tuple[int, int]] = field(default_factory=list, init=False)
     num_actions: int
+    rollout: RolloutViolation = field(init=False)
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if not isinstance(self.num_actions, int) or self.num_actions < 1:
-            raise ValueError(f"num_actions must be a positive integer, got {self.num_actions!r}")
+        self.rollout = RolloutViolation(self.num_actions, self.counter)
 
     def record(self, t: int, env: int, state: np.ndarray, buffer: CropBuffer) -> None:
-        step = len(self.steps)
         self.steps.append((t, env))
-        for j, stamp in enumerate(buffer.stamp):
-            row = self.row_of.get(stamp)
-            if row is None:
-                row = self.row_of[stamp] = len(self.action)
-                self.lower.append(buffer.lower[j])
-                self.upper.append(buffer.upper[j])
-                self.action.append(buffer.action[j])
-            self.pairs.append((step, row))
+        self.rollout.record(buffer)
 
-    def _boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        forbidden = np.zeros((len(self.action), self.num_actions), dtype=bool)
-        forbidden[np.arange(len(self.action)), self.action] = True
-        return np.stack(self.lower), np.stack(self.upper), forbidden
-
-    def _rows(self) -> tuple[np.ndarray, np.ndarray]:
-        step, row = np.array(self.pairs, dtype=np.int64).reshape(-1, 2).T
-        return step, row
-
-    def _clear(self) -> None:
-        super()._clear()
-        for items in (self.lower, self.upper, self.action, self.row_of, self.pairs):
-            items.clear()
+    def _violations(self, policy: torch.nn.Sequential) -> tuple[np.ndarray, np.ndarray]:
+        return self.rollout.compute(policy)
 
 
 def make_penalty(config: TrainConfig, num_actions: int, input_size: int) -> Penalty:

@@ -159,16 +159,12 @@ class Trainer:
                          if c.method == CONSTRAINED_METHOD else None)
         self.update = 0
         self.episodes = 0
-        self.started = c.num_envs
         self.window: deque[tuple[float, float]] = deque(maxlen=c.metrics_window)
         self.obs: np.ndarray | None = None
 
     def _reset_envs(self) -> None:
         self.obs, _ = self.envs.reset(seed=self.config.seed + 7919 * self.update)
-        n = self.config.num_envs
-        self.episode_id = np.arange(self.started - n, self.started)
-        self.ep_len = np.zeros(n, dtype=np.int64)
-        self.ep_cost = np.zeros(n)
+        self.ep_cost = np.zeros(self.config.num_envs)
 
     @torch.no_grad()
     def rollout(self) -> dict[str, Any]:
@@ -193,12 +189,8 @@ class Trainer:
             self.obs, rewards[t], terminated[t], truncated, infos = self.envs.step(actions[t])
             ended[t] = terminated[t] | truncated
             costs[t] = step_info(infos, "cost", ended[t])
-            self.ep_len += 1
             self.ep_cost += costs[t]
-            for i in np.flatnonzero(costs[t]):
-                self.collector.observe(i, obs[t, i], int(actions[t, i]), {
-                    "episode": int(self.episode_id[i]), "step": int(self.ep_len[i]),
-                    "env_steps": self.update * c.batch_size + t * N + int(i) + 1})
+            for i in self.collector.step(obs[t], actions[t], costs[t]):
                 self.penalty.record(t, int(i), obs[t, i], self.collector.buffers[i])
             if ended[t].any():
                 idx = np.flatnonzero(ended[t])
@@ -208,8 +200,7 @@ class Trainer:
                     self.window.append((float(success[i]), float(self.ep_cost[i])))
                     finished.append(float(self.ep_cost[i]))
                     self.collector.end_episode(i)
-                    self.episode_id[i], self.ep_len[i], self.ep_cost[i] = self.started, 0, 0.0
-                    self.started += 1
+                    self.ep_cost[i] = 0.0
                 self.episodes += len(idx)
         term, end = torch.from_numpy(terminated), torch.from_numpy(ended)
         values, cost_values = (v.reshape(T, N) for v in self.agent.values(obs_t.reshape(T * N, -1)))
@@ -308,7 +299,7 @@ class Trainer:
 
     def state_dict(self) -> dict[str, Any]:
         """Everything a resumed run needs (the envs restart: episodes in progress are cut)."""
-        return {"update": self.update, "episodes": self.episodes, "started": self.started + self.config.num_envs,
+        return {"update": self.update, "episodes": self.episodes,
                 "window": list(self.window), "agent": self.agent.state_dict(),
                 "optimizer": self.optimizer.state_dict(), "penalty": self.penalty.state_dict(),
                 "collector": self.collector.state_dict(),
@@ -316,7 +307,7 @@ class Trainer:
                 "generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.update, self.episodes, self.started = state["update"], state["episodes"], state["started"]
+        self.update, self.episodes = state["update"], state["episodes"]
         self.window.extend(tuple(w) for w in state["window"])
         self.agent.load_state_dict(state["agent"])
         self.optimizer.load_state_dict(state["optimizer"])
