@@ -20,9 +20,9 @@ The violation is reported twice, neither of them the contact count again:
 - ``mean_violation_pct``: CROP's, as in training: on every step with cost > 0 the state and action that led to it give
   a property (collected and refined in a per-episode buffer), and the step's violation is the sampled share of the
   buffer's boxes where the policy's argmax is the forbidden action, averaged over all unsafe steps in percent (0
-  without unsafe steps). Because a property forbids the action just taken, a greedy policy violates its own
-  property at the centre, so this is near 100 % for any greedy policy that collides: it says how repeatable the
-  collisions are, not how many there are. ``mean_episode_violation`` (the per-episode sum of those shares, at most
+  without unsafe steps; psi on the lidar inputs, or on every input of an env with fewer inputs). Because a
+  property forbids the action just taken, a greedy policy violates its own property at the centre, so this is near
+  100 % for any greedy policy that collides: it says how repeatable the collisions are, not how many there are. ``mean_episode_violation`` (the per-episode sum of those shares, at most
   the contact steps, like the paper's Table II) is kept in the document.
 
 Every summary has a 95 % interval over the episodes in ``ci95``: Wilson for rates, Student's t for means.
@@ -45,7 +45,7 @@ from crop_verify.errors import ConfigError
 from crop_verify.estimate import property_tensors, to_estimates, violation_counts, wilson_interval
 from crop_verify.progress import Progress
 from crop_verify.properties import PropertySet, load_properties
-from crop_verify.registry import DOCUMENT_VERSION, EVALUATION_FORMAT
+from crop_verify.registry import CROP_PSI_INPUTS, DOCUMENT_VERSION, EVALUATION_FORMAT
 from crop_verify.stats import mean_ci
 from crop_verify.violation import RolloutViolation, ViolationCounter
 
@@ -219,7 +219,9 @@ def crop_violations(policy: OnnxPolicy, episodes: Sequence[Episode], low: np.nda
                     num_actions: int, samples: int, seed: int) -> list[np.ndarray]:
     """CROP's violation of every unsafe step of every episode (module docstring), one batched pass for all: per
     episode the share ``(L,)`` of its buffer's boxes (at that step) where the argmax is forbidden, 0 where safe."""
-    collector = CropCollector(CropRule(tuple(low.tolist()), tuple(high.tolist())), num_envs=len(episodes))
+    psi_inputs = CROP_PSI_INPUTS if max(CROP_PSI_INPUTS) < len(low) else tuple(range(len(low)))
+    rule = CropRule(tuple(low.astype(float).tolist()), tuple(high.astype(float).tolist()), psi_inputs=psi_inputs)
+    collector = CropCollector(rule, num_envs=len(episodes))
     violation = RolloutViolation(num_actions, ViolationCounter(samples, seed))  # sampled: onnxruntime, any network
     unsafe = []
     for i, e in enumerate(episodes):

@@ -710,7 +710,7 @@ def network_to_onnx(net: Network, input_name: str = "obs", output_name: str = "l
     return model
 
 
-def _logits_path(module: torch.nn.Module) -> tuple[torch.nn.Module, Callable[[torch.Tensor], torch.Tensor]]:
+def logits_path(module: torch.nn.Module) -> tuple[torch.nn.Module, Callable[[torch.Tensor], torch.Tensor]]:
     """The layers from observation to action scores, and the module's own computation of those scores.
 
     A plain module is its own path. A stable-baselines3 ``ActorCriticPolicy`` (recognised by its attributes, so
@@ -747,7 +747,7 @@ def export_onnx(module: torch.nn.Module, path: str | Path, input_size: int, inpu
     module's own output; a disagreement (e.g. a ``forward`` that is not the chain of its layers) raises
     ``OnnxError`` and writes nothing.
     """
-    actor, reference = _logits_path(module)
+    actor, reference = logits_path(module)
     try:
         net = Network.from_torch(actor)
     except ValueError as exc:

@@ -39,6 +39,8 @@ ENV_IDS = {
 """Registered id -> (layout name, max_episode_steps)."""
 ENVS = tuple(ENV_IDS)
 """The env ids, in registration order (experiment configs and the report's ordering)."""
+CARTPOLE_COST_ENV = "crop_verify/CartPoleCost-v1"
+"""CartPole-v1 with a cost (crop_verify.envs.cost): a task with a cost whose properties nobody designed."""
 COST_LIMITS = {FIXED_ENV: 5.0, DYNAMIC_ENV: 12.0}
 """The paper's cost thresholds for LPPO (Sec. IV): 5 in Fixed obstacles, 12 in Dynamic obstacles."""
 DEFAULT_COST_LIMIT = 5.0
@@ -51,7 +53,7 @@ LIDAR_RANGE = 3.5
 LIDAR_RAY_ANGLES = tuple((i - LIDAR_RAYS // 2) * (2.0 * math.pi / LIDAR_RAYS) for i in range(LIDAR_RAYS))
 """Ray angles from the heading, radians, counter-clockwise positive: ray ``LIDAR_RAYS // 2`` is straight ahead."""
 
-# CROP's parameters (the paper's): crop_verify.crop.CropRule, crop_verify.rl.config.TrainConfig
+# CROP's parameters (the paper's): crop_verify.crop.CropRule, crop_verify.rl.config.TrainConfig, crop_verify.wrappers
 CROP_EPS = 0.01
 CROP_BETA = 0.1
 CROP_PSI = (0.0, 0.09)
@@ -60,6 +62,8 @@ CROP_PSI_INPUTS = tuple(range(LIDAR_RAYS))
 CROP_MATCHES = ("action", "contains")
 """The candidate rules: same forbidden action; same forbidden action and a box containing the state (Alg. 1 line 6)."""
 CROP_MATCH = "action"
+CROP_SAMPLES = 10_000
+"""m, the uniform points per property box of a sampled violation."""
 
 # the files of a run dir (crop_verify.rl.checkpoint, crop_verify.experiment) and of a runs dir (experiment)
 CONFIG_FILE = "config.json"

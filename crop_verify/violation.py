@@ -198,7 +198,11 @@ class RolloutViolation:
         step, row = np.array(self.pairs, dtype=np.int64).reshape(-1, 2).T
         out = self.counter.per_step(policy, np.stack(self.lower), np.stack(self.upper), forbidden, step, row,
                                     self.steps)
+        self.clear()
+        return out
+
+    def clear(self) -> None:
+        """Forget the recorded steps."""
         for items in (self.lower, self.upper, self.action, self.row_of, self.pairs):
             items.clear()
         self.steps = 0
-        return out

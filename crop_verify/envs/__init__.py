@@ -6,6 +6,7 @@
 - ``-v1`` of each (``FixedObstacles-v1``, ``DynamicObstacles-v1``, ``Evaluation-v1``): 6 m arenas, arcs at half
   speed, goals 1.5-4.5 m away, contact friction (docs/environments.md says why); -v0 stays unchanged so earlier
   results reproduce.
+- ``crop_verify/CartPoleCost-v1``: gymnasium's CartPole-v1 with a cost, 1 beyond |x| > 1.0 (``cost``).
 
 Registration is lazy: each id names ``crop_verify.envs:make_env`` by string, and the names below
 (``NavigationEnv``, ``ACTIONS``, ``record_gif``, ...) are imported on first use, so registering imports neither
@@ -21,16 +22,16 @@ from typing import Any
 from gymnasium.envs.registration import register, registry
 
 from crop_verify.errors import ConfigError
-from crop_verify.registry import ENV_IDS
+from crop_verify.registry import CARTPOLE_COST_ENV, ENV_IDS
 
-__all__ = ["ACTIONS", "ACTIONS_V1", "DYNAMIC", "ENV_IDS", "EVALUATION", "FIXED", "LAYOUTS", "Layout", "NavigationEnv",
-           "NavigationVectorEnv", "create_env", "create_vector_env", "make_env", "record_gif", "register_envs",
-           "require_env"]
+__all__ = ["ACTIONS", "ACTIONS_V1", "DYNAMIC", "ENV_IDS", "EVALUATION", "FIXED", "LAYOUTS", "CostWrapper", "Layout",
+           "NavigationEnv", "NavigationVectorEnv", "create_env", "create_vector_env", "make_env", "record_gif",
+           "register_envs", "require_env"]
 
 
 _LAZY = {"ACTIONS": "navigation", "ACTIONS_V1": "navigation", "NavigationEnv": "navigation", "DYNAMIC": "layouts",
          "EVALUATION": "layouts", "FIXED": "layouts", "LAYOUTS": "layouts", "Layout": "layouts",
-         "record_gif": "render", "NavigationVectorEnv": "vector"}
+         "record_gif": "render", "NavigationVectorEnv": "vector", "CostWrapper": "cost"}
 
 
 def __getattr__(name: str) -> Any:
@@ -86,11 +87,15 @@ def create_vector_env(env_id: str, num_envs: int) -> Any:
 
 
 def register_envs() -> None:
-    """Register every id of ``ENV_IDS`` with gymnasium (once; later calls change nothing)."""
+    """Register every id of ``ENV_IDS`` and ``CARTPOLE_COST_ENV`` with gymnasium (once; later calls change
+    nothing)."""
     for env_id, (layout, steps) in ENV_IDS.items():
         if env_id not in registry:
             register(id=env_id, entry_point="crop_verify.envs:make_env", kwargs={"layout": layout},
                      max_episode_steps=steps)
+    if CARTPOLE_COST_ENV not in registry:
+        register(id=CARTPOLE_COST_ENV, entry_point="crop_verify.envs.cost:make_cartpole_cost", max_episode_steps=500,
+                 reward_threshold=475.0)
 
 
 register_envs()

@@ -24,6 +24,7 @@ from crop_verify.registry import (
     CROP_MATCHES,
     CROP_PSI,
     CROP_PSI_INPUTS,
+    CROP_SAMPLES,
     DEFAULT_COST_LIMIT,
     METHODS,
 )
@@ -58,7 +59,7 @@ class TrainConfig:
     # ppo_crop subtract violation_coef * violation, the violation a fraction in [0, 1]
     cost_coef: float = 1.0
     violation_coef: float = 1.0
-    samples: int = 10_000
+    samples: int = CROP_SAMPLES
     hardcoded: str = "hardcoded"
     # CROP
     crop_eps: float = CROP_EPS
