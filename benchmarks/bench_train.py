@@ -30,8 +30,9 @@ import numpy as np
 import torch
 
 from crop_verify.rl import METHODS, TrainConfig
-from crop_verify.rl.penalties import BufferedMLP, ViolationPenalty
+from crop_verify.rl.penalties import ViolationPenalty
 from crop_verify.rl.ppo import Trainer
+from crop_verify.violation import BufferedMLP
 
 Rate = tuple[float, float]
 """Env steps per second of wall time and per second of CPU time."""
@@ -52,7 +53,7 @@ class Ours:
     def boxes(self) -> tuple[int, int]:
         """Boxes its violation penalty bounded and sampled so far (0, 0 without one)."""
         penalty = self.trainer.penalty
-        return (penalty.bounded, penalty.sampled) if isinstance(penalty, ViolationPenalty) else (0, 0)
+        return (penalty.counter.bounded, penalty.counter.sampled) if isinstance(penalty, ViolationPenalty) else (0, 0)
 
     def close(self) -> None:
         self.trainer.close()
@@ -99,16 +100,10 @@ class Peer:
         from stable_baselines3 import PPO
         from stable_baselines3.common.env_util import make_vec_env
 
-        import crop_verify.envs  # noqa: F401  (registers the environments)
+        from crop_verify.sb3 import ppo_kwargs
 
-        c = TrainConfig(env=env)
-        self.model = PPO("MlpPolicy", make_vec_env(env, n_envs=c.num_envs, seed=seed), n_steps=c.num_steps,
-                         batch_size=c.batch_size // c.num_minibatches, n_epochs=c.update_epochs,
-                         learning_rate=c.learning_rate, gamma=c.gamma, gae_lambda=c.gae_lambda,
-                         clip_range=c.clip_coef, ent_coef=c.ent_coef, vf_coef=c.vf_coef,
-                         max_grad_norm=c.max_grad_norm, seed=seed, device="cpu",
-                         policy_kwargs={"net_arch": {"pi": list(c.hidden), "vf": list(c.hidden)},
-                                        "activation_fn": torch.nn.ReLU})
+        c = TrainConfig(env=env, seed=seed)
+        self.model = PPO("MlpPolicy", make_vec_env(env, n_envs=c.num_envs, seed=seed), **ppo_kwargs(c))
         self.total, self.callback = self.model._setup_learn(10 ** 9, None)
         self.callback.on_training_start(locals(), globals())
         self.iteration, self.batch = 0, c.batch_size

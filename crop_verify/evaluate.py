@@ -22,8 +22,9 @@ The violation is reported twice, neither of them the contact count again:
   buffer's boxes where the policy's argmax is the forbidden action, averaged over all unsafe steps in percent (0
   without unsafe steps; psi on the lidar inputs, or on every input of an env with fewer inputs). Because a
   property forbids the action just taken, a greedy policy violates its own property at the centre, so this is near
-  100 % for any greedy policy that collides: it says how repeatable the collisions are, not how many there are. ``mean_episode_violation`` (the per-episode sum of those shares, at most
-  the contact steps, like the paper's Table II) is kept in the document.
+  100 % for any greedy policy that collides: it says how repeatable the collisions are, not how many there are.
+  ``mean_episode_violation`` (the per-episode sum of those shares, at most the contact steps, like the paper's
+  Table II) is kept in the document.
 
 Every summary has a 95 % interval over the episodes in ``ci95``: Wilson for rates, Student's t for means.
 """

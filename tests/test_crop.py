@@ -163,3 +163,18 @@ def test_train_config_names_the_same_crop_matches():
     assert TrainConfig("e", crop_match="contains").crop_match == "contains"
     with pytest.raises(ConfigError, match="crop_match must be one of action, contains"):
         TrainConfig("e", crop_match="nearest")
+
+
+def test_collector_step_numbers_episodes_steps_and_env_steps():
+    col = CropCollector(rule(), num_envs=3)
+    states = np.stack([state(x10=0.05)] * 3)
+    assert col.step(states, np.array([0, 1, 2]), np.array([1.0, 0.0, 1.0])).tolist() == [0, 2]
+    col.end_episode(2)  # env 2 starts episode 3
+    assert col.step(states, np.array([0, 1, 2]), np.array([0.0, 1.0, 1.0]), stepped=np.array([1, 0, 1])).tolist() == [2]
+    prov = [p.provenance for p in col.collected().to_property_set(N, 6)]
+    assert [(p["episode"], p["step"], p["env_steps"], p["env_index"]) for p in prov] == \
+        [(2, 1, 3, 2), (0, 1, 1, 0), (3, 1, 5, 2)]  # archived first, then the live buffers; env 1 did not step
+    assert col.env_steps == 5 and col.length.tolist() == [2, 1, 1] and len(col.archive) == 1
+    other = CropCollector(rule(), num_envs=3)
+    other.load_state_dict(col.state_dict())  # resumed: the live episodes are cut, new ones numbered after them
+    assert other.episode.tolist() == [4, 5, 6] and other.env_steps == 5 and len(other.archive) == 3
