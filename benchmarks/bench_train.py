@@ -17,6 +17,11 @@ optional (``pip install -e ".[bench]"``); without it the peer is skipped; it alw
 
     python benchmarks/bench_train.py [--env crop_verify/FixedObstacles-v1] [--steps 20480] [--rounds 3]
                                      [--policy runs/learn/ppo_default_s0/checkpoint.pt]
+    python benchmarks/bench_train.py --methods ppo,ppo_crop --peers sb3_ppo,sb3_crop,sb3_crop_step --no-env
+
+``--peers`` adds stable-baselines3 with CROP (``sb3_crop``: ``CropVecEnv`` and ``CropCallback``, batched per
+rollout; ``sb3_crop_step``: a ``CropWrapper`` per env, the violation at every unsafe step) at ``violation_coef``,
+and prints each one's time against SB3 alone beside ppo_crop's against ppo, round by round.
 """
 
 from __future__ import annotations
@@ -93,20 +98,37 @@ class EnvOnly:
 
 
 class Peer:
-    """stable-baselines3's PPO with the same hyper-parameters, one iteration of its ``learn`` loop (rollout, log,
-    train) per ``update``, from scratch."""
+    """stable-baselines3's PPO with the same hyper-parameters (``sb3.ppo_kwargs``), one iteration of its ``learn``
+    loop (rollout, log, train) per ``update``, from scratch. ``crop``: with CROP at ``violation_coef``, batched per
+    rollout (``"rollout"``: ``CropVecEnv`` and ``CropCallback``) or computed at every unsafe step (``"step"``: a
+    ``CropWrapper`` per env with the policy's scores as its ``policy_fn``)."""
 
-    def __init__(self, env: str, seed: int) -> None:
+    def __init__(self, env: str, seed: int, samples: int = 10_000, crop: str | None = None) -> None:
         from stable_baselines3 import PPO
         from stable_baselines3.common.env_util import make_vec_env
 
-        from crop_verify.sb3 import ppo_kwargs
+        from crop_verify import CropWrapper
+        from crop_verify.registry import CROP_PSI_INPUTS
+        from crop_verify.sb3 import CropCallback, CropVecEnv, policy_scores, ppo_kwargs
 
-        c = TrainConfig(env=env, seed=seed)
-        self.model = PPO("MlpPolicy", make_vec_env(env, n_envs=c.num_envs, seed=seed), **ppo_kwargs(c))
-        self.total, self.callback = self.model._setup_learn(10 ** 9, None)
+        c = TrainConfig(env=env, seed=seed, samples=samples)
+        options = {"coef": c.violation_coef, "samples": samples, "seed": seed, "psi_inputs": CROP_PSI_INPUTS}
+        venv = make_vec_env(env, n_envs=c.num_envs, seed=seed,
+                            wrapper_class=CropWrapper if crop == "step" else None,
+                            wrapper_kwargs=options if crop == "step" else None)
+        if crop == "rollout":
+            venv = CropVecEnv(venv, **options)
+        self.model = PPO("MlpPolicy", venv, **ppo_kwargs(c))
+        if crop == "step":  # the scores share the policy's weights: always the current policy
+            scores = policy_scores(self.model.policy)
+            for sub in venv.envs:
+                sub.get_wrapper_attr("crop").policy_fn = scores
+        self.total, self.callback = self.model._setup_learn(10 ** 9, CropCallback() if crop == "rollout" else None)
         self.callback.on_training_start(locals(), globals())
         self.iteration, self.batch = 0, c.batch_size
+        shapings = ([venv.crop] if crop == "rollout" else
+                    [sub.get_wrapper_attr("crop") for sub in venv.envs] if crop == "step" else [])
+        self.counters = [shaping.violation.counter for shaping in shapings]
 
     def update(self) -> None:
         m = self.model
@@ -117,10 +139,15 @@ class Peer:
         m.train()
 
     def boxes(self) -> tuple[int, int]:
-        return 0, 0
+        """Boxes CROP bounded and sampled so far (0, 0 without CROP)."""
+        return sum(c.bounded for c in self.counters), sum(c.sampled for c in self.counters)
 
     def close(self) -> None:
         self.model.env.close()
+
+
+PEERS = {"sb3_ppo": None, "sb3_crop": "rollout", "sb3_crop_step": "step"}
+"""stable-baselines3 alone, with CROP batched per rollout, with CROP at every unsafe step (``Peer``'s ``crop``)."""
 
 
 def interleaved(runners: dict[str, Ours | Peer | EnvOnly], steps: int) -> dict[str, tuple[Rate, tuple[int, int]]]:
@@ -183,6 +210,7 @@ def main() -> None:
     parser.add_argument("--methods", default=",".join(METHODS))
     parser.add_argument("--policy", help="start the trainers from this checkpoint.pt's agent")
     parser.add_argument("--no-sb3", action="store_true")
+    parser.add_argument("--peers", default="sb3_ppo", help=f"stable-baselines3 runners, of {', '.join(PEERS)}")
     parser.add_argument("--no-env", action="store_true", help="leave out the two env-only references")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -191,14 +219,17 @@ def main() -> None:
     peer = not args.no_sb3 and _has_sb3()
     if not args.no_sb3 and not peer:
         print("stable-baselines3 is not installed: the peer is skipped (pip install -e \".[bench]\")")
-    names = methods + (["sb3_ppo"] if peer else []) + ([] if args.no_env else ["bare_env", "vector_env"])
+    peers = args.peers.split(",") if peer else []
+    if set(peers) - set(PEERS):
+        parser.error(f"--peers: choose among {', '.join(PEERS)}")
+    names = methods + peers + ([] if args.no_env else ["bare_env", "vector_env"])
     rates: dict[str, list[Rate]] = {n: [] for n in names}
     sampled: dict[str, list[int]] = {n: [] for n in names}
     for r in range(args.rounds):
         runners: dict[str, Ours | Peer | EnvOnly] = {}
         try:
             for name in names if r % 2 == 0 else names[::-1]:
-                runners[name] = (Peer(args.env, r) if name == "sb3_ppo" else
+                runners[name] = (Peer(args.env, r, args.samples, PEERS[name]) if name in PEERS else
                                  EnvOnly(args.env, r, None) if name == "bare_env" else
                                  EnvOnly(args.env, r, TrainConfig(env=args.env).num_envs) if name == "vector_env" else
                                  Ours(args.env, name, args.samples, r, agent))
@@ -238,6 +269,15 @@ def main() -> None:
                                for b, r, f in zip(sampled[name], ratios, floors))
             print(f"{name:14s} {rounds}; median {statistics.median(ratios):.2f}x "
                   f"(floor {statistics.median(floors):.2f}x)")
+    for crop in ("sb3_crop", "sb3_crop_step"):
+        if "sb3_ppo" in rates and crop in rates:  # CROP's overhead in SB3, beside the trainer's in the same rounds
+            ratios = [p[0] / q[0] for p, q in zip(rates["sb3_ppo"], rates[crop])]
+            ours = ([p[0] / q[0] for p, q in zip(rates["ppo"], rates["ppo_crop"])]
+                    if {"ppo", "ppo_crop"} <= set(rates) else [])
+            beside = (f"; ppo_crop / ppo: {', '.join(f'{x:.2f}x' for x in ours)}, "
+                      f"median {statistics.median(ours):.2f}x" if ours else "")
+            print(f"{crop} / sb3_ppo time, per round: {', '.join(f'{x:.2f}x' for x in ratios)}; median "
+                  f"{statistics.median(ratios):.2f}x{beside}")
     for other, label in (("sb3_ppo", "stable-baselines3"), ("bare_env", "the bare env (one gym.make env, random "
                                                                    "actions)"),
                          ("vector_env", "the vector env alone (random actions)")):
