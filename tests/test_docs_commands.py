@@ -5,7 +5,8 @@ examples/``. The commands of one document run in order in one folder (a later on
 beside links to the checkout's models, properties, examples and experiments, through the Python running the tests.
 Templates (a placeholder in capitals such as MODEL or NET.onnx, ``...``, ``[--option]``) are not run; budgets are
 cut (``BUDGETS``), the paper's experiment becomes a one-run config (``_tiny_config``), and commands that need
-``../shared``, Ray or a Ray cluster are skipped when those are missing.
+``../shared``, Ray, a Ray cluster or stable-baselines3 are skipped when those are missing, with the commands that
+read what a skipped one writes.
 """
 
 from __future__ import annotations
@@ -132,8 +133,10 @@ SHOWING = [doc for doc in DOCS if _commands(doc)]
 @pytest.mark.parametrize("doc", SHOWING, ids=[d.name for d in SHOWING])
 def test_every_command_in_the_docs_runs(doc, tmp_path):
     work, env = _workspace(tmp_path)
+    unwritten: list[str] = []  # the --out folders of skipped commands: a later command reading one is skipped too
     for command in _commands(doc):
-        if _why_skipped(command):
+        if _why_skipped(command) or any(out in command for out in unwritten):
+            unwritten += re.findall(r"--out (\S+)", command)
             continue
         run = subprocess.run(["bash", "-c", _budgeted(command)], cwd=work, env=env, capture_output=True, text=True,
                              timeout=300, stdin=subprocess.DEVNULL)
