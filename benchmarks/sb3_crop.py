@@ -160,6 +160,18 @@ def _cell(values: list[float], digits: int) -> str:
     return f"{np.mean(values):.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
+def _measures(runs: list[Path], train_key: str, eval_key: str) -> list[list[float]]:
+    """Per seed: training ``train_key`` and cost (last 10 %), evaluation ``eval_key`` and cost."""
+    ev = [json.loads((r / "evaluation.json").read_text()) for r in runs]
+    return [[final(r, train_key) for r in runs], [final(r, "mean_episode_cost") for r in runs],
+            [e[eval_key] for e in ev], [e["mean_cost"] for e in ev]]
+
+
+def _inside(values: list[float], reference: list[float]) -> str:
+    lo, hi = mean_ci(reference, floor=0.0)
+    return f"{np.mean(values):.3g} in [{lo:.3g}, {hi:.3g}]: {'yes' if lo <= np.mean(values) <= hi else 'no'}"
+
+
 def report(root: Path, protocol: Path | None, plot: Path | None) -> None:
     """Markdown tables (mean and Student 95 % interval over seeds) and, with ``plot``, the training curves."""
     groups: dict[tuple[str, str], list[Path]] = {}
@@ -178,13 +190,17 @@ def report(root: Path, protocol: Path | None, plot: Path | None) -> None:
         print(f"\n{task}: last 10 % of training, then greedy evaluation ({EVALUATION['episodes']} episodes)\n")
         print(f"| method | seeds | training {head} | training cost per episode | evaluation {head} | "
               "evaluation cost per episode |\n|---|---:|---:|---:|---:|---:|")
+        digits = 2 if task == "fixed" else 1
+        measured = {method: _measures(runs, key, "success_rate" if task == "fixed" else "mean_return")
+                    for method, runs in rows}
         for method, runs in rows:
-            ev = [json.loads((r / "evaluation.json").read_text()) for r in runs]
-            digits = 2 if task == "fixed" else 1
-            print(f"| {method} | {len(runs)} | {_cell([final(r, key) for r in runs], digits)} | "
-                  f"{_cell([final(r, 'mean_episode_cost') for r in runs], 1)} | "
-                  f"{_cell([e['success_rate' if task == 'fixed' else 'mean_return'] for e in ev], digits)} | "
-                  f"{_cell([e['mean_cost'] for e in ev], 1)} |")
+            cells = " | ".join(_cell(v, digits if i % 2 == 0 else 1) for i, v in enumerate(measured[method]))
+            print(f"| {method} | {len(runs)} | {cells} |")
+        if {"crop", "ppo_crop (ours)"} <= set(measured):
+            print("\nSB3 + CROP's mean inside ppo_crop's 95 % interval, and ppo_crop's inside SB3 + CROP's:")
+            for name, sb3, ours in zip(("training " + head, "training cost", "evaluation " + head, "evaluation cost"),
+                                       measured["crop"], measured["ppo_crop (ours)"]):
+                print(f"- {name}: {_inside(sb3, ours)}, {_inside(ours, sb3)}")
     if plot is not None:
         _plot(groups, plot)
 
