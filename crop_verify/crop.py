@@ -244,10 +244,12 @@ class CropCollector:
         return sum(len(b) for b in self.buffers)
 
     def collected(self) -> CropArchive:
-        """Every property so far: the archive, then the live buffers' (episodes in progress), as a new archive."""
+        """Every property so far: the archive, then the live buffers' (episodes in progress), as a new archive (its
+        provenances copied: a live property's merge count still changes)."""
         out = CropArchive()
         for part in (self.archive, *self.buffers):
             out.extend(part)
+        out.provenance = [dict(p) for p in out.provenance]
         return out
 
     def state_dict(self) -> dict[str, Any]:

@@ -175,6 +175,8 @@ def test_collector_step_numbers_episodes_steps_and_env_steps():
     assert [(p["episode"], p["step"], p["env_steps"], p["env_index"]) for p in prov] == \
         [(2, 1, 3, 2), (0, 1, 1, 0), (3, 1, 5, 2)]  # archived first, then the live buffers; env 1 did not step
     assert col.env_steps == 5 and col.length.tolist() == [2, 1, 1] and len(col.archive) == 1
+    col.step(states, np.array([0, 1, 2]), np.array([1.0, 0.0, 0.0]))  # merged into env 0's live property
+    assert col.buffers[0].provenance[0]["merges"] == 1 and prov[1]["merges"] == 0  # what was returned stays
     other = CropCollector(rule(), num_envs=3)
     other.load_state_dict(col.state_dict())  # resumed: the live episodes are cut, new ones numbered after them
-    assert other.episode.tolist() == [4, 5, 6] and other.env_steps == 5 and len(other.archive) == 3
+    assert other.episode.tolist() == [4, 5, 6] and other.env_steps == 8 and len(other.archive) == 3
