@@ -20,10 +20,11 @@ The violation is reported twice, neither of them the contact count again:
 - ``mean_violation_pct``: CROP's, as in training: on every step with cost > 0 the state and action that led to it give
   a property (collected and refined in a per-episode buffer), and the step's violation is the sampled share of the
   buffer's boxes where the policy's argmax is the forbidden action, averaged over all unsafe steps in percent (0
-  without unsafe steps). Because a property forbids the action just taken, a greedy policy violates its own
-  property at the centre, so this is near 100 % for any greedy policy that collides: it says how repeatable the
-  collisions are, not how many there are. ``mean_episode_violation`` (the per-episode sum of those shares, at most
-  the contact steps, like the paper's Table II) is kept in the document.
+  without unsafe steps; psi on the lidar inputs, or on every input of an env with fewer inputs). Because a
+  property forbids the action just taken, a greedy policy violates its own property at the centre, so this is near
+  100 % for any greedy policy that collides: it says how repeatable the collisions are, not how many there are.
+  ``mean_episode_violation`` (the per-episode sum of those shares, at most the contact steps, like the paper's
+  Table II) is kept in the document.
 
 Every summary has a 95 % interval over the episodes in ``ci95``: Wilson for rates, Student's t for means.
 """
@@ -45,9 +46,9 @@ from crop_verify.errors import ConfigError
 from crop_verify.estimate import property_tensors, to_estimates, violation_counts, wilson_interval
 from crop_verify.progress import Progress
 from crop_verify.properties import PropertySet, load_properties
-from crop_verify.registry import DOCUMENT_VERSION, EVALUATION_FORMAT
-from crop_verify.rl.penalties import CropViolation
+from crop_verify.registry import CROP_PSI_INPUTS, DOCUMENT_VERSION, EVALUATION_FORMAT
 from crop_verify.stats import mean_ci
+from crop_verify.violation import RolloutViolation, ViolationCounter
 
 EPISODES = 50
 """Default evaluation episodes per policy (issue 9: at least 50, so that one hard episode moves a rate by 2 %)."""
@@ -108,15 +109,6 @@ class OnnxPolicy:
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         return torch.from_numpy(self.logits(x.detach().cpu().numpy()))
-
-
-class _SampledCropViolation(CropViolation):
-    """CROP's violation with every box sampled through the ONNX policy (no linear bounds: the network may not be
-    ReLU)."""
-
-    def _counts(self, policy: OnnxPolicy, lower: np.ndarray, upper: np.ndarray, forbidden: np.ndarray) -> np.ndarray:
-        lo, hi = torch.as_tensor(lower, dtype=torch.float32), torch.as_tensor(upper, dtype=torch.float32)
-        return violation_counts(policy, lo, hi, torch.as_tensor(forbidden), self.samples, self.generator).numpy()
 
 
 def contact_runs(costs: Sequence[float]) -> tuple[int, int]:
@@ -228,19 +220,21 @@ def crop_violations(policy: OnnxPolicy, episodes: Sequence[Episode], low: np.nda
                     num_actions: int, samples: int, seed: int) -> list[np.ndarray]:
     """CROP's violation of every unsafe step of every episode (module docstring), one batched pass for all: per
     episode the share ``(L,)`` of its buffer's boxes (at that step) where the argmax is forbidden, 0 where safe."""
-    collector = CropCollector(CropRule(tuple(low.tolist()), tuple(high.tolist())), num_envs=len(episodes))
-    violation = _SampledCropViolation(coef=1.0, samples=samples, seed=seed, num_actions=num_actions)
-    length = max((len(e.costs) for e in episodes), default=0)
+    psi_inputs = CROP_PSI_INPUTS if max(CROP_PSI_INPUTS) < len(low) else tuple(range(len(low)))
+    rule = CropRule(tuple(low.astype(float).tolist()), tuple(high.astype(float).tolist()), psi_inputs=psi_inputs)
+    collector = CropCollector(rule, num_envs=len(episodes))
+    violation = RolloutViolation(num_actions, ViolationCounter(samples, seed))  # sampled: onnxruntime, any network
+    unsafe = []
     for i, e in enumerate(episodes):
         for t in np.flatnonzero(e.costs > 0):
             collector.observe(i, e.states[t], int(e.actions[t]), {"episode": i, "step": int(t) + 1})
-            violation.record(int(t), i, e.states[t], collector.buffers[i])
+            violation.record(collector.buffers[i])
+            unsafe.append((i, t))
         collector.end_episode(i)
-    costs = np.zeros((length, len(episodes)))
-    for i, e in enumerate(episodes):
-        costs[:len(e.costs), i] = e.costs
-    shares, _ = violation.penalties(policy, costs)
-    return [shares[:len(e.costs), i] for i, e in enumerate(episodes)]
+    shares = [np.zeros(len(e.costs)) for e in episodes]
+    for (i, t), share in zip(unsafe, violation.compute(policy.logits)[0]):
+        shares[i][t] = share
+    return shares
 
 
 def summarise(episodes: Sequence[Episode], violations: Sequence[np.ndarray], decision: str) -> dict[str, Any]:
