@@ -74,17 +74,17 @@ def test_an_empty_domain_counts_as_safe():
     assert not bool(safe[1]) and bool(lo.numel())
 
 
-def test_alpha_crown_is_sound_and_at_least_as_tight_as_crown():
-    gen = torch.Generator().manual_seed(0)
-    for seed in range(6):
-        net = small_net(seed, width=16)
-        bnet = BoundNet.from_network(net, -np.ones(2), np.ones(2), np.array([[1.0, -1.0], [0.0, 1.0]]), np.zeros(2))
-        lo = torch.rand(8, 2, generator=gen, dtype=torch.float64) * 0.5
-        hi = lo + 0.5
-        with torch.inference_mode():
-            plain, optimised = crown(bnet, lo, hi), alpha_crown(bnet, lo, hi, iterations=10)
-        assert bool((optimised.lower >= plain.lower).all()) and bool((optimised.upper <= plain.upper).all())
-        u = lo[:, None, :] + (hi - lo)[:, None, :] * torch.rand(8, 4000, 2, generator=gen, dtype=torch.float64)
-        f = bnet.forward(u.reshape(-1, 2)).reshape(8, 4000, 2)
-        assert bool((f >= optimised.lower[:, None, :]).all()) and bool((f <= optimised.upper[:, None, :]).all())
-        assert float((optimised.upper - optimised.lower).sum()) < float((plain.upper - plain.lower).sum())
+@pytest.mark.parametrize("seed", [0, *(pytest.param(s, marks=pytest.mark.slow) for s in range(1, 6))])
+def test_alpha_crown_is_sound_and_at_least_as_tight_as_crown(seed):
+    gen = torch.Generator().manual_seed(seed)
+    net = small_net(seed, width=16)
+    bnet = BoundNet.from_network(net, -np.ones(2), np.ones(2), np.array([[1.0, -1.0], [0.0, 1.0]]), np.zeros(2))
+    lo = torch.rand(8, 2, generator=gen, dtype=torch.float64) * 0.5
+    hi = lo + 0.5
+    with torch.inference_mode():
+        plain, optimised = crown(bnet, lo, hi), alpha_crown(bnet, lo, hi, iterations=10)
+    assert bool((optimised.lower >= plain.lower).all()) and bool((optimised.upper <= plain.upper).all())
+    u = lo[:, None, :] + (hi - lo)[:, None, :] * torch.rand(8, 4000, 2, generator=gen, dtype=torch.float64)
+    f = bnet.forward(u.reshape(-1, 2)).reshape(8, 4000, 2)
+    assert bool((f >= optimised.lower[:, None, :]).all()) and bool((f <= optimised.upper[:, None, :]).all())
+    assert float((optimised.upper - optimised.lower).sum()) < float((plain.upper - plain.lower).sum())

@@ -12,6 +12,7 @@ from crop_verify.bounds.activations import ACTIVATIONS, Relaxation, relaxation_g
 from crop_verify.bounds.interval import IntervalBounds, clip, interval_layer
 from crop_verify.bounds.net import BoundNet, drift
 from crop_verify.bounds.rounding import DTYPE
+from crop_verify.optim import Adam
 
 
 @dataclass(frozen=True)
@@ -316,26 +317,6 @@ def _rows_bound(net: BoundNet, k: int, relax: list[Relaxation], idx: Tensor, zc0
     return (bound[:count] - spread[:count]).T, (spread[count:] - bound[count:]).T
 
 
-class _Adam:
-    """Adam on a few tensors, written out: ``torch.optim.Adam`` imports torch's compiler on first use (5-7 s here),
-    a cost every verifier process would pay for a dozen lines of arithmetic."""
-
-    def __init__(self, params: list[Tensor], lr: float, betas: tuple[float, float] = (0.9, 0.999),
-                 eps: float = 1e-8) -> None:
-        self.params, self.lr, self.betas, self.eps, self.t = params, lr, betas, eps, 0
-        self.m = [torch.zeros_like(p) for p in params]
-        self.v = [torch.zeros_like(p) for p in params]
-
-    @torch.no_grad()
-    def step(self, grads: list[Tensor]) -> None:
-        self.t += 1
-        b1, b2 = self.betas
-        for p, g, m, v in zip(self.params, grads, self.m, self.v):
-            m.mul_(b1).add_(g, alpha=1 - b1)
-            v.mul_(b2).addcmul_(g, g, value=1 - b2)
-            p.sub_(self.lr / (1 - b1 ** self.t) * m / ((v / (1 - b2 ** self.t)).sqrt() + self.eps))
-
-
 class _Slopes:
     """The free lower slopes of alpha-CROWN: for the output rows at every ReLU layer, and for the unstable neurons
     of every hidden layer ``k`` at the ReLU layers below it; initialised to CROWN's adaptive slopes."""
@@ -438,7 +419,7 @@ def alpha_crown(net: BoundNet, lower: Tensor, upper: Tensor, known: tuple[tuple[
         params = slopes.parameters() + [b for b in betas if b is not None]
         if not params:
             return base
-        opt = _Adam(params, lr)
+        opt = Adam(params, lr)
 
         def bound_with(current: _Layers) -> tuple[Tensor, Tensor, Tensor, list[Tensor]]:
             out = tuple(None if p is None else _with_slopes(current, j, p)[0] for j, p in enumerate(slopes.output))
