@@ -339,7 +339,7 @@ def test_post_steps_verify_and_evaluate_a_real_policy(tmp_path):
 
 
 def test_boolean_options_become_on_and_off_switches():
-    from crop_verify.experiment import _flags
+    from crop_verify.experiment.plan import _flags
 
     assert _flags({"monitor_violation": True, "anneal_lr": False, "ent_coef": 0.0}) == [
         "--monitor-violation", "--no-anneal-lr", "--ent-coef", "0.0"]

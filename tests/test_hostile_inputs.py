@@ -345,7 +345,8 @@ def test_a_done_marker_without_the_policy_is_not_finished(run_dir):
 
 
 def test_a_killed_runner_s_staged_log_and_train_time_are_kept(tmp_path):
-    from crop_verify.experiment import Run, _adopt_staged_log, read_timing
+    from crop_verify.experiment import Run, read_timing
+    from crop_verify.experiment.runner import _adopt_staged_log
 
     run = Run("ppo", "crop_verify/FixedObstacles-v1", 0, tmp_path / "seed0")
     run.dir.mkdir()

@@ -28,7 +28,7 @@ def test_the_registry_imports_without_torch_or_pymunk():
 
 
 def test_every_env_id_is_registered_with_its_layout_and_steps():
-    assert experiment.ENVS == registry.ENVS == tuple(registry.ENV_IDS)
+    assert experiment.config.ENVS == registry.ENVS == tuple(registry.ENV_IDS)
     for env_id, (layout, steps) in registry.ENV_IDS.items():
         assert layout in LAYOUTS and gym.spec(env_id).max_episode_steps == steps
     assert {registry.FIXED_ENV, registry.DYNAMIC_ENV, registry.EVALUATION_ENV} <= set(registry.ENVS)

@@ -11,9 +11,10 @@ import pytest
 from conftest import make_result
 
 from crop_verify.estimate import Estimate, wilson_interval
-from crop_verify.experiment import EXPERIMENT_FILE, config_from_dict, run_dir
+from crop_verify.experiment import config_from_dict, run_dir
 from crop_verify.io import atomic_write_json
 from crop_verify.properties import load_properties
+from crop_verify.registry import EXPERIMENT_FILE
 from crop_verify.registry import METHODS as REGISTRY_METHODS
 from crop_verify.report import (
     SECTIONS,

@@ -1,0 +1,66 @@
+"""The post-training steps of a run, each in its own process (``python -m crop_verify.experiment verify|evaluate
+RUN_DIR EXPERIMENT_JSON``, the runner's ``POST_COMMAND``): the verifier's certified bounds of the final policy, and
+its evaluation episodes. The verifier and the evaluation are imported in the step's process, so the runner stays
+light."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from crop_verify.experiment.config import ExperimentConfig, set_key
+from crop_verify.experiment.plan import POST_STEPS
+from crop_verify.experiment.runner import read_experiment
+from crop_verify.io import atomic_write_json
+from crop_verify.registry import POLICY_FILE, verification_file
+
+
+def verify_run(run: Path, config: ExperimentConfig) -> None:
+    """Certified bounds, with the sampled estimate beside them, of the verification properties on the run's policy.
+
+    Each set of ``verification.also`` is written first, as ``run/verification_<name>.json``, then the main set as
+    ``run/verification.json`` (the results document), unless interrupted; so a ``verification.json`` means the step
+    is complete. The verifier is imported here, in the step's own process, so the runner itself stays light.
+    """
+    for ref in config.verification.also:
+        _verify_set(run, config, ref, run / verification_file(set_key(ref)))
+    _verify_set(run, config, config.verification.properties, run / POST_STEPS["verify"])
+
+
+def _verify_set(run: Path, config: ExperimentConfig, ref: str, out: Path) -> None:
+    """``verify_run`` for one property set ``ref``, written to ``out``."""
+    from crop_verify.pipeline import verify_model
+    from crop_verify.properties import load_properties
+    from crop_verify.results import save_results
+
+    v = config.verification
+    options = v.verify_options()
+    result = verify_model(run / POLICY_FILE, load_properties(ref), ref, options, samples=v.samples, seed=v.seed)
+    if result.interrupted:
+        raise KeyboardInterrupt
+    save_results(result.document, out)
+
+
+def evaluate_run(run: Path, config: ExperimentConfig) -> None:
+    """Evaluation episodes of the run's policy on the evaluation env, written as ``run/evaluation.json``."""
+    from crop_verify.evaluate import evaluate_policy
+
+    ev = config.evaluation
+    result = evaluate_policy(run / POLICY_FILE, ev.env, ev.episodes, ev.seed, ev.properties)
+    atomic_write_json(run / POST_STEPS["evaluate"], {**result, "properties_file": ev.properties})
+
+
+def main(argv: Sequence[str]) -> int:
+    """``python -m crop_verify.experiment verify|evaluate RUN_DIR EXPERIMENT_JSON``: one post-training step."""
+    if len(argv) != 3 or argv[0] not in POST_STEPS:
+        print(f"usage: python -m crop_verify.experiment {'|'.join(POST_STEPS)} RUN_DIR EXPERIMENT_JSON",
+              file=sys.stderr)
+        return 2
+    from crop_verify.runtime import configure_process
+
+    configure_process()
+    step, run = argv[0], Path(argv[1])
+    config, _ = read_experiment(argv[2])
+    (verify_run if step == "verify" else evaluate_run)(run, config)
+    return 0
