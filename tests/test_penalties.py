@@ -1,4 +1,5 @@
-"""Penalties per method (cost, hard-coded violation by containment, CROP buffer violation) and the Lagrange update."""
+"""Penalties per method (cost, hard-coded violation by containment, CROP buffer violation), the constraint hook and
+the Lagrange update."""
 
 import numpy as np
 import pytest
@@ -6,7 +7,7 @@ import torch
 
 from crop_verify.crop import CropBuffer, CropRule
 from crop_verify.properties import Property, PropertySet
-from crop_verify.rl.penalties import CostPenalty, CropViolation, HardcodedViolation, Lagrange, Penalty
+from crop_verify.rl.penalties import Constraint, CostPenalty, CropViolation, HardcodedViolation, Lagrange, Penalty
 from crop_verify.rl.ppo import mlp
 
 N, A = 23, 6
@@ -129,3 +130,23 @@ def test_lagrange_actor_advantage():
     lag = Lagrange(init=1.0, lr=0.1, limit=0.0)
     adv = lag.actor_advantage(torch.tensor([2.0, 0.0]), torch.tensor([1.0, -2.0]))
     assert adv.tolist() == [0.5, 1.0]
+
+
+def test_no_constraint_leaves_the_update_as_it_was():
+    none = Constraint()
+    adv = torch.tensor([2.0, -1.0])
+    assert none.actor_advantage(adv, torch.tensor([5.0, 5.0])) is adv
+    none.after_update([3.0, 4.0])
+    assert not none.cost_critic and none.metrics() == {} and none.state_dict() is None
+    none.load_state_dict(None)  # a checkpoint's ``lagrange`` entry of a method without a constraint
+
+
+def test_lagrange_as_the_trainer_s_constraint():
+    lag, reference = Lagrange(init=0.5, lr=0.1, limit=5.0), Lagrange(init=0.5, lr=0.1, limit=5.0)
+    assert lag.cost_critic and lag.metrics() == {"lambda": 0.5}
+    lag.after_update([])  # no episode ended in the rollout: unchanged
+    assert lag.value == 0.5
+    lag.after_update([8.0, 12.0])  # the mean cost of the episodes that ended
+    reference.update(10.0)
+    assert lag.value == reference.value and lag.metrics() == {"lambda": reference.value}
+    assert set(lag.state_dict()) == {"value", "optimizer"}  # the keys of the checkpoints written before the hook

@@ -15,7 +15,16 @@ from crop_verify import experiment, registry
 from crop_verify.crop import CropRule
 from crop_verify.envs.layouts import LAYOUTS
 from crop_verify.rl.config import TrainConfig
-from crop_verify.rl.penalties import CostPenalty, CropViolation, HardcodedViolation, Penalty, make_penalty
+from crop_verify.rl.penalties import (
+    Constraint,
+    CostPenalty,
+    CropViolation,
+    HardcodedViolation,
+    Lagrange,
+    Penalty,
+    make_constraint,
+    make_penalty,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -41,6 +50,9 @@ def test_every_method_has_its_penalty(method):
     kind = {"ppo": Penalty, "ppo_cost": CostPenalty, "ppo_violation": HardcodedViolation, "ppo_crop": CropViolation,
             "lppo": Penalty}[method]
     assert type(penalty) is kind
+    constraint = make_constraint(TrainConfig(registry.FIXED_ENV, method))
+    assert type(constraint) is (Lagrange if method == registry.CONSTRAINED_METHOD else Constraint)
+    assert constraint.cost_critic == (method == registry.CONSTRAINED_METHOD)
     assert set(registry.PENALTY_METHODS) | {registry.CONSTRAINED_METHOD, registry.OURS} <= set(registry.METHODS)
 
 

@@ -1,4 +1,6 @@
-"""What each method adds to PPO: a per-step penalty shaped into the reward, or the Lagrangian constraint.
+"""What each method adds to PPO: a per-step penalty shaped into the reward (``Penalty``), and a constraint on the
+actor's update (``Constraint``: none but ``lppo``'s ``Lagrange``). The trainer calls both through their hooks only;
+``make_penalty`` and ``make_constraint`` are the one place that names a method.
 
 The policy is fixed during a rollout, so the violation penalties of a whole rollout come from one batched pass at its
 end (``crop_verify.violation``: shared unit points scaled into every box). A box on which the verifier's sound
@@ -11,7 +13,7 @@ is ``violation_coef * violation``. ``ppo_cost``'s penalty is ``cost_coef * cost`
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -171,12 +173,21 @@ def make_penalty(config: TrainConfig, num_actions: int, input_size: int) -> Pena
         "ppo_violation": lambda: HardcodedViolation(
             **violation, properties=_hardcoded(config.hardcoded, num_actions, input_size)),
         "ppo_crop": lambda: CropViolation(**violation, num_actions=num_actions),
-        CONSTRAINED_METHOD: Penalty,  # its constraint is ``Lagrange``
+        CONSTRAINED_METHOD: Penalty,  # its constraint is ``Lagrange`` (``make_constraint``)
     }
     penalty = penalties[config.method]()
     if config.monitor_violation and not isinstance(penalty, ViolationPenalty):
         return PenaltySum((penalty, CropViolation(**{**violation, "coef": 0.0}, num_actions=num_actions)))
     return penalty
+
+
+def make_constraint(config: TrainConfig) -> Constraint:
+    """The method's constraint on the actor's update: ``lppo``'s ``Lagrange`` multiplier (with a cost critic), none
+    (``Constraint``) for the penalty methods. A constrained method of ``registry.METHODS`` gets its hook here."""
+    constraints: dict[str, Callable[[], Constraint]] = {
+        CONSTRAINED_METHOD: lambda: Lagrange(config.lagrange_init, config.lagrange_lr, config.resolved_cost_limit),
+    }
+    return constraints.get(config.method, Constraint)()
 
 
 def _hardcoded(path: str, num_actions: int, input_size: int) -> PropertySet:
@@ -187,13 +198,44 @@ def _hardcoded(path: str, num_actions: int, input_size: int) -> PropertySet:
     return props
 
 
-class Lagrange:
+class Constraint:
+    """The trainer's constraint hook; this base is no constraint (every method but ``lppo``), changing nothing.
+
+    ``cost_critic``: the agent gets a cost critic, whose advantages (GAE of the costs) reach ``actor_advantage``
+    beside the reward's. The trainer calls ``actor_advantage`` per minibatch, ``after_update`` once per update (after
+    the PPO epochs) with the costs of the episodes that ended in its rollout, and puts ``metrics`` into the metrics
+    row (its keys are columns of ``ppo.METRIC_COLUMNS``; a missing one is an empty cell).
+    """
+
+    cost_critic = False
+
+    def actor_advantage(self, adv_r: torch.Tensor, adv_c: torch.Tensor) -> torch.Tensor:
+        """The advantage the policy loss uses, from the reward's ``adv_r`` and the cost's ``adv_c``."""
+        return adv_r
+
+    def after_update(self, episode_costs: Sequence[float]) -> None:
+        """The costs of the episodes that ended in the update's rollout (none, possibly)."""
+
+    def metrics(self) -> dict[str, float]:
+        return {}
+
+    def state_dict(self) -> dict[str, Any] | None:
+        """None for no state (a checkpoint's ``lagrange`` entry of the methods without one)."""
+        return None
+
+    def load_state_dict(self, state: dict[str, Any] | None) -> None:
+        pass
+
+
+class Lagrange(Constraint):
     """LPPO's multiplier: ``lambda >= 0``, raised while the mean episode cost exceeds the limit, lowered below it.
 
     Once per rollout, one Adam step (OmniSafe's rule) on ``-lambda (J_c - d)``, then ``lambda`` is clamped at 0. Adam
     moves a scalar by about ``lr`` per step whatever the size of ``J_c - d``; plain gradient ascent with the same
     ``lr`` took early episode costs of about 100 into steps of about 3 and lambda to 80 within 30 updates.
     """
+
+    cost_critic = True
 
     def __init__(self, init: float, lr: float, limit: float) -> None:
         self.limit = limit
@@ -213,9 +255,17 @@ class Lagrange:
         with torch.no_grad():
             self.param.clamp_(min=0.0)
 
+    def after_update(self, episode_costs: Sequence[float]) -> None:
+        """``update`` with the mean cost of the episodes that ended; unchanged when none did."""
+        if len(episode_costs):
+            self.update(float(np.mean(episode_costs)))
+
     def actor_advantage(self, adv_r: torch.Tensor, adv_c: torch.Tensor) -> torch.Tensor:
         """``(A_r - lambda A_c) / (1 + lambda)``."""
         return (adv_r - self.value * adv_c) / (1.0 + self.value)
+
+    def metrics(self) -> dict[str, float]:
+        return {"lambda": self.value}
 
     def state_dict(self) -> dict[str, Any]:
         return {"value": self.value, "optimizer": self.optimizer.state_dict()}

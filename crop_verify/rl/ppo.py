@@ -1,7 +1,9 @@
 """The PPO trainer shared by all five methods: rollout, GAE, clipped losses, update.
 
-One ``Trainer`` runs every method; what differs is a ``Penalty`` shaped into the reward before GAE (cost, hard-coded
-violation, CROP violation) or, for ``lppo``, a cost critic and the ``Lagrange`` multiplier in the actor advantage.
+One ``Trainer`` runs every method; what differs comes through two hooks of ``rl.penalties``, with no method named
+here: a ``Penalty`` shaped into the reward before GAE (cost, hard-coded violation, CROP violation) and a
+``Constraint`` on the actor's update (for ``lppo``, a cost critic and the ``Lagrange`` multiplier in the actor
+advantage; none for the others).
 Vector envs step with gymnasium's SAME_STEP autoreset: every stored transition is real, the last step's observation,
 cost and success come from ``final_obs`` / ``final_info``, and a truncated episode bootstraps from ``V(final_obs)``
 (a terminated one does not).
@@ -22,9 +24,8 @@ from torch.nn import functional as F
 
 from crop_verify.crop import CropCollector, CropRule
 from crop_verify.envs import create_vector_env
-from crop_verify.registry import CONSTRAINED_METHOD
 from crop_verify.rl.config import ConfigError, TrainConfig
-from crop_verify.rl.penalties import Lagrange, make_penalty
+from crop_verify.rl.penalties import make_constraint, make_penalty
 
 METRIC_COLUMNS = ("update", "env_steps", "episodes", "success_rate", "mean_episode_cost", "mean_violation",
                   "properties_used", "buffer_size", "lambda", "policy_loss", "value_loss", "entropy", "steps_per_s",
@@ -60,7 +61,7 @@ def run_mlp(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
 
 
 class Agent(nn.Module):
-    """Separate actor (obs -> logits) and critic (obs -> value); ``lppo`` adds a cost critic."""
+    """Separate actor (obs -> logits) and critic (obs -> value); a constraint's agent adds a cost critic."""
 
     def __init__(self, obs_size: int, num_actions: int, hidden: tuple[int, ...], cost_critic: bool) -> None:
         super().__init__()
@@ -150,9 +151,10 @@ class Trainer:
         self.obs_size, self.num_actions = int(obs_space.shape[0]), int(act_space.n)
         if any(i >= self.obs_size for i in c.crop_psi_inputs):
             raise ConfigError(f"crop_psi_inputs {list(c.crop_psi_inputs)} out of range for {self.obs_size} inputs")
+        self.constraint = make_constraint(c)
         with torch.random.fork_rng(devices=[]):  # the initial weights from the seed, the global state restored after
             torch.manual_seed(c.seed)
-            self.agent = Agent(self.obs_size, self.num_actions, c.hidden, cost_critic=c.method == CONSTRAINED_METHOD)
+            self.agent = Agent(self.obs_size, self.num_actions, c.hidden, cost_critic=self.constraint.cost_critic)
         self.parameters = list(self.agent.parameters())  # listed once: walking the modules costs per minibatch
         # foreach: all tensors updated by a few batched calls, not small ops per tensor (torch's default only on GPUs)
         self.optimizer = torch.optim.Adam(self.parameters, lr=c.learning_rate, eps=1e-5, foreach=True)
@@ -160,8 +162,6 @@ class Trainer:
                         tuple(c.crop_psi), tuple(c.crop_psi_inputs), c.crop_match)
         self.collector = CropCollector(rule, c.num_envs)
         self.penalty = make_penalty(c, self.num_actions, self.obs_size)
-        self.lagrange = (Lagrange(c.lagrange_init, c.lagrange_lr, c.resolved_cost_limit)
-                         if c.method == CONSTRAINED_METHOD else None)
         self.update = 0
         self.episodes = 0
         self.window: deque[tuple[float, float]] = deque(maxlen=c.metrics_window)
@@ -221,7 +221,7 @@ class Trainer:
         adv, ret = gae(torch.from_numpy(rewards - penalties).float(), values,
                        shifted(values, final_values, last_values[0]), term, end, c.gamma, c.gae_lambda)
         cadv, cret = torch.zeros_like(adv), torch.zeros_like(ret)
-        if self.lagrange is not None:
+        if self.agent.cost_critic is not None:
             cadv, cret = gae(torch.from_numpy(costs).float(), cost_values,
                              shifted(cost_values, final_cost_values, last_values[1]), term, end, c.gamma, c.gae_lambda)
         return {"obs": obs_t, "actions": actions_t, "logprobs": logprobs,
@@ -248,8 +248,7 @@ class Trainer:
                 if c.norm_adv:
                     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
                     cadv = cadv - cadv.mean()
-                if self.lagrange is not None:
-                    adv = self.lagrange.actor_advantage(adv, cadv)
+                adv = self.constraint.actor_advantage(adv, cadv)
                 pg_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - c.clip_coef, 1 + c.clip_coef)).mean()
                 entropy = entropies.mean()
                 v_loss = self._value_loss(run_mlp(self.agent.critic, obs).squeeze(-1), flat["returns"][mb],
@@ -286,10 +285,9 @@ class Trainer:
                 group["lr"] = c.learning_rate * (1.0 - self.update / c.num_updates)
         batch = self.rollout()
         losses = self.learn(batch)
-        if self.lagrange is not None and batch["finished_costs"]:
-            self.lagrange.update(float(np.mean(batch["finished_costs"])))
+        self.constraint.after_update(batch["finished_costs"])
         self.update += 1
-        stats = batch["stats"]
+        stats, constraint = batch["stats"], self.constraint.metrics()
         window = np.array(self.window).reshape(-1, 2)
         return {
             "update": self.update, "env_steps": self.update * c.batch_size, "episodes": self.episodes,
@@ -297,7 +295,7 @@ class Trainer:
             "mean_episode_cost": window[:, 1].mean() if len(window) else "",
             "mean_violation": stats.get("mean_violation", ""), "properties_used": stats.get("properties_used", ""),
             "buffer_size": self.collector.live_size(),
-            "lambda": self.lagrange.value if self.lagrange is not None else "",
+            "lambda": constraint.get("lambda", ""),
             **losses, "steps_per_s": c.batch_size / (time.perf_counter() - start),
             "archive_size": len(self.collector.archive),
         }
@@ -308,7 +306,7 @@ class Trainer:
                 "window": list(self.window), "agent": self.agent.state_dict(),
                 "optimizer": self.optimizer.state_dict(), "penalty": self.penalty.state_dict(),
                 "collector": self.collector.state_dict(),
-                "lagrange": self.lagrange.state_dict() if self.lagrange is not None else None,
+                "lagrange": self.constraint.state_dict(),  # the key of the checkpoints before the hook
                 "generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -318,8 +316,7 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.penalty.load_state_dict(state["penalty"])
         self.collector.load_state_dict(state["collector"])
-        if self.lagrange is not None:
-            self.lagrange.load_state_dict(state["lagrange"])
+        self.constraint.load_state_dict(state["lagrange"])
         self.generator.set_state(state["generator"])
         self.obs = None
 
