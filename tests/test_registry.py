@@ -15,7 +15,16 @@ from crop_verify import experiment, registry
 from crop_verify.crop import CropRule
 from crop_verify.envs.layouts import LAYOUTS
 from crop_verify.rl.config import TrainConfig
-from crop_verify.rl.penalties import CostPenalty, CropViolation, HardcodedViolation, Penalty, make_penalty
+from crop_verify.rl.penalties import (
+    Constraint,
+    CostPenalty,
+    CropViolation,
+    HardcodedViolation,
+    Lagrange,
+    Penalty,
+    make_constraint,
+    make_penalty,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -28,7 +37,7 @@ def test_the_registry_imports_without_torch_or_pymunk():
 
 
 def test_every_env_id_is_registered_with_its_layout_and_steps():
-    assert experiment.ENVS == registry.ENVS == tuple(registry.ENV_IDS)
+    assert experiment.config.ENVS == registry.ENVS == tuple(registry.ENV_IDS)
     for env_id, (layout, steps) in registry.ENV_IDS.items():
         assert layout in LAYOUTS and gym.spec(env_id).max_episode_steps == steps
     assert {registry.FIXED_ENV, registry.DYNAMIC_ENV, registry.EVALUATION_ENV} <= set(registry.ENVS)
@@ -41,6 +50,9 @@ def test_every_method_has_its_penalty(method):
     kind = {"ppo": Penalty, "ppo_cost": CostPenalty, "ppo_violation": HardcodedViolation, "ppo_crop": CropViolation,
             "lppo": Penalty}[method]
     assert type(penalty) is kind
+    constraint = make_constraint(TrainConfig(registry.FIXED_ENV, method))
+    assert type(constraint) is (Lagrange if method == registry.CONSTRAINED_METHOD else Constraint)
+    assert constraint.cost_critic == (method == registry.CONSTRAINED_METHOD)
     assert set(registry.PENALTY_METHODS) | {registry.CONSTRAINED_METHOD, registry.OURS} <= set(registry.METHODS)
 
 
