@@ -84,9 +84,10 @@ def _substitute(net: BoundNet, coef: Tensor, offset: Tensor, magnitude: Tensor, 
         alpha, s, t, t_low = relax[j]
         if relu_coefs is not None:
             relu_coefs.append(coef)
-        magnitude = magnitude + coef.abs() @ net.crown_scale[j]
+        size = coef.abs()
+        magnitude = magnitude + size @ net.crown_scale[j]
         if drifts is not None and isinstance(drifts[j], Tensor):
-            offset = offset - (coef.abs() * drifts[j]).sum(-1)
+            offset = offset - torch.bmm(size.transpose(0, 1), drifts[j].unsqueeze(-1)).squeeze(-1).T
         neg = coef.clamp(max=0)
         offset = offset + torch.bmm(neg.transpose(0, 1), t.unsqueeze(-1)).squeeze(-1).T
         if t_low is not None:
