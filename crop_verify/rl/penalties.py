@@ -22,6 +22,7 @@ import torch
 
 from crop_verify.crop import CropBuffer
 from crop_verify.errors import ConfigError
+from crop_verify.optim import Adam
 from crop_verify.properties import PropertySet, load_properties
 from crop_verify.registry import CONSTRAINED_METHOD
 from crop_verify.rl.config import TrainConfig
@@ -240,7 +241,7 @@ class Lagrange(Constraint):
     def __init__(self, init: float, lr: float, limit: float) -> None:
         self.limit = limit
         self.param = torch.nn.Parameter(torch.tensor(float(init), dtype=torch.float64))
-        self.optimizer = torch.optim.Adam([self.param], lr=lr)
+        self.optimizer = Adam([self.param], lr=lr)
 
     @property
     def value(self) -> float:

@@ -24,6 +24,7 @@ from torch.nn import functional as F
 
 from crop_verify.crop import CropCollector, CropRule
 from crop_verify.envs import create_vector_env
+from crop_verify.optim import Adam
 from crop_verify.rl.config import ConfigError, TrainConfig
 from crop_verify.rl.penalties import make_constraint, make_penalty
 
@@ -157,7 +158,7 @@ class Trainer:
             self.agent = Agent(self.obs_size, self.num_actions, c.hidden, cost_critic=self.constraint.cost_critic)
         self.parameters = list(self.agent.parameters())  # listed once: walking the modules costs per minibatch
         # foreach: all tensors updated by a few batched calls, not small ops per tensor (torch's default only on GPUs)
-        self.optimizer = torch.optim.Adam(self.parameters, lr=c.learning_rate, eps=1e-5, foreach=True)
+        self.optimizer = Adam(self.parameters, lr=c.learning_rate, eps=1e-5)
         rule = CropRule(tuple(obs_space.low.tolist()), tuple(obs_space.high.tolist()), c.crop_eps, c.crop_beta,
                         tuple(c.crop_psi), tuple(c.crop_psi_inputs), c.crop_match)
         self.collector = CropCollector(rule, c.num_envs)
