@@ -8,6 +8,7 @@
 
     python benchmarks/bench_counting.py --seconds 60            # about 3 min + 8 min per policy
     python benchmarks/bench_counting.py --seconds 60 --skip-acas --models models/ppo_crop_fixed.onnx
+    python benchmarks/bench_counting.py --skip-acas --bounds alpha-crown   # the same search on alpha-CROWN bounds
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from crop_verify.estimate import wilson_interval
 from crop_verify.network import Network
 from crop_verify.onnx_io import load_onnx
 from crop_verify.properties import Property, load_property_file
+from crop_verify.registry import BOUNDS, DEFAULT_BOUNDS, DEFAULT_SEMANTICS, SEMANTICS
 from crop_verify.verify import VerifyOptions, verify_property
 from crop_verify.vnnlib import read_vnnlib
 
@@ -47,9 +49,12 @@ def main() -> None:
     parser.add_argument("--skip-acas", action="store_true")
     parser.add_argument("--models", type=Path, nargs="*", default=sorted((ROOT / "models").glob("*.onnx")))
     parser.add_argument("--properties", default="hardcoded")
+    parser.add_argument("--bounds", choices=BOUNDS, default=DEFAULT_BOUNDS, help="the counting search's bound rule")
+    parser.add_argument("--semantics", choices=SEMANTICS, default=DEFAULT_SEMANTICS)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    options = VerifyOptions(time_limit=args.seconds, tolerance_pct=0.0)
+    options = VerifyOptions(time_limit=args.seconds, tolerance_pct=0.0, bounds=args.bounds, semantics=args.semantics)
+    print(f"bounds {args.bounds}, semantics {args.semantics}")
     if not args.skip_acas and ACAS.is_dir():
         print(f"1. ACAS Xu property 2, {args.seconds:g} s each")
         print("   net   certified [lower, upper] %      width   boxes   Monte Carlo % (95 % CI, 4M points)")

@@ -139,11 +139,14 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, nargs="+", default=[10.0, 60.0], help="time budgets per run")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     parser.add_argument("--skip-throughput", action="store_true")
+    parser.add_argument("--skip-gaps", action="store_true", help="section 1 only")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     if not args.skip_throughput:
         bench_throughput()
+    if args.skip_gaps:
+        return
     gap_table("2. certified gap on navigation-shaped properties (percentage points)", navigation_cases(), args.seconds)
     gap_table("3. certified gap on the deep 5-input network", [deep_case()], args.seconds)
 

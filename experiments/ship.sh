@@ -5,11 +5,13 @@
 # one of the first of its ten episodes it fails or is pinned in (<method>_<env>_failed.gif, when one fails),
 # and reports/paper/ (with the coefficient sweep). Run from the repository root:
 #
-#   experiments/ship.sh runs/paper runs/pilot_v1/sweep runs/ppo_v1
+#   experiments/ship.sh runs/paper runs/sweep1m runs/ppo_v1
 #
-# RUNS: the protocol's runs dir; SWEEP: the pilot sweep's train runs (docs/training.md); PPO: plain-PPO runs
+# RUNS: the protocol's runs dir; SWEEP: the pilot sweep's train runs at the protocol's 1M-step budget
+# (docs/training.md, "Penalty coefficients"); PPO: plain-PPO runs
 # <PPO>/FixedObstacles and <PPO>/DynamicObstacles (`crop-verify train --env crop_verify/FixedObstacles-v1 --method ppo
-# --steps 150000 --seed 0 --out <PPO>/FixedObstacles`), shipped as models/ppo_{fixed,dynamic}.onnx.
+# --steps 1000000 --seed 0 --out <PPO>/FixedObstacles`, the protocol's budget and trainer defaults), shipped as
+# models/ppo_{fixed,dynamic}.onnx.
 set -euo pipefail
 runs=${1:?usage: experiments/ship.sh RUNS SWEEP PPO}
 sweep=${2:?usage: experiments/ship.sh RUNS SWEEP PPO}
