@@ -44,6 +44,7 @@ from crop_verify.sb3 import CropCallback, CropVecEnv, ppo_kwargs
 from crop_verify.stats import mean_ci
 
 METHODS = ("plain", "cost", "crop")
+LABELS = {"plain": "SB3", "cost": "SB3 + cost penalty", "crop": "SB3 + CROP"}  # in the figure
 WINDOW = 20  # episodes per metrics row: TrainConfig.metrics_window
 COLUMNS = ("update", "env_steps", "episodes", "success_rate", "mean_episode_cost", "mean_return",
            "properties_collected", "properties_used", "violation_pct", "steps_per_s")
@@ -223,12 +224,13 @@ def _plot(groups: dict[tuple[str, str], list[Path]], path: Path) -> None:
                 steps = min(len(s) for s, _ in curves)
                 x = curves[0][0][:steps]
                 y = np.array([v[:steps] for _, v in curves])
-                line, = ax.plot(x, y.mean(axis=0), label=f"{method} ({len(runs)} seeds)")
+                line, = ax.plot(x, y.mean(axis=0), label=f"{LABELS.get(method, method)} ({len(runs)} seeds)")
                 ax.fill_between(x, y.min(axis=0), y.max(axis=0), color=line.get_color(), alpha=0.2)
         row[0].set_ylabel(f"{task}: {label}")
         row[1].set_ylabel(f"{task}: cost per episode")
         for ax in row:
             ax.set_xlabel("env steps")
+            ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))
             ax.grid(alpha=0.3)
         row[0].legend(fontsize=8)
     fig.suptitle("SB3 + CROP, SB3, SB3 + cost penalty (training, window of 20 episodes; band: min-max over seeds)",
