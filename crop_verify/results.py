@@ -297,8 +297,9 @@ def wide_notes(doc: Mapping[str, Any], props: PropertySet) -> str:
         width = row["violation_upper_pct"] - row["violation_lower_pct"]
         if row["status"] == Status.EXACT or row["stop"] == Stop.TOLERANCE or width <= WIDE_PCT:
             continue
-        why = {Stop.TIME: f"time limit; {free[row['name']]} of {props.input_size} inputs free, where input splitting "
-                       "narrows the interval slowly",
+        n = free[row["name"]]
+        slowly = ", where input splitting narrows the interval slowly" if 2 * n > props.input_size else ""
+        why = {Stop.TIME: f"time limit; {n} of {props.input_size} inputs free{slowly}",
                Stop.EXHAUSTED: "nothing left to split: near-ties or the --max-boxes cap", Stop.INTERRUPT: "interrupted"}
         sampled, ci = _sampled_cells(row)
         relus = row.get("undecided_unstable_relus")

@@ -166,5 +166,7 @@ def test_a_wide_interval_gets_one_line_saying_why_with_the_sampled_estimate(tmp_
     assert wide_notes(doc, props) == (
         "P_wide: still wide after 5.07 s (time limit; 2 of 3 inputs free, where input splitting narrows the interval "
         "slowly); sampled 57.45 % [56.47, 58.42]\n")
+    narrow = {**doc, "results": [{**doc["results"][1], "violation_upper_pct": 90.0}]}
+    assert "(time limit; 1 of 3 inputs free); sampled" in wide_notes(narrow, props)  # few free: only time was short
     stopped = {**doc, "results": [{**doc["results"][0], "stop": "exhausted"}]}
     assert wide_notes(stopped, props).startswith("P_wide: still wide after 5.07 s (nothing left to split: near-ties")
