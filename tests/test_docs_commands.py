@@ -36,6 +36,10 @@ BUDGETS = (  # (pattern, replacement): the same commands on budgets of seconds
     (r"experiments/paper\.toml", "tiny.toml"),
     (r"(?<=\s)/shared/", "shared-fs/"),  # a cluster's shared file system: a folder here
 )
+EXAMPLE_BUDGETS = {  # an example's own defaults (seconds of verification, episodes) cut to seconds in all
+    "examples/sb3_train_verify.py": ("--time-limit 0.5", "--episodes 1"),
+    "examples/sb3_crop.py": ("--total-time 1",),
+}
 PLACEHOLDER = re.compile(r"(?<![\w/.-])[A-Z][A-Z_]{2,}(?![a-z])|\.\.\.|\[-")
 
 
@@ -59,6 +63,8 @@ def _budgeted(command: str) -> str:
     steps = TINY_TRAIN if command.split()[:2] == ["crop-verify", "train"] else "--steps 64"
     command = re.sub(r"--steps [\d_]+", steps, command)
     words = command.split()
+    if words[0] == "python" and words[1] in EXAMPLE_BUDGETS:
+        command += "".join(f" {option}" for option in EXAMPLE_BUDGETS[words[1]] if option.split()[0] not in words)
     if words[0] == "crop-verify" and words[1].endswith(".onnx") and "--time-limit" not in words:
         command += " --time-limit 0.5"  # the verifier's default is 60 s per property
     return command
@@ -126,6 +132,8 @@ def test_commands_are_found_and_templates_left_out():
     assert _budgeted("crop-verify train --env e --steps 150000 --out r") == \
         f"crop-verify train --env e {TINY_TRAIN} --out r"
     assert _budgeted("crop-verify m.onnx hardcoded") == "crop-verify m.onnx hardcoded --time-limit 0.5"
+    assert _budgeted("python examples/sb3_train_verify.py --episodes 3 --out r") == \
+        "python examples/sb3_train_verify.py --episodes 1 --out r --time-limit 0.5"
     assert _budgeted("crop-verify report runs/paper --out r --sweep s") == "crop-verify report runs/paper --out r"
 
 
