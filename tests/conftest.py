@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+from hypothesis import settings
 
 from crop_verify.registry import Status, Stop
 from crop_verify.verify import VerificationResult
@@ -18,3 +19,9 @@ def make_result(name: str, lower_pct: float, upper_pct: float, status: str = Sta
 def verification_result():
     """``make_result`` as a fixture."""
     return make_result
+
+
+# Property tests draw the same examples on every run and every machine (a fresh clone has no example database):
+# a failure is reproducible, never a draw of the day.
+settings.register_profile("deterministic", derandomize=True, database=None)
+settings.load_profile("deterministic")
