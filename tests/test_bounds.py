@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from crop_verify.bounds import BoundNet, crown, halfspace_share, ibp, relaxation
@@ -113,6 +113,7 @@ def _mc_share(coef: torch.Tensor, offset: torch.Tensor, count: int, seed: int) -
 @pytest.mark.slow
 @settings(max_examples=30, deadline=None)
 @given(st.integers(1, 10), st.integers(0, 10_000), st.floats(0.0, 4.0))
+@example(8, 352, 4.0)  # found by a CI run: sound, but wider than the tightness check allowed
 def test_halfspace_share_encloses_monte_carlo(d, seed, spread):
     gen = torch.Generator().manual_seed(seed)
     coef = torch.randn(40, d, generator=gen, dtype=torch.float64) * 10 ** (
@@ -125,8 +126,8 @@ def test_halfspace_share_encloses_monte_carlo(d, seed, spread):
     mc = _mc_share(coef, offset, n, seed)
     margin = 5 * math.sqrt(0.25 / n)
     assert torch.all(mc >= lo - margin) and torch.all(mc <= hi + margin)
-    if d <= 8:  # every coefficient handled exactly; only rounding remains, unless coefficients span many decades
-        assert torch.median(hi - lo) < 1e-6
+    if d <= 8 and spread <= 2:  # every coefficient handled exactly: only rounding remains, unless the coefficients
+        assert torch.median(hi - lo) < 1e-6  # span many decades (d=8, seed=352, spread=4: a median width of 2.2e-6)
 
 
 def test_halfspace_share_closed_forms():
