@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from test_penalties import A, N, half_policy  # tests/ is on the path (pytest's prepend import mode)
 
 from crop_verify.crop import CropBuffer, CropRule
 from crop_verify.estimate import violation_counts
@@ -14,23 +15,6 @@ from crop_verify.violation import (
     bound_decisions,
     is_relu_stack,
 )
-
-N, A = 23, 6
-
-
-def half_policy() -> torch.nn.Sequential:
-    """Argmax is action 0 where x_0 < 0.5, else action 1."""
-    net = mlp((N, 1, A), 1.0)
-    with torch.no_grad():
-        net[0].weight.zero_()
-        net[0].weight[0, 0] = 1.0
-        net[0].bias.zero_()
-        net[-1].weight.zero_()
-        net[-1].weight[1, 0] = 2.0
-        net[-1].bias.fill_(-10.0)
-        net[-1].bias[0] = 1.0
-        net[-1].bias[1] = 0.0
-    return net
 
 
 def boxes(*intervals: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
