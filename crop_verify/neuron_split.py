@@ -11,6 +11,12 @@ bounds contradict (a lower bound above an upper one in some layer) holds no inpu
 cover its domain, so when every leaf is safe the property holds (``unsat``). The neuron to split is the one whose
 relaxation costs the undecided rows' upper bounds the most, BaBSR's estimate: its triangle relaxation's intercept
 times its |coefficient| in those bounds.
+
+Every bounded domain also proposes a counterexample, as alpha-beta-CROWN checks its bounds' primal points: the box
+corner that maximises the linear upper bound of its worst clause's binding row. Where the network is nearly affine
+on the domain that corner is nearly its maximiser, so the search that is looking for a proof finds the violations
+that gradient attacks miss (a corner is any point of the box: it need not satisfy the domain's phases). Candidates
+are only candidates: the caller confirms them on the model as given.
 """
 
 from __future__ import annotations
@@ -31,6 +37,8 @@ BATCH = 32
 MAX_DOMAINS = 200_000
 ITERATIONS = 10
 """alpha-beta-CROWN steps per batch of children."""
+ASCENT_STEPS = 20
+"""Gradient steps that polish the candidates of domains that cannot be split further (``ascend``)."""
 STUCK_ITERATIONS, STUCK_LR, STUCK_ROUNDS = 100, 0.5, 3
 """For a domain with no unstable ReLU left to split, the network is affine on it and only the split terms can close
 its gap (their optimum is the linear program's): measured on 2-input networks, 10 steps left such domains at
@@ -41,13 +49,15 @@ up to ``STUCK_ROUNDS`` rounds of 4 times as many steps each."""
 @dataclass(frozen=True)
 class SplitResult:
     """How the search ended: ``proved`` when every domain is safe; ``stop`` is "proved", "time", "stuck" (an
-    undecided domain with no unstable ReLU left to split) or "domains" (more than ``MAX_DOMAINS`` open)."""
+    undecided domain with no unstable ReLU left to split), "domains" (more than ``MAX_DOMAINS`` open) or
+    "counterexample" (a domain's candidate is unsafe in the float64 network: ``witnesses``, unit points (k, d))."""
 
     proved: bool
     stop: str
     domains: int
     open: int
     seconds: float
+    witnesses: Tensor | None = None
 
 
 def _phases(net: BoundNet, states: Tensor) -> tuple[Tensor, ...]:
@@ -106,6 +116,38 @@ def assess(b: LinearBounds, groups: int, rows: int) -> tuple[Tensor, Tensor, Ten
     return safe, need, badness
 
 
+def candidates(b: LinearBounds, groups: int, rows: int) -> Tensor:
+    """Per domain the unit-cube corner (B, d) that maximises the linear upper bound of its worst clause's binding
+    row (the clause closest to unsafe, its row with the lowest upper bound): the domain's proposed counterexample."""
+    batch = b.upper.shape[0]
+    upper = b.upper.view(batch, groups, rows)
+    clause = upper.amin(-1).argmax(-1)
+    row = upper[torch.arange(batch), clause].argmin(-1)
+    coef = b.upper_A[torch.arange(batch), clause * rows + row]
+    return (coef > 0).to(DTYPE)
+
+
+def unsafe_points(net: BoundNet, u: Tensor, groups: int, rows: int) -> Tensor:
+    """The points of ``u`` (N, d) whose spec rows are all >= 0 in some clause in the float64 network."""
+    values = net.forward(u).view(len(u), groups, rows)
+    return u[(values >= 0).all(-1).any(-1)]
+
+
+def ascend(net: BoundNet, u: Tensor, groups: int, rows: int, steps: int = ASCENT_STEPS) -> Tensor:
+    """``u`` (N, d) after ``steps`` signed-gradient steps up the float64 network's best clause margin, in the unit
+    cube (the first of a tenth of its width, decaying to a two-hundredth): candidates polished where the corner
+    was not enough."""
+    with torch.inference_mode(False), torch.enable_grad():
+        u = u.clone()
+        for t in range(steps):
+            u.requires_grad_(True)
+            margin = net.forward(u).view(len(u), groups, rows).amin(-1).amax(-1)
+            (grad,) = torch.autograd.grad(margin.sum(), u)
+            with torch.no_grad():
+                u = (u + 0.1 * 0.05 ** (t / max(steps - 1, 1)) * grad.sign()).clamp_(0.0, 1.0)
+    return u.detach()
+
+
 def pick_neurons(b: LinearBounds, need: Tensor, states: Tensor) -> Tensor:
     """The neuron (index into the concatenated hidden layers) to split in each domain (-1 where none is unstable):
     the largest ``gap x sum |coefficient|`` over the undecided rows' upper bounds, among unsplit neurons."""
@@ -120,52 +162,92 @@ def pick_neurons(b: LinearBounds, need: Tensor, states: Tensor) -> Tensor:
     return torch.where(score.amax(-1) > 0, best, -1)
 
 
+class ReluSearch:
+    """A resumable branch and bound over ReLU phases: ``run`` searches until every domain is safe, a candidate
+    counterexample is found, its time is up or more than ``max_domains`` are open, and a later ``run`` goes on from
+    the open domains (``root``: the root domain's bounds, if already computed, e.g. by alpha-CROWN)."""
+
+    def __init__(self, net: BoundNet, groups: int, rows: int, iterations: int = ITERATIONS,
+                 root: LinearBounds | None = None, batch: int = BATCH, max_domains: int = MAX_DOMAINS) -> None:
+        self.net, self.groups, self.rows = net, groups, rows
+        self.iterations, self.batch, self.max_domains = iterations, batch, max_domains
+        self.seconds, self.domains, self.final = 0.0, 0, None
+        self.root = root
+        self.pool: tuple[Tensor, ...] | None = None  # states, badness, pick, pre-activation lower and upper bounds
+
+    def _result(self, proved: bool, stop: str, start: float, witnesses: Tensor | None = None) -> SplitResult:
+        self.seconds += time.perf_counter() - start
+        open_ = 0 if self.pool is None else len(self.pool[0])
+        result = SplitResult(proved, stop, self.domains, open_, self.seconds, witnesses)
+        if stop in ("proved", "counterexample", "stuck"):
+            self.final = result
+        return result
+
+    def _add(self, b: LinearBounds, states: Tensor, keep: tuple[Tensor, ...] | None = None,
+             parent: tuple[Tensor, Tensor] | None = None) -> Tensor | None:
+        """Assess the bounded domains ``states``: their unsafe candidates if any, else None with the unsafe ones
+        (after the stuck domains' rescue) added to the pool beside ``keep``, the pool's untouched rest."""
+        net, groups, rows = self.net, self.groups, self.rows
+        self.domains += len(states)
+        safe, need, badness = assess(b, groups, rows)
+        found = unsafe_points(net, candidates(b, groups, rows)[~safe], groups, rows)
+        if len(found):
+            return found
+        pick = pick_neurons(b, need, states)
+        for rescue in range(STUCK_ROUNDS if parent is not None else 0):  # nothing left to split: optimise the
+            stuck = ~safe & (pick < 0)                                     # split terms much further
+            if not bool(stuck.any()):
+                break
+            again = bound_domains(net, states[stuck], STUCK_ITERATIONS * 4 ** rescue, STUCK_LR,
+                                  (parent[0][stuck], parent[1][stuck]))
+            safe[stuck], need[stuck], badness[stuck] = assess(again, groups, rows)
+        stuck = ~safe & (pick < 0)
+        if bool(stuck.any()):  # the search ends here: a last look for a counterexample near these domains' corners
+            found = unsafe_points(net, ascend(net, candidates(b, groups, rows)[stuck], groups, rows), groups, rows)
+            if len(found):
+                return found
+        new = (states[~safe], badness[~safe], pick[~safe], *(t[~safe] for t in _keep(b)))
+        self.pool = new if keep is None else tuple(torch.cat([a, b_]) for a, b_ in zip(keep, new))
+        return None
+
+    def run(self, time_limit: float) -> SplitResult:
+        """Search for at most ``time_limit`` more seconds (at least one batch); a finished search returns its end."""
+        if self.final is not None:
+            return self.final
+        start = time.perf_counter()
+        net, iterations = self.net, self.iterations
+        with torch.inference_mode():
+            if self.pool is None:
+                states = torch.zeros(1, sum(w.shape[0] for w in net.weights[:-1]), dtype=torch.int8)
+                b = self.root if self.root is not None else bound_domains(net, states, iterations)
+                found = self._add(b, states)
+                if found is not None:
+                    return self._result(False, "counterexample", start, found)
+            while len(self.pool[0]):
+                states, bad, picks, lo, hi = self.pool
+                if bool((picks < 0).any()):
+                    return self._result(False, "stuck", start)
+                if len(states) > self.max_domains:
+                    return self._result(False, "domains", start)
+                k = min(self.batch, len(states))
+                top = torch.topk(bad, k).indices
+                rest = torch.ones(len(states), dtype=torch.bool)
+                rest[top] = False
+                parent = (torch.cat([lo[top]] * 2), torch.cat([hi[top]] * 2))
+                children = torch.cat([states[top], states[top]])
+                split = torch.cat([picks[top], picks[top]])
+                children[torch.arange(2 * k), split] = torch.cat([torch.ones(k, dtype=torch.int8),
+                                                                   -torch.ones(k, dtype=torch.int8)])
+                b = bound_domains(net, children, iterations, parent=parent)
+                found = self._add(b, children, tuple(t[rest] for t in self.pool), parent)
+                if found is not None:
+                    return self._result(False, "counterexample", start, found)
+                if len(self.pool[0]) and time.perf_counter() - start > time_limit:
+                    return self._result(False, "time", start)
+        return self._result(True, "proved", start)
+
+
 def prove(net: BoundNet, groups: int, rows: int, time_limit: float, iterations: int = ITERATIONS,
           root: LinearBounds | None = None, batch: int = BATCH, max_domains: int = MAX_DOMAINS) -> SplitResult:
-    """Search ReLU phases until every domain is safe, ``time_limit`` seconds pass or more than ``max_domains`` are
-    open (``root``: the root domain's bounds, if already computed, e.g. by alpha-CROWN)."""
-    start = time.perf_counter()
-    total = sum(w.shape[0] for w in net.weights[:-1])
-    with torch.inference_mode():
-        states = torch.zeros(1, total, dtype=torch.int8)
-        b = root if root is not None else bound_domains(net, states, iterations)
-        safe, need, badness = assess(b, groups, rows)
-        domains = 1
-        pool_states, pool_bad = states[~safe], badness[~safe]
-        pool_pick = pick_neurons(b, need, states)[~safe]
-        pool_lo, pool_hi = (t[~safe] for t in _keep(b))
-        while len(pool_states):
-            if bool((pool_pick < 0).any()):
-                return SplitResult(False, "stuck", domains, len(pool_states), time.perf_counter() - start)
-            if time.perf_counter() - start > time_limit:
-                return SplitResult(False, "time", domains, len(pool_states), time.perf_counter() - start)
-            if len(pool_states) > max_domains:
-                return SplitResult(False, "domains", domains, len(pool_states), time.perf_counter() - start)
-            k = min(batch, len(pool_states))
-            top = torch.topk(pool_bad, k).indices
-            keep = torch.ones(len(pool_states), dtype=torch.bool)
-            keep[top] = False
-            parents, picks = pool_states[top], pool_pick[top]
-            bounds = (torch.cat([pool_lo[top]] * 2), torch.cat([pool_hi[top]] * 2))
-            children = torch.cat([parents, parents])
-            rows_ = torch.arange(2 * k)
-            children[rows_, torch.cat([picks, picks])] = torch.cat([torch.ones(k, dtype=torch.int8),
-                                                                     -torch.ones(k, dtype=torch.int8)])
-            b = bound_domains(net, children, iterations, parent=bounds)
-            domains += 2 * k
-            safe, need, badness = assess(b, groups, rows)
-            pick = pick_neurons(b, need, children)
-            for rescue in range(STUCK_ROUNDS):  # nothing left to split: optimise the split terms much further
-                stuck = ~safe & (pick < 0)
-                if not bool(stuck.any()):
-                    break
-                again = bound_domains(net, children[stuck], STUCK_ITERATIONS * 4 ** rescue, STUCK_LR,
-                                      (bounds[0][stuck], bounds[1][stuck]))
-                safe[stuck], need[stuck], badness[stuck] = assess(again, groups, rows)
-            pool_states = torch.cat([pool_states[keep], children[~safe]])
-            pool_bad = torch.cat([pool_bad[keep], badness[~safe]])
-            pool_pick = torch.cat([pool_pick[keep], pick[~safe]])
-            kept_lo, kept_hi = _keep(b)
-            pool_lo = torch.cat([pool_lo[keep], kept_lo[~safe]])
-            pool_hi = torch.cat([pool_hi[keep], kept_hi[~safe]])
-    return SplitResult(True, "proved", domains, 0, time.perf_counter() - start)
+    """One ``ReluSearch`` run of ``time_limit`` seconds."""
+    return ReluSearch(net, groups, rows, iterations, root, batch, max_domains).run(time_limit)

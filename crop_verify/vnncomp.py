@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -108,6 +109,7 @@ def _check_values(net: Network, confirmer: _Confirmer, props: Sequence[Property]
                                 f"tail?), and VNN-LIB constraints refer to the outputs' values")
 
 
+CERTIFIED = "certified violating box"
 QUICK_SEARCH = SearchOptions(samples=8192, steps=20, starts=64)
 ATTACK = SearchOptions(samples=4096, steps=20, starts=1024, rounds=1000, seed=1)
 """The gradient attack between verification slices: many starts per clause, PGD rounds until its time is up."""
@@ -147,21 +149,23 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
         if answer is not None:
             return answer
     reserve = min(RESERVE_SHARE * timeout, RESERVE_SECONDS)
+    searches: dict[str, Any] = {}
     for prop in spec.properties:
         outcome = "unknown"
-        # a short verification slice and an attack; verification with the rest but a reserve, then a last attack
+        # a short verification slice and an attack (not after a neuron-split slice: that search proposes its own
+        # candidates in every batch); verification with the rest but a reserve, then a last attack
         for stage in (0, 1):
             seconds = min(FIRST_SLICE, left()) if stage == 0 else left() - reserve
             if seconds > 0:
-                outcome, candidates = decide_property(net, prop, seconds, bounds, semantics)
+                outcome, candidates = decide_property(net, prop, seconds, bounds, semantics, searches)
                 if outcome == "unsat":
                     break
-                answer = found(prop, candidates, "certified violating box")
+                answer = found(prop, candidates, CERTIFIED if outcome == "violated" else "branch-and-bound candidate")
                 if answer is not None:
                     return answer
-                if len(candidates):
+                if outcome == "violated":
                     return Answer("timeout", time.perf_counter() - start, "violating box, no float32 witness")
-            budget = min(ATTACK_SECONDS, left()) if stage == 0 else left()
+            budget = (0.0 if prop.name in searches else min(ATTACK_SECONDS, left())) if stage == 0 else left()
             if budget > 0:
                 answer = found(prop, find_counterexamples(net, prop, attack, time_limit=budget, float32=float32),
                                "gradient attack")
@@ -173,10 +177,13 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
 
 
 def decide_property(net: Network, prop: Property, seconds: float, bounds: str = DEFAULT_BOUNDS,
-                    semantics: str = DEFAULT_SEMANTICS) -> tuple[str, np.ndarray]:
-    """Whether ``prop``'s unsafe region is unreachable (``"unsat"``) within ``seconds``, else ``"unknown"`` with
-    the centres of boxes certified violating (to confirm as witnesses; empty if none). Input splitting where few
-    inputs are free or the network is not piecewise linear; else alpha-CROWN at the root and neuron splitting."""
+                    semantics: str = DEFAULT_SEMANTICS, searches: dict[str, Any] | None = None
+                    ) -> tuple[str, np.ndarray]:
+    """Whether ``prop``'s unsafe region is unreachable (``"unsat"``) within ``seconds``; else ``"violated"`` with
+    the centres of boxes certified violating, or ``"unknown"`` with candidate counterexamples of the neuron-split
+    search (either to confirm as witnesses; empty if none). Input splitting where few inputs are free or the network
+    is not piecewise linear; else alpha-CROWN at the root and neuron splitting. ``searches`` keeps the neuron-split
+    search of each property between calls, so that a later call goes on from the open domains."""
     from crop_verify import neuron_split
     from crop_verify.bounds import BoundNet, alpha_crown, crown
     from crop_verify.verify import Spec, _spec
@@ -192,20 +199,34 @@ def decide_property(net: Network, prop: Property, seconds: float, bounds: str = 
         result = verify_property(net, prop, options)
         boxes = result.violating_boxes
         if boxes is not None and len(boxes):
-            return "unknown", (boxes[:64, 0] + boxes[:64, 1]) / 2
+            return "violated", (boxes[:64, 0] + boxes[:64, 1]) / 2
         return ("unsat" if result.upper_pct == 0.0 and result.status == Status.EXACT else "unknown"), boxes[:0, 0]
     import torch
 
     start = time.perf_counter()
-    ones = torch.ones(1, bnet.input_size, dtype=torch.float64)
-    with torch.inference_mode():
-        root = crown(bnet, torch.zeros_like(ones), ones)
-        if bool(neuron_split.assess(root, spec.groups, spec.rows)[0].all()):
-            return "unsat", np.zeros((0, net.input_size))
-        root = alpha_crown(bnet, torch.zeros_like(ones), ones)
+    none = np.zeros((0, net.input_size))
+    search = None if searches is None else searches.get(prop.name)
+    if search is None:
+        ones = torch.ones(1, bnet.input_size, dtype=torch.float64)
+        with torch.inference_mode():
+            root = crown(bnet, torch.zeros_like(ones), ones)
+            if bool(neuron_split.assess(root, spec.groups, spec.rows)[0].all()):
+                return "unsat", none
+            found = neuron_split.unsafe_points(bnet, neuron_split.candidates(root, spec.groups, spec.rows),
+                                               spec.groups, spec.rows)
+            if len(found):
+                return "unknown", bnet.to_input(found.numpy())
+            root = alpha_crown(bnet, torch.zeros_like(ones), ones)
+        search = neuron_split.ReluSearch(bnet, spec.groups, spec.rows, root=root)
+        if searches is not None:
+            searches[prop.name] = search
     left = seconds - (time.perf_counter() - start)
-    result = neuron_split.prove(bnet, spec.groups, spec.rows, left, root=root) if left > 0 else None
-    return ("unsat" if result is not None and result.proved else "unknown"), np.zeros((0, net.input_size))
+    if left <= 0:
+        return "unknown", none
+    result = search.run(left)
+    if result.witnesses is not None:
+        return "unknown", bnet.to_input(result.witnesses.numpy())
+    return ("unsat" if result.proved else "unknown"), none
 
 
 @dataclass(frozen=True)

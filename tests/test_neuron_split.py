@@ -44,6 +44,36 @@ def test_never_proves_a_property_that_the_grid_violates(seed):
     assert not result.proved
 
 
+@pytest.mark.parametrize("seed", [3, 4, *(pytest.param(s, marks=pytest.mark.slow) for s in (1, 2, 5))])
+def test_a_violated_property_ends_in_a_counterexample_that_is_one(seed):
+    """The search checks its candidates (its bounds' maximising corners, polished by gradient where a domain cannot
+    be split further) in the network: it ends in one, and what it returns is unsafe. (Seed 0 ends "stuck" at 1,785
+    domains: the search is not complete.)"""
+    net = small_net(seed)
+    top, slack = grid_max(net)
+    threshold = top - slack - 0.05  # the grid has points inside the unsafe region
+    result = neuron_split.prove(bound_net(net, threshold), 1, 1, time_limit=math.inf, max_domains=1000)
+    assert result.stop == "counterexample" and not result.proved
+    u = result.witnesses.numpy()
+    assert ((u >= 0) & (u <= 1)).all()
+    y = net.forward(bound_net(net, threshold).to_input(u))
+    assert (y[:, 0] - y[:, 1] >= threshold).all()
+
+
+def test_a_resumed_search_is_the_same_search():
+    """``ReluSearch.run`` in slices of one batch each ends where one uninterrupted run ends, after as many domains."""
+    net = small_net(4)
+    top, slack = grid_max(net)
+    bnet = bound_net(net, top + slack + 1e-6)
+    whole = neuron_split.ReluSearch(bnet, 1, 1, max_domains=60).run(math.inf)
+    search = neuron_split.ReluSearch(bnet, 1, 1, max_domains=60)
+    result = search.run(0.0)
+    while result.stop == "time":
+        result = search.run(0.0)
+    assert (result.stop, result.proved, result.domains) == (whole.stop, whole.proved, whole.domains)
+    assert search.run(math.inf) == result  # a finished search returns its end
+
+
 @pytest.mark.slow
 def test_proves_properties_that_hold_with_room_to_spare_and_never_wrongly():
     proved = 0
