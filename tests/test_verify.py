@@ -229,7 +229,17 @@ def test_tolerance_stop():
 
 
 @pytest.mark.slow
-def test_memory_cap_evicts_but_stays_sound():
+@pytest.mark.slow
+def test_memory_cap_evicts_but_stays_sound(monkeypatch):
+    """On a clock of 50 ms per reading (the same search on a loaded machine: a 1 s wall budget left 0 boxes evicted
+    under load 5), a cap of 64 open boxes evicts and the interval stays sound."""
+    readings = []
+
+    def clock() -> float:
+        readings.append(None)
+        return 0.05 * len(readings)
+
+    monkeypatch.setattr(verify_module, "time", SimpleNamespace(perf_counter=clock))
     net, prop = _hard()
     res = verify_property(net, prop, exact(time_limit=1.0, batch_size=64, max_boxes=64))
     assert res.stats["evicted_boxes"] > 0 and res.stats["open_boxes"] <= 64 and res.status == "bounded"

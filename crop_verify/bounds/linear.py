@@ -3,14 +3,15 @@ linear relaxations, every intermediate layer bounded by CROWN too (and by IBP), 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import copy
+from dataclasses import dataclass, fields, replace
 
 import torch
 from torch import Tensor
 
 from crop_verify.bounds.activations import ACTIVATIONS, Relaxation, relaxation_gap
 from crop_verify.bounds.interval import IntervalBounds, clip, interval_layer
-from crop_verify.bounds.net import BoundNet, drift
+from crop_verify.bounds.net import BoundNet, cast, drift
 from crop_verify.bounds.rounding import DTYPE
 from crop_verify.optim import Adam
 
@@ -288,6 +289,8 @@ def crown(net: BoundNet, lower: Tensor, upper: Tensor,
 
 ALPHA_ITERATIONS = 20
 ALPHA_LR = 0.1
+OPTIMISE_DTYPE = torch.float32
+"""The arithmetic of alpha-CROWN's optimisation steps (not of any bound it returns)."""
 """alpha-CROWN's projected Adam on the ReLU lower slopes: steps and rate (alpha-beta-CROWN's defaults)."""
 
 
@@ -340,6 +343,13 @@ class _Slopes:
         self.output = [start(out_rows, j) for j in range(len(unstable))]
         self.hidden = [[start(2 * idx.shape[1], j) for j in range(k)] if idx is not None else []
                        for k, idx in enumerate(self.idx)]
+
+    def cast(self, dtype: torch.dtype) -> _Slopes:
+        """A copy with the current slopes, detached, in ``dtype``."""
+        out = copy.copy(self)
+        out.output = [None if p is None else p.detach().to(dtype) for p in self.output]
+        out.hidden = [[None if p is None else p.detach().to(dtype) for p in row] for row in self.hidden]
+        return out
 
     def parameters(self) -> list[torch.nn.Parameter]:
         return [p for p in [*self.output, *(p for row in self.hidden for p in row)] if p is not None]
@@ -413,28 +423,36 @@ def alpha_crown(net: BoundNet, lower: Tensor, upper: Tensor, known: tuple[tuple[
             layers = _hidden_layers(net, lower, upper, known, tighten=hidden)
             base = _assemble(net, layers, *_output_bound(net, layers, upper_only=upper_only))
         rows = (1 if upper_only else 2) * net.weights[-1].shape[0]
-        slopes = _Slopes(net, layers, hidden, rows)
+        # the steps run in float32 (twice the multiply-adds per second, half the memory): they only choose the
+        # parameters, and the bounds are then recomputed with them in float64 with every margin
+        net32, layers32 = net.cast(OPTIMISE_DTYPE), replace(layers, **{f.name: cast(getattr(layers, f.name),
+                                                                                     OPTIMISE_DTYPE)
+                                                                       for f in fields(layers)})
+        slopes = _Slopes(net32, layers32, hidden, rows)
         betas = [] if phases is None else [
-            torch.nn.Parameter(torch.zeros(rows, *p.shape, dtype=DTYPE)) if bool((p != 0).any()) else None
+            torch.nn.Parameter(torch.zeros(rows, *p.shape, dtype=OPTIMISE_DTYPE)) if bool((p != 0).any()) else None
             for p in phases]
         params = slopes.parameters() + [b for b in betas if b is not None]
         if not params:
             return base
-        opt = Adam(params, lr)
 
-        def bound_with(current: _Layers) -> tuple[Tensor, Tensor, Tensor, list[Tensor]]:
+        def bound_with(on: BoundNet, current: _Layers, slopes: _Slopes, betas: list[Tensor | None]
+                       ) -> tuple[Tensor, Tensor, Tensor, list[Tensor]]:
             out = tuple(None if p is None else _with_slopes(current, j, p)[0] for j, p in enumerate(slopes.output))
-            return _output_bound(net, current, out, _split_terms(phases, betas), upper_only)
+            return _output_bound(on, current, out, _split_terms(phases, betas), upper_only)
 
-        def hidden_layers() -> _Layers:
-            return _optimised_layers(net, layers, slopes) if hidden else layers
+        def hidden_layers(on: BoundNet, start: _Layers, slopes: _Slopes) -> _Layers:
+            return _optimised_layers(on, start, slopes) if hidden else start
 
+        opt = Adam(params, lr)
         for _ in range(iterations):
-            bound = bound_with(hidden_layers())[0]
+            bound = bound_with(net32, hidden_layers(net32, layers32, slopes), slopes, betas)[0]
             opt.step(list(torch.autograd.grad(-bound.sum(), params)))
             slopes.project()
         with torch.no_grad():
-            current = hidden_layers()
-            optimised = _assemble(net, current, *bound_with(current))
+            final = slopes.cast(DTYPE)
+            final_betas = [None if b is None else b.detach().to(DTYPE) for b in betas]
+            current = hidden_layers(net, layers, final)
+            optimised = _assemble(net, current, *bound_with(net, current, final, final_betas))
     return LinearBounds(**{**optimised.__dict__, "lower": torch.maximum(optimised.lower, base.lower),
                            "upper": torch.minimum(optimised.upper, base.upper)})

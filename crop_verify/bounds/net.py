@@ -3,8 +3,10 @@ the unit cube of its free dimensions, and the rounding margins of every layer (d
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -136,6 +138,12 @@ class BoundNet:
         x[..., self.free] = self.x0[self.free] + self.width[self.free] * u
         return x
 
+    def cast(self, dtype: torch.dtype) -> BoundNet:
+        """This network with every tensor in ``dtype``: a float32 copy for alpha-CROWN's optimisation steps, which
+        only choose slopes (every bound it reports is recomputed on the float64 network)."""
+        return dataclasses.replace(self, **{f.name: cast(getattr(self, f.name), dtype)
+                                            for f in dataclasses.fields(self)})
+
     @property
     def piecewise_linear(self) -> bool:
         """Whether every activation is a ReLU, so the network is affine on a box where every neuron is stable."""
@@ -149,6 +157,15 @@ class BoundNet:
             if i < len(self.weights) - 1:
                 h = ACTIVATIONS[self.activations[i]].value(h)
         return h
+
+
+def cast(value: Any, dtype: torch.dtype) -> Any:
+    """``value`` with every floating-point tensor in it (through tuples and lists) in ``dtype``; the rest as is."""
+    if isinstance(value, Tensor):
+        return value.to(dtype) if value.is_floating_point() else value
+    if isinstance(value, (tuple, list)):
+        return type(value)(cast(v, dtype) for v in value)
+    return value
 
 
 def _last_fold(spec_abs: tuple[np.ndarray, ...] | None, folds: list[np.ndarray], a_prev: np.ndarray,
