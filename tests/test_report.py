@@ -402,6 +402,7 @@ def test_an_untestable_claim_is_counted_as_not_testable_and_table_one_bolds_only
     certified = verdicts["FixedObstacles: PPO_CROP has the lowest certified violation (SUM)"]
     assert certified.verdict == "not testable" and certified.testable.startswith("no: the certified SUM intervals")
     assert "in the means: direction only" in certified.evidence or "in the means: reproduces" in certified.evidence
+    assert "certified SUM intervals" not in certified.evidence  # the reason is said once, under "testable here"
     sampled = next(c for name, c in verdicts.items() if "lowest sampled violation (SUM" in name)
     assert sampled.verdict == "reproduces" and sampled.testable == "yes"
     assert not any("lowest violation on the evaluation env" in name for name in verdicts)

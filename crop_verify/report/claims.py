@@ -253,8 +253,8 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
     for where, text, check, testable in checks:
         verdict, evidence = check()
         reason = "no: the runs lack the data" if verdict == "not testable" else testable()
-        if reason != "yes" and verdict != "not testable":  # a claim the setup cannot test is not scored
-            verdict, evidence = "not testable", f"{reason.removeprefix('no: ')}; in the means: {verdict}. {evidence}"
+        if reason != "yes" and verdict != "not testable":  # a claim the setup cannot test is not scored (the
+            verdict, evidence = "not testable", f"in the means: {verdict}. {evidence}"  # reason: ``testable``)
         out.append(Claim(where, text, verdict, evidence, reason))
     return out
 
