@@ -226,12 +226,12 @@ def test_hardcoded_properties_on_a_navigation_sized_policy(tmp_path):
 def test_total_time_and_incremental_json_on_a_collected_set(tmp_path):
     """A set of many small boxes: bounded together first, the whole set within --total-time, and the --json file
     written as properties finish (a killed run keeps them)."""
-    model = Path(__file__).resolve().parents[1] / "models" / "ppo_crop_fixed.onnx"
+    model = Path(__file__).resolve().parents[1] / "models" / "ppo_crop_dynamic.onnx"
     out = tmp_path / "r.json"
-    result = _run(model, "crop_fixed", "--total-time", "6", "--time-limit", "2", "--samples", "500", "--json", out)
+    result = _run(model, "crop_dynamic", "--total-time", "6", "--time-limit", "2", "--samples", "500", "--json", out)
     assert result.exit_code == 0, result.output
     rows = validate_results(json.loads(out.read_text()))["results"]
-    shipped = len(load_properties("crop_fixed"))
+    shipped = len(load_properties("crop_dynamic"))
     assert shipped >= 20 and len(rows) == shipped  # every property, within the total time
     exact = sum(r["status"] == "exact" for r in rows)
     assert exact >= 0.8 * shipped and result.stderr.count("% exact (decided") == exact
