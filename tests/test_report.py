@@ -478,3 +478,22 @@ def test_sweep_without_the_coefficient_is_refused(tmp_path):
     (d / "config.json").write_text("{")
     with pytest.raises(ReportError, match="config.json"):
         load_sweep(tmp_path / "sweep")
+
+
+def test_separation_counts_only_significant_wins_on_performance_claims():
+    from crop_verify.report.claims import Claim, separation
+
+    verdicts = [
+        Claim("Table II", "trained on FixedObstacles: PPO_CROP has the lowest cost on the evaluation env",
+              "reproduces", "ppo_crop 1 (n=3); vs ppo_cost: Welch p = 0.01"),
+        Claim("Sec. IV-C", "FixedObstacles: PPO_CROP reaches the highest success rate", "direction only",
+              "ppo_crop 0.9 (n=3); vs ppo_cost: Welch p = 0.2"),
+        Claim("Sec. IV-C", "FixedObstacles: PPO_CROP's cost is better than or comparable to the baselines'",
+              "reproduces", "not significantly worse; vs ppo_cost: Welch p = 0.5"),
+        Claim("Fig. 5, Sec. IV-B", "FixedObstacles: PPO_CROP uses more properties", "reproduces", "Welch p < 0.001"),
+        Claim("Sec. IV-C", "DynamicObstacles: PPO_CROP reaches the lowest cost", "does not reproduce",
+              "vs ppo_cost: Welch p < 0.001"),
+    ]
+    text = separation(verdicts, ["FixedObstacles", "DynamicObstacles"])
+    assert "FixedObstacles: on 1 of 2 (has the lowest cost on the evaluation env)" in text
+    assert "DynamicObstacles: on 0 of 1." in text

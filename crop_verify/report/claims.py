@@ -259,6 +259,21 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
     return out
 
 
+def separation(verdicts: Sequence[Claim], env_names: Sequence[str]) -> str:
+    """One plain sentence per env: on how many of the claims that rank PPO_CROP against the baselines on a
+    performance metric (success, cost, violation; not "comparable", not the properties count) it is significantly
+    ahead of every baseline, and which."""
+    parts = []
+    for name in env_names:
+        ranked = [c for c in verdicts if f"{name}:" in c.claim and "PPO_CROP" in c.claim and "Welch p" in c.evidence
+                  and "comparable" not in c.claim and not c.where.startswith("Fig. 5")]
+        ahead = [c.claim.split(": ", 1)[1].removeprefix("PPO_CROP ") for c in ranked if c.verdict == "reproduces"]
+        which = f" ({'; '.join(ahead)})" if ahead else ""
+        parts.append(f"{name}: on {len(ahead)} of {len(ranked)}{which}")
+    return ("**Does CROP separate from the baselines?** Significantly ahead of every baseline (p < "
+            f"{ALPHA}) on the claims that rank it on success, cost or violation: " + "; ".join(parts) + ".")
+
+
 def claims_section(ctx: Context) -> list[str]:
     """Does the paper reproduce? Every claim with its verdict and evidence."""
     verdicts = claims(ctx.runs, ctx.envs, ctx.methods, ctx.fraction, ctx.cost_limits)
@@ -275,7 +290,8 @@ def claims_section(ctx: Context) -> list[str]:
     counts = {v: sum(c.verdict == v for c in verdicts)
               for v in ("reproduces", "direction only", "does not reproduce", "not testable")}
     lines = ["## Does the paper reproduce?", "",
-             f"Of {len(verdicts)} claims checked: " + "; ".join(f"{v}: {n}" for v, n in counts.items()) + ".", ""]
+             f"Of {len(verdicts)} claims checked: " + "; ".join(f"{v}: {n}" for v, n in counts.items()) + ".", "",
+             separation(verdicts, [short_env(e) for e in ctx.envs]), ""]
     for verdict in counts:
         chosen = [c for c in verdicts if c.verdict == verdict]
         if chosen:
