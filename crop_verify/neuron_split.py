@@ -190,7 +190,8 @@ class ReluSearch:
         net, groups, rows = self.net, self.groups, self.rows
         self.domains += len(states)
         safe, need, badness = assess(b, groups, rows)
-        found = unsafe_points(net, candidates(b, groups, rows)[~safe], groups, rows)
+        corners = candidates(b, groups, rows)
+        found = unsafe_points(net, corners[~safe], groups, rows)
         if len(found):
             return found
         pick = pick_neurons(b, need, states)
@@ -203,7 +204,7 @@ class ReluSearch:
             safe[stuck], need[stuck], badness[stuck] = assess(again, groups, rows)
         stuck = ~safe & (pick < 0)
         if bool(stuck.any()):  # the search ends here: a last look for a counterexample near these domains' corners
-            found = unsafe_points(net, ascend(net, candidates(b, groups, rows)[stuck], groups, rows), groups, rows)
+            found = unsafe_points(net, ascend(net, corners[stuck], groups, rows), groups, rows)
             if len(found):
                 return found
         new = (states[~safe], badness[~safe], pick[~safe], *(t[~safe] for t in _keep(b)))
@@ -220,6 +221,7 @@ class ReluSearch:
             if self.pool is None:
                 states = torch.zeros(1, sum(w.shape[0] for w in net.weights[:-1]), dtype=torch.int8)
                 b = self.root if self.root is not None else bound_domains(net, states, iterations)
+                self.root = None  # the pool holds what the search needs of it
                 found = self._add(b, states)
                 if found is not None:
                     return self._result(False, "counterexample", start, found)

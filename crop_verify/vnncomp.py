@@ -109,7 +109,6 @@ def _check_values(net: Network, confirmer: _Confirmer, props: Sequence[Property]
                                 f"tail?), and VNN-LIB constraints refer to the outputs' values")
 
 
-CERTIFIED = "certified violating box"
 QUICK_SEARCH = SearchOptions(samples=8192, steps=20, starts=64)
 ATTACK = SearchOptions(samples=4096, steps=20, starts=1024, rounds=1000, seed=1)
 """The gradient attack between verification slices: many starts per clause, PGD rounds until its time is up."""
@@ -160,7 +159,8 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
                 outcome, candidates = decide_property(net, prop, seconds, bounds, semantics, searches)
                 if outcome == "unsat":
                     break
-                answer = found(prop, candidates, CERTIFIED if outcome == "violated" else "branch-and-bound candidate")
+                how = "certified violating box" if outcome == "violated" else "branch-and-bound candidate"
+                answer = found(prop, candidates, how)
                 if answer is not None:
                     return answer
                 if outcome == "violated":

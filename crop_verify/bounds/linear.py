@@ -4,7 +4,7 @@ linear relaxations, every intermediate layer bounded by CROWN too (and by IBP), 
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -289,9 +289,9 @@ def crown(net: BoundNet, lower: Tensor, upper: Tensor,
 
 ALPHA_ITERATIONS = 20
 ALPHA_LR = 0.1
+"""alpha-CROWN's projected Adam on the ReLU lower slopes: steps and rate (alpha-beta-CROWN's defaults)."""
 OPTIMISE_DTYPE = torch.float32
 """The arithmetic of alpha-CROWN's optimisation steps (not of any bound it returns)."""
-"""alpha-CROWN's projected Adam on the ReLU lower slopes: steps and rate (alpha-beta-CROWN's defaults)."""
 
 
 def _with_slopes(layers: _Layers, j: int, slope: Tensor | None, relax: Relaxation | None = None) -> Relaxation:
@@ -425,9 +425,7 @@ def alpha_crown(net: BoundNet, lower: Tensor, upper: Tensor, known: tuple[tuple[
         rows = (1 if upper_only else 2) * net.weights[-1].shape[0]
         # the steps run in float32 (twice the multiply-adds per second, half the memory): they only choose the
         # parameters, and the bounds are then recomputed with them in float64 with every margin
-        net32, layers32 = net.cast(OPTIMISE_DTYPE), replace(layers, **{f.name: cast(getattr(layers, f.name),
-                                                                                     OPTIMISE_DTYPE)
-                                                                       for f in fields(layers)})
+        net32, layers32 = cast(net, OPTIMISE_DTYPE), cast(layers, OPTIMISE_DTYPE)
         slopes = _Slopes(net32, layers32, hidden, rows)
         betas = [] if phases is None else [
             torch.nn.Parameter(torch.zeros(rows, *p.shape, dtype=OPTIMISE_DTYPE)) if bool((p != 0).any()) else None

@@ -138,12 +138,6 @@ class BoundNet:
         x[..., self.free] = self.x0[self.free] + self.width[self.free] * u
         return x
 
-    def cast(self, dtype: torch.dtype) -> BoundNet:
-        """This network with every tensor in ``dtype``: a float32 copy for alpha-CROWN's optimisation steps, which
-        only choose slopes (every bound it reports is recomputed on the float64 network)."""
-        return dataclasses.replace(self, **{f.name: cast(getattr(self, f.name), dtype)
-                                            for f in dataclasses.fields(self)})
-
     @property
     def piecewise_linear(self) -> bool:
         """Whether every activation is a ReLU, so the network is affine on a box where every neuron is stable."""
@@ -160,11 +154,16 @@ class BoundNet:
 
 
 def cast(value: Any, dtype: torch.dtype) -> Any:
-    """``value`` with every floating-point tensor in it (through tuples and lists) in ``dtype``; the rest as is."""
+    """``value`` with every floating-point tensor in it (through dataclasses such as ``BoundNet``, tuples and lists)
+    in ``dtype``; the rest as is. A float32 copy is for alpha-CROWN's optimisation steps, which only choose slopes:
+    every bound it reports is computed on the float64 network."""
     if isinstance(value, Tensor):
         return value.to(dtype) if value.is_floating_point() else value
     if isinstance(value, (tuple, list)):
         return type(value)(cast(v, dtype) for v in value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.replace(value, **{f.name: cast(getattr(value, f.name), dtype)
+                                             for f in dataclasses.fields(value) if f.init})
     return value
 
 
