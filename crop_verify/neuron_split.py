@@ -12,11 +12,8 @@ cover its domain, so when every leaf is safe the property holds (``unsat``). The
 relaxation costs the undecided rows' upper bounds the most, BaBSR's estimate: its triangle relaxation's intercept
 times its |coefficient| in those bounds.
 
-Every bounded domain also proposes a counterexample, as alpha-beta-CROWN checks its bounds' primal points: the box
-corner that maximises the linear upper bound of its worst clause's binding row. Where the network is nearly affine
-on the domain that corner is nearly its maximiser, so the search that is looking for a proof finds the violations
-that gradient attacks miss (a corner is any point of the box: it need not satisfy the domain's phases). Candidates
-are only candidates: the caller confirms them on the model as given.
+Every bounded domain also proposes a counterexample (``primal.candidates``): a corner of the box, which need not
+satisfy the domain's phases. Candidates are only candidates: the caller confirms them on the model as given.
 """
 
 from __future__ import annotations
@@ -31,6 +28,7 @@ from torch import Tensor
 
 from crop_verify.bounds import DTYPE, BoundNet, LinearBounds, alpha_crown, crown
 from crop_verify.bounds.linear import ALPHA_LR
+from crop_verify.primal import candidates, unsafe_points
 
 BATCH = 32
 """Domains split per step (each gives two children, bounded in one call)."""
@@ -114,23 +112,6 @@ def assess(b: LinearBounds, groups: int, rows: int) -> tuple[Tensor, Tensor, Ten
     need = (~group_false[:, :, None] & ~row_false).reshape(batch, -1) & ~safe[:, None]
     badness = torch.where(safe, -math.inf, upper.amin(-1).amax(-1))
     return safe, need, badness
-
-
-def candidates(b: LinearBounds, groups: int, rows: int) -> Tensor:
-    """Per domain the unit-cube corner (B, d) that maximises the linear upper bound of its worst clause's binding
-    row (the clause closest to unsafe, its row with the lowest upper bound): the domain's proposed counterexample."""
-    batch = b.upper.shape[0]
-    upper = b.upper.view(batch, groups, rows)
-    clause = upper.amin(-1).argmax(-1)
-    row = upper[torch.arange(batch), clause].argmin(-1)
-    coef = b.upper_A[torch.arange(batch), clause * rows + row]
-    return (coef > 0).to(DTYPE)
-
-
-def unsafe_points(net: BoundNet, u: Tensor, groups: int, rows: int) -> Tensor:
-    """The points of ``u`` (N, d) whose spec rows are all >= 0 in some clause in the float64 network."""
-    values = net.forward(u).view(len(u), groups, rows)
-    return u[(values >= 0).all(-1).any(-1)]
 
 
 def ascend(net: BoundNet, u: Tensor, groups: int, rows: int, steps: int = ASCENT_STEPS) -> Tensor:

@@ -105,6 +105,7 @@ DONE_FILE = "done"
 TRAIN_LOG = "train.log"
 VERIFICATION_FILE = "verification.json"
 EVALUATION_FILE = "evaluation.json"
+TRAINING_EVALUATION_FILE = "evaluation_training.json"  # the same episodes on the run's own training env
 TIMING_FILE = "timing.json"
 EXPERIMENT_FILE = "experiment.json"
 SUMMARY_FILE = "summary.json"

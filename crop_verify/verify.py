@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from crop_verify import primal
 from crop_verify.bounds import (
     DTYPE,
     RULES,
@@ -45,6 +46,7 @@ splitting works in) of the boxes known to hold violating points when a witness i
 CLOSE_GAP = 1e-6  # an undecided box whose certified share is known to within this is not split further
 MIN_WIDTH = 2.0 ** -52  # narrower unit-coordinate sides are not split (keeps every midpoint exact)
 MAX_WITNESSES = 200_000
+MAX_CANDIDATES = 64  # unsafe primal corners kept per batch of a decision run
 KNOWN_BYTES = 6 << 30  # boxes keep their pre-activation bounds for their children if this many bytes suffice
 SHARE_KS = (1, 4, 8)  # half-space volumes: numbers of coefficients handled exactly (measured: k = 8 pays off)
 
@@ -57,7 +59,9 @@ class VerificationResult:
 
     ``status`` is "exact" when no box is left undecided (``upper_pct - lower_pct`` is then rounding-level, at
     most 1e-4 points), else "bounded". ``split_counts`` (n,) counts the splits per input dimension;
-    ``stats`` holds further counters (decided, closed, evicted and open boxes, largest depth).
+    ``stats`` holds further counters (decided, closed, evicted and open boxes, largest depth). A decision run
+    (``stop_at_violation``) with a linear rule also keeps ``candidates``: input points, each the primal corner of
+    an undecided box (``primal.candidates``), unsafe in the float64 network but not certified; it stops at them.
     """
 
     name: str
@@ -71,6 +75,7 @@ class VerificationResult:
     violating_boxes: np.ndarray | None = None
     split_counts: np.ndarray | None = None
     stats: Mapping[str, int] = field(default_factory=dict)
+    candidates: np.ndarray | None = None
 
 
 class _Ledger:
@@ -201,6 +206,8 @@ class _Assessment:
     dim: Tensor
     splittable: Tensor
     known: Tensor  # (B, known) float32 pre-activation bounds rounded outwards, or (B, 0)
+    candidate: Tensor  # (B,) bool: the box's primal corner is unsafe in the float64 network (decision runs only)
+    corner: Tensor  # (B, d) that corner, or (B, 0) when no witness is wanted
 
 
 class _Search:
@@ -225,6 +232,7 @@ class _Search:
         self.stats = {"violating_boxes": 0, "safe_boxes": 0, "closed_boxes": 0, "evicted_boxes": 0, "max_depth": 0}
         self.witnesses: list[Tensor] = []
         self.witnesses_dropped = 0
+        self.candidates: list[Tensor] = []  # unit points unsafe in the float64 network, for the caller to confirm
 
     def start(self) -> None:
         zeros = torch.zeros(1, self.d, dtype=DTYPE)
@@ -274,6 +282,8 @@ class _Search:
         if self.options.witnesses and violating.any():
             self._keep_witnesses(lo[violating], hi[violating])
         undecided = a.verdict == 0
+        if bool((a.candidate & undecided).any()):
+            self.candidates.append(a.corner[a.candidate & undecided][:MAX_CANDIDATES])
         scale = torch.ldexp(torch.ones_like(a.share_lo), -depth)
         vlo, vsafe = a.share_lo * scale, (1 - a.share_hi) * scale
         close = undecided & (a.closable | ~a.splittable)
@@ -344,8 +354,13 @@ class _Search:
         closable = known & ((share_lo > 0) | (self.lower > 0))
         splittable = width >= MIN_WIDTH
         dim = split_dims(options.branching, net, b, need, width, splittable, self.root_width)
+        candidate, corner = torch.zeros(batch, dtype=torch.bool), torch.zeros(batch, 0, dtype=DTYPE)
+        if options.stop_at_violation and self.rule.linear:  # a proof is sought: propose a counterexample too
+            corner = primal.candidates(b, groups, rows, lo, hi)
+            candidate = undecided & primal.unsafe(net, corner, groups, rows)
         return _Assessment(torch.where(violating, 1, torch.where(safe, 2, 0)), share_lo, share_hi, closable, dim,
-                           splittable.any(-1), self._pack(b) if self.known else torch.zeros(batch, 0))
+                           splittable.any(-1), self._pack(b) if self.known else torch.zeros(batch, 0), candidate,
+                           corner)
 
     def _pack(self, b) -> Tensor:
         """Hidden pre-activation bounds as float32 (B, known), each rounded outwards so they stay sound."""
@@ -559,7 +574,7 @@ def _search(net: Network, prop: Property, options: VerifyOptions, progress: Prog
                     last_report = now
                 if search.frontier.alive == 0:
                     stop = Stop.DECIDED if search.complete else Stop.EXHAUSTED
-                elif options.stop_at_violation and search.stats["violating_boxes"]:
+                elif options.stop_at_violation and (search.stats["violating_boxes"] or search.candidates):
                     stop = Stop.VIOLATION
                 elif lower_pct > 0 and upper_pct - lower_pct <= options.tolerance_pct:
                     stop = Stop.TOLERANCE
@@ -580,9 +595,10 @@ def _search(net: Network, prop: Property, options: VerifyOptions, progress: Prog
     split_counts[bnet.free] = search.split_counts.numpy()
     stats = dict(search.stats, open_boxes=search.frontier.alive, witnesses_dropped=search.witnesses_dropped,
                  undecided_unstable_relus=search.undecided_unstable_relus())
+    points = bnet.to_input(torch.cat(search.candidates).numpy()) if search.candidates else None
     return VerificationResult(prop.name, lower_pct, upper_pct, Status.EXACT if exact else Status.BOUNDED, stop,
                               search.boxes, time.perf_counter() - start, options.bounds,
-                              search.witness_boxes() if options.witnesses else None, split_counts, stats)
+                              search.witness_boxes() if options.witnesses else None, split_counts, stats, points)
 
 
 @dataclass(frozen=True)

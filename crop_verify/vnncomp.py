@@ -180,11 +180,11 @@ def decide_property(net: Network, prop: Property, seconds: float, bounds: str = 
                     semantics: str = DEFAULT_SEMANTICS, searches: dict[str, Any] | None = None
                     ) -> tuple[str, np.ndarray]:
     """Whether ``prop``'s unsafe region is unreachable (``"unsat"``) within ``seconds``; else ``"violated"`` with
-    the centres of boxes certified violating, or ``"unknown"`` with candidate counterexamples of the neuron-split
-    search (either to confirm as witnesses; empty if none). Input splitting where few inputs are free or the network
+    the centres of boxes certified violating, or ``"unknown"`` with the search's candidate counterexamples
+    (either to confirm as witnesses; empty if none). Input splitting where few inputs are free or the network
     is not piecewise linear; else alpha-CROWN at the root and neuron splitting. ``searches`` keeps the neuron-split
     search of each property between calls, so that a later call goes on from the open domains."""
-    from crop_verify import neuron_split
+    from crop_verify import neuron_split, primal
     from crop_verify.bounds import BoundNet, alpha_crown, crown
     from crop_verify.verify import Spec, _spec
 
@@ -200,6 +200,8 @@ def decide_property(net: Network, prop: Property, seconds: float, bounds: str = 
         boxes = result.violating_boxes
         if boxes is not None and len(boxes):
             return "violated", (boxes[:64, 0] + boxes[:64, 1]) / 2
+        if result.candidates is not None:
+            return "unknown", result.candidates
         return ("unsat" if result.upper_pct == 0.0 and result.status == Status.EXACT else "unknown"), boxes[:0, 0]
     import torch
 
@@ -212,7 +214,7 @@ def decide_property(net: Network, prop: Property, seconds: float, bounds: str = 
             root = crown(bnet, torch.zeros_like(ones), ones)
             if bool(neuron_split.assess(root, spec.groups, spec.rows)[0].all()):
                 return "unsat", none
-            found = neuron_split.unsafe_points(bnet, neuron_split.candidates(root, spec.groups, spec.rows),
+            found = primal.unsafe_points(bnet, primal.candidates(root, spec.groups, spec.rows),
                                                spec.groups, spec.rows)
             if len(found):
                 return "unknown", bnet.to_input(found.numpy())

@@ -73,7 +73,8 @@ step, run, experiment = sys.argv[1:]
 json.loads(Path(experiment).read_text())
 if os.environ.get("FAKE_POST_FAIL") == step:
     sys.exit("fake post step: failing on purpose")
-name = {"verify": "verification.json", "evaluate": "evaluation.json"}[step]
+name = {"verify": "verification.json", "evaluate": "evaluation.json",
+        "evaluate_training": "evaluation_training.json"}[step]
 (Path(run) / name).write_text(json.dumps({"step": step}))
 '''
 
@@ -169,12 +170,14 @@ def test_runs_complete_then_skip(tmp_path, fakes):
     outcomes = run(config, tmp_path / "runs", jobs=2)
     assert [o.status for o in outcomes] == ["complete"] * 4
     for o in outcomes:
-        for name in ("done", "metrics.csv", "verification.json", "evaluation.json", "train.log"):
+        for name in ("done", "metrics.csv", "verification.json", "evaluation.json", "evaluation_training.json",
+                     "train.log"):
             assert (o.run.dir / name).exists()
     assert len(logged()) == 4
     assert json.loads((outcomes[0].run.dir / "timing.json").read_text())["format"] == "crop-verify/timing"
     timing = read_timing(outcomes[0].run.dir / "timing.json")
-    assert set(timing) == {"train", "verify", "evaluate"} and all(0 < t < 30 for t in timing.values())
+    assert set(timing) == {"train", "verify", "evaluate", "evaluate_training"}
+    assert all(0 < t < 30 for t in timing.values())
     assert read_experiment(tmp_path / "runs/experiment.json")[0] == config
     summary = json.loads((tmp_path / "runs/summary.json").read_text())
     assert {o["status"] for o in summary["outcomes"]} == {"complete"}
@@ -315,7 +318,7 @@ def test_post_steps_verify_and_evaluate_a_real_policy(tmp_path):
 
     torch.manual_seed(0)
     actor = torch.nn.Sequential(torch.nn.Linear(23, 16), torch.nn.ReLU(), torch.nn.Linear(16, 6))
-    run = tmp_path / "run"
+    run = run_dir(tmp_path, "crop_verify/FixedObstacles-v0", "ppo_crop", 0)
     export_onnx(actor, run / "policy.onnx", 23)
     hardcoded = load_properties(REPO / "properties/hardcoded.json")
     props, prior = str(tmp_path / "two.json"), str(tmp_path / "prior.json")
@@ -336,6 +339,9 @@ def test_post_steps_verify_and_evaluate_a_real_policy(tmp_path):
     evaluation = json.loads((run / "evaluation.json").read_text())
     assert evaluation["env"] == "crop_verify/Evaluation-v0" and evaluation["episodes"] == 1
     assert {"successes", "mean_cost", "mean_episode_violation", "mean_violation_pct"} <= set(evaluation)
+    evaluate_run(run, config, "evaluate_training")  # the same episode seeds on the run's own training env
+    own = json.loads((run / "evaluation_training.json").read_text())
+    assert own["env"] == "crop_verify/FixedObstacles-v0" and own["episodes"] == 1
 
 
 def test_boolean_options_become_on_and_off_switches():

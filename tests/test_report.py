@@ -30,6 +30,7 @@ from crop_verify.report import (
     curve,
     holm,
     load_runs,
+    table_evaluation,
     table_verification,
 )
 from crop_verify.report.assemble import header_section
@@ -96,7 +97,11 @@ def make_runs(root: Path, seeds: int = 4, updates: int = 40, envs=(FIXED, DYNAMI
                     "successes": (n := int(np.clip(round(evaluated + rng.normal()), 0, 10))), "success_rate": n / 10,
                     "mean_cost": cost + 0.3 * rng.normal(), "mean_episode_violation": cost * 0.8 + 0.3 * rng.normal(),
                     "mean_violation_pct": violation + 0.3 * rng.normal()})
-                atomic_write_json(d / "timing.json", {"train": 100.0 + seed, "verify": 20.0, "evaluate": 5.0})
+                atomic_write_json(d / "evaluation_training.json", {  # in distribution: every method drives
+                    "env": env, "episodes": 10, "successes": 10 - seed % 2, "success_rate": 1 - seed % 2 / 10,
+                    "mean_cost": 1.0, "mean_episode_violation": 0.5, "mean_violation_pct": 1.0})
+                atomic_write_json(d / "timing.json", {"train": 100.0 + seed, "verify": 20.0, "evaluate": 5.0,
+                                                  "evaluate_training": 3.0})
                 (d / "done").write_text("")
     atomic_write_json(root / "summary.json", {"jobs": 2, "wall_seconds": 600.0, "outcomes": [
         {"status": "complete"}] * (len(envs) * len(methods) * seeds)})
@@ -152,8 +157,8 @@ def test_report_files(report):
         assert heading in text
     assert "crop-verify experiment synthetic.toml --out runs" in text
     assert "crop-verify report runs --out reports/synthetic" in text
-    for name in ("table1_FixedObstacles", "table1_DynamicObstacles", "table2_evaluation", "sampled_vs_certified",
-                 "comparisons", "claims", "runs", "timing", "paper_vs_runs"):
+    for name in ("table1_FixedObstacles", "table1_DynamicObstacles", "table2_evaluation", "table2b_training_env",
+                 "sampled_vs_certified", "comparisons", "claims", "runs", "timing", "paper_vs_runs"):
         assert (out / "tables" / f"{name}.csv").stat().st_size > 0
         tex = (out / "tables" / f"{name}.tex").read_text().splitlines()
         assert tex[1].startswith("\\begin{tabular}") and all(line.isascii() for line in tex[1:]), name
@@ -162,6 +167,17 @@ def test_report_files(report):
         assert (out / "figures" / f"{name}.pdf").read_bytes().startswith(b"%PDF")
         assert f"](figures/{name}.png)" in text
     assert not list(out.rglob("*.tmp"))
+
+
+@pytest.mark.slow
+def test_table_two_b_reads_each_runs_own_training_env(runs):
+    records = load_runs(runs)
+    own = table_evaluation(records, [FIXED, DYNAMIC], METHODS, in_distribution=True)
+    assert own.name == "table2b_training_env" and "their own training env" in own.caption
+    success = own.rows[0][2]  # FixedObstacles, ppo_cost: 10, 9, 10, 9 of 10 over seeds 0-3
+    assert isinstance(success, Stat) and success.mean == pytest.approx(0.95)
+    headline = table_evaluation(records, [FIXED, DYNAMIC], METHODS)  # Table II itself still reads evaluation.json
+    assert headline.rows[0][2].mean != pytest.approx(0.95) and "Evaluation-v0" in headline.caption
 
 
 @pytest.mark.slow
@@ -288,8 +304,9 @@ def test_cli_report(runs, tmp_path):
 def test_wall_time_section(report):
     text = report.read_text().split("\n## Wall time\n")[1].split("\n## Does")[0]
     assert "processed 32 of 32 runs in 10.0 min with 2 at once" in text
-    assert "| FixedObstacles | ppo_cost | 4 | 101.50 ± 1.29 | 20.00 ± 0.00 | 5.00 ± 0.00 | 126.50 ± 1.29 |" in text
-    assert "| all | sum (hours) | 32 | 0.90 | 0.18 | 0.04 | 1.12 |" in text
+    assert ("| FixedObstacles | ppo_cost | 4 | 101.50 ± 1.29 | 20.00 ± 0.00 | 5.00 ± 0.00 | 3.00 ± 0.00 | "
+            "129.50 ± 1.29 |") in text
+    assert "| all | sum (hours) | 32 | 0.90 | 0.18 | 0.04 | 0.03 | 1.15 |" in text
 
 
 @pytest.mark.slow

@@ -344,3 +344,35 @@ def test_smooth_networks_certified_interval_contains_a_monte_carlo_estimate(acti
     assert res.lower_pct - margin <= mc <= res.upper_pct + margin
     assert res.upper_pct - res.lower_pct < first.upper_pct - first.lower_pct
     assert 0.0 < mc < 100.0 and res.status == "bounded"
+
+
+@pytest.mark.parametrize("seed", [0, *(pytest.param(s, marks=pytest.mark.slow) for s in (1, 2, 3))])
+def test_a_decision_run_stops_at_primal_corners_that_are_unsafe(seed):
+    """Asked only whether a violation exists (``stop_at_violation``), the search checks each undecided box's
+    primal corner in the network and stops at the first unsafe ones, here before any box is certified violating;
+    every returned candidate is unsafe. Where nothing is unsafe (a threshold above the maximum) none is returned."""
+    from crop_verify.properties import LinearConstraint, OutputRegion
+    from crop_verify.registry import Stop
+
+    rng = np.random.default_rng(seed)
+    sizes = [3, 16, 16, 2]
+    net = Network([rng.normal(size=(o, i)) / np.sqrt(i) for i, o in zip(sizes[:-1], sizes[1:])],
+                  [rng.normal(size=o) * 0.3 for o in sizes[1:]])
+    x = rng.uniform(-1, 1, (200_000, 3))
+    y = net.forward(x)
+    top = float((y[:, 0] - y[:, 1]).max())
+
+    def region(threshold: float) -> Property:
+        return Property("d", (-1.0,) * 3, (1.0,) * 3,
+                        unsafe=OutputRegion(((LinearConstraint((1.0, -1.0), -threshold),),)))
+
+    options = exact(tolerance_pct=0.0, witnesses=True, stop_at_violation=True, time_limit=30.0)
+    threshold = top - 0.02 * abs(top)  # a small unsafe region, which the samples found
+    result = verify_property(net, region(threshold), options)
+    assert result.stop == Stop.VIOLATION and result.candidates is not None and len(result.candidates)
+    assert result.stats["violating_boxes"] == 0  # the candidates ended the search, not a certified box
+    values = net.forward(result.candidates)
+    assert (values[:, 0] - values[:, 1] >= threshold).all()
+    assert ((result.candidates >= -1) & (result.candidates <= 1)).all()
+    held = verify_property(net, region(top + 1.0), options)
+    assert held.candidates is None and held.upper_pct == 0.0

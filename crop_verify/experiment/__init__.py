@@ -3,8 +3,9 @@
 A config (TOML or JSON, see docs/experiments.md) is validated into a frozen ``ExperimentConfig``. ``run_experiment``
 lays the runs out as ``RUNS/<env>/<method>/seed<k>/``, trains up to ``jobs`` of them at once (each a
 ``crop-verify train`` subprocess, with ``--resume`` when the run dir holds a started run), then, per final policy, runs
-the verifier and the evaluation as subprocesses of this package (``python -m crop_verify.experiment verify|evaluate``),
-which write ``verification.json`` and ``evaluation.json`` next to the run. Finished steps are skipped on a rerun; a
+the verifier and the evaluations as subprocesses of this package (``python -m crop_verify.experiment STEP``, one
+per step of ``POST_STEPS``), which write ``verification.json``, ``evaluation.json`` and ``evaluation_training.json``
+(the same episodes on the training env) next to the run. Finished steps are skipped on a rerun; a
 failing step is logged in the run dir and does not stop the other runs. The trainer starts only in an empty dir, so
 its output goes to ``seed<k>.train.log`` beside the run dir while it runs and is then appended to ``train.log``.
 

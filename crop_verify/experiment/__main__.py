@@ -1,4 +1,4 @@
-"""``python -m crop_verify.experiment verify|evaluate RUN_DIR EXPERIMENT_JSON``: one post-training step of a run
+"""``python -m crop_verify.experiment STEP RUN_DIR EXPERIMENT_JSON``: one post-training step of a run
 (the runner's ``POST_COMMAND``; see ``crop_verify.experiment.steps``)."""
 
 import sys

@@ -19,14 +19,17 @@ from crop_verify.registry import (
     EVALUATION_FILE,
     METRICS_FILE,
     PENALTY_METHODS,
+    TRAINING_EVALUATION_FILE,
     VERIFICATION_FILE,
     is_finished,
 )
 
 CONVERGENCE_FRACTION = 0.1
 """A run's cost at convergence: the mean of ``mean_episode_cost`` over the last 10 % of its updates."""
-POST_STEPS = {"verify": VERIFICATION_FILE, "evaluate": EVALUATION_FILE}
-"""The post-training steps of every run and the file each writes into the run dir."""
+POST_STEPS = {"verify": VERIFICATION_FILE, "evaluate": EVALUATION_FILE, "evaluate_training": TRAINING_EVALUATION_FILE}
+"""The post-training steps of every run and the file each writes into the run dir: certified bounds, evaluation on
+the evaluation env, and the same episodes on the run's training env (in distribution: what the policy learned, apart
+from how it generalises)."""
 
 
 def env_key(env: str) -> str:

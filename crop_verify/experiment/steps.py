@@ -1,7 +1,7 @@
-"""The post-training steps of a run, each in its own process (``python -m crop_verify.experiment verify|evaluate
-RUN_DIR EXPERIMENT_JSON``, the runner's ``POST_COMMAND``): the verifier's certified bounds of the final policy, and
-its evaluation episodes. The verifier and the evaluation are imported in the step's process, so the runner stays
-light."""
+"""The post-training steps of a run, each in its own process (``python -m crop_verify.experiment STEP RUN_DIR
+EXPERIMENT_JSON``, the runner's ``POST_COMMAND``, a step of ``POST_STEPS``): the verifier's certified bounds of the
+final policy, and its evaluation episodes on the evaluation env and on its training env. The verifier and the
+evaluation are imported in the step's process, so the runner stays light."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from crop_verify.experiment.config import ExperimentConfig, set_key
-from crop_verify.experiment.plan import POST_STEPS
+from crop_verify.experiment.plan import POST_STEPS, env_key
 from crop_verify.experiment.runner import read_experiment
 from crop_verify.io import atomic_write_json
 from crop_verify.registry import POLICY_FILE, verification_file
@@ -42,17 +42,19 @@ def _verify_set(run: Path, config: ExperimentConfig, ref: str, out: Path) -> Non
     save_results(result.document, out)
 
 
-def evaluate_run(run: Path, config: ExperimentConfig) -> None:
-    """Evaluation episodes of the run's policy on the evaluation env, written as ``run/evaluation.json``."""
+def evaluate_run(run: Path, config: ExperimentConfig, step: str = "evaluate") -> None:
+    """Evaluation episodes of the run's policy on the evaluation env (``step`` "evaluate"), or the same episodes on
+    the run's training env ("evaluate_training"), written to the step's file (``POST_STEPS``)."""
     from crop_verify.evaluate import evaluate_policy
 
     ev = config.evaluation
-    result = evaluate_policy(run / POLICY_FILE, ev.env, ev.episodes, ev.seed, ev.properties)
-    atomic_write_json(run / POST_STEPS["evaluate"], {**result, "properties_file": ev.properties})
+    env = ev.env if step == "evaluate" else next(e for e in config.envs if env_key(e) == run.parent.parent.name)
+    result = evaluate_policy(run / POLICY_FILE, env, ev.episodes, ev.seed, ev.properties)
+    atomic_write_json(run / POST_STEPS[step], {**result, "properties_file": ev.properties})
 
 
 def main(argv: Sequence[str]) -> int:
-    """``python -m crop_verify.experiment verify|evaluate RUN_DIR EXPERIMENT_JSON``: one post-training step."""
+    """``python -m crop_verify.experiment STEP RUN_DIR EXPERIMENT_JSON``: one post-training step."""
     if len(argv) != 3 or argv[0] not in POST_STEPS:
         print(f"usage: python -m crop_verify.experiment {'|'.join(POST_STEPS)} RUN_DIR EXPERIMENT_JSON",
               file=sys.stderr)
@@ -62,5 +64,8 @@ def main(argv: Sequence[str]) -> int:
     configure_process()
     step, run = argv[0], Path(argv[1])
     config, _ = read_experiment(argv[2])
-    (verify_run if step == "verify" else evaluate_run)(run, config)
+    if step == "verify":
+        verify_run(run, config)
+    else:
+        evaluate_run(run, config, step)
     return 0

@@ -24,6 +24,7 @@ from crop_verify.registry import (
     METRICS_FILE,
     TIMING_FILE,
     TRAIN_CONFIG_FORMAT,
+    TRAINING_EVALUATION_FILE,
     VERIFICATION_FILE,
     is_finished,
     verification_file,
@@ -122,6 +123,8 @@ class RunRecord:
     timing: Mapping[str, float] = field(default_factory=dict)
     also_verification: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     """Results documents of further property sets (``verification_<name>.json``), by set name."""
+    training_evaluation: Mapping[str, Any] | None = None
+    """The same evaluation episodes on the run's training env (``evaluation_training.json``)."""
 
 
 def env_id(key: str) -> str:
@@ -180,13 +183,15 @@ def load_runs(runs_dir: str | Path) -> list[RunRecord]:
         if done:
             _check_rows(path, metrics)
         verification = load_results(path / VERIFICATION_FILE) if (path / VERIFICATION_FILE).exists() else None
-        evaluation = (check_evaluation(read_document(path / EVALUATION_FILE, EVALUATION_FORMAT, DOCUMENT_VERSION,
-                                                     ReportError, legacy=True), path / EVALUATION_FILE)
-                      if (path / EVALUATION_FILE).exists() else None)
+        evaluation, training_evaluation = (
+            check_evaluation(read_document(path / f, EVALUATION_FORMAT, DOCUMENT_VERSION, ReportError, legacy=True),
+                             path / f) if (path / f).exists() else None
+            for f in (EVALUATION_FILE, TRAINING_EVALUATION_FILE))
         timing = read_timing(path / TIMING_FILE, ReportError) if (path / TIMING_FILE).exists() else {}
         also = {f.stem.removeprefix("verification_"): load_results(f)
                 for f in sorted(path.glob(verification_file("*")))}
-        runs.append(RunRecord(method, env, seed, path, done, metrics, verification, evaluation, timing, also))
+        runs.append(RunRecord(method, env, seed, path, done, metrics, verification, evaluation, timing, also,
+                              training_evaluation))
     methods, envs = {m: i for i, m in enumerate(METHODS)}, {e: i for i, e in enumerate(ENVS)}
     return sorted(runs, key=lambda r: (methods.get(r.method, len(methods)), r.method, envs.get(r.env, len(envs)),
                                        r.env, r.seed))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
@@ -96,9 +97,13 @@ def evaluation_stat(runs: Sequence[RunRecord], metric: str) -> Stat:
     return Stat(values, ci=tuple(ci) if values and ci else None)
 
 
-def table_evaluation(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str]) -> Table:
+def table_evaluation(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str],
+                     in_distribution: bool = False) -> Table:
     """Table II: evaluation-env successes, collisions, contact, pinned episodes and violation per training env and
-    method, greedy (argmax) and with sampled actions, each with a 95 % interval."""
+    method, greedy (argmax) and with sampled actions, each with a 95 % interval; ``in_distribution``: the same
+    episodes on each run's training env instead (Table II-b, from ``evaluation_training.json``)."""
+    if in_distribution:
+        runs = [replace(r, evaluation=r.training_evaluation) for r in runs]
     rows: list[tuple[Cell, ...]] = []
     rules = []
     first = next((r.evaluation for r in runs if r.evaluation), {})
@@ -117,8 +122,10 @@ def table_evaluation(runs: Sequence[RunRecord], envs: Sequence[str], methods: Se
     per = f" ({episodes} episodes per policy, the same seeds for every method)" if episodes else ""
     pinned = (f"the robot stays within {fmt(100 * radius)} cm for {steps} steps in a row" if steps and radius
               else "the robot stops moving")
-    return Table("table2_evaluation", "Table II (evaluation)",
-                 f"Policies trained on each env, evaluated on {env_name}{per}, first with the argmax action (the "
+    where = "their own training env (in distribution)" if in_distribution else env_name
+    return Table("table2b_training_env" if in_distribution else "table2_evaluation",
+                 "Table II-b (on the training env)" if in_distribution else "Table II (evaluation)",
+                 f"Policies trained on each env, evaluated on {where}{per}, first with the argmax action (the "
                  "paper's deterministic evaluation; the headline), then the same episodes with actions sampled "
                  "from the policy: success rate; per episode the collisions (contact onsets) and the steps in "
                  f"contact (the cost); the share of pinned episodes ({pinned}: a fixed point of the policy); and "
@@ -214,7 +221,12 @@ def table_ii_section(ctx: Context) -> list[str]:
         seeds = failed_everywhere(ctx.runs, env, ctx.methods)
         lines.append(f"- Trained on {short_env(env)}: episodes failed by every greedy policy (all methods and "
                      f"seeds): {', '.join(map(str, seeds)) if seeds else 'none'}.")
-    return lines + [""]
+    lines.append("")
+    if any(r.training_evaluation for r in ctx.runs):
+        lines += ["The same episode seeds on each policy's own training env: what it learned, apart from how it "
+                  "generalises to the evaluation layout.", ""]
+        lines += ctx.table(table_evaluation(ctx.runs, ctx.envs, ctx.methods, in_distribution=True))
+    return lines
 
 
 def obstacles_line(envs: Sequence[str], evaluation_env: str) -> str:
