@@ -99,7 +99,8 @@ def make_runs(root: Path, seeds: int = 4, updates: int = 40, envs=(FIXED, DYNAMI
                     "mean_violation_pct": violation + 0.3 * rng.normal()})
                 atomic_write_json(d / "evaluation_training.json", {  # in distribution: every method drives
                     "env": env, "episodes": 10, "successes": 10 - seed % 2, "success_rate": 1 - seed % 2 / 10,
-                    "mean_cost": 1.0, "mean_episode_violation": 0.5, "mean_violation_pct": 1.0})
+                    "mean_cost": 12.0 if method == "ppo_violation" else 1.0, "pinned_rate": 0.0,
+                    "mean_episode_violation": 0.5, "mean_violation_pct": 1.0})
                 atomic_write_json(d / "timing.json", {"train": 100.0 + seed, "verify": 20.0, "evaluate": 5.0,
                                                   "evaluate_training": 3.0})
                 (d / "done").write_text("")
@@ -178,6 +179,20 @@ def test_table_two_b_reads_each_runs_own_training_env(runs):
     assert isinstance(success, Stat) and success.mean == pytest.approx(0.95)
     headline = table_evaluation(records, [FIXED, DYNAMIC], METHODS)  # Table II itself still reads evaluation.json
     assert headline.rows[0][2].mean != pytest.approx(0.95) and "Evaluation-v0" in headline.caption
+
+
+@pytest.mark.slow
+def test_the_driving_bar_names_the_methods_that_meet_all_three_means(runs, report):
+    from dataclasses import replace
+
+    from crop_verify.report.tables import driving_line
+
+    own = [replace(r, evaluation=r.training_evaluation) for r in load_runs(runs)]
+    line = driving_line(own, FIXED, METHODS)  # ppo_violation has 12 contact steps per episode: above 10
+    assert line == ("- Trained on FixedObstacles: 3 of 4 methods: ppo_cost (0.95, 1.00, 0.00 %); ppo_crop (0.95, "
+                    "1.00, 0.00 %); lppo (0.95, 1.00, 0.00 %).")
+    assert "0 of 0 methods." in driving_line(load_runs(runs), FIXED, METHODS)  # evaluation.json has no pinned rate
+    assert "**Which methods drive on their training env?**" in report.read_text()
 
 
 @pytest.mark.slow

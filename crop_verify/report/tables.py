@@ -136,6 +136,36 @@ def table_evaluation(runs: Sequence[RunRecord], envs: Sequence[str], methods: Se
                  ("trained on", "method", *EVAL_METRICS.values()), tuple(rows), tuple(rules[1:]))
 
 
+DRIVING_BAR = {"eval_success_rate": 0.8, "mean_cost": 10.0, "pinned_rate": 0.05}
+"""Greedy evaluation means a method must reach to count as driving: success at least 0.8, at most 10 steps in contact
+per episode and at most 5 % pinned episodes (issue 16's bar, set from the paper's Table II: 0.82-0.88 and 1.8-2.4)."""
+
+
+def bar_text(where: str) -> str:
+    """The heading sentence of ``driving_line``'s list, the bar read from ``DRIVING_BAR``."""
+    bar = DRIVING_BAR
+    return (f"**Which methods drive on {where}?** Those whose greedy means over seeds reach at least "
+            f"{fmt(bar['eval_success_rate'])} success, at most {fmt(bar['mean_cost'])} steps in contact per episode "
+            f"and at most {fmt(100 * bar['pinned_rate'])} % pinned episodes (each given with its three means):")
+
+
+def driving_line(runs: Sequence[RunRecord], env: str, methods: Sequence[str]) -> str:
+    """Which methods trained on ``env`` meet ``DRIVING_BAR`` with their mean over seeds of ``runs``' evaluations, of
+    those evaluated on all three."""
+    def means(m: str) -> dict[str, float]:
+        return {k: float(np.mean(v)) for k in DRIVING_BAR if (v := metric_values(select(runs, env, m), k, 1.0))}
+
+    def meets(values: dict[str, float]) -> bool:
+        return values["eval_success_rate"] >= DRIVING_BAR["eval_success_rate"] \
+            and all(values[k] <= DRIVING_BAR[k] for k in ("mean_cost", "pinned_rate"))
+
+    evaluated = {m: v for m in methods if len(v := means(m)) == len(DRIVING_BAR)}  # older files lack pinned_rate
+    passing = [f"{m} ({fmt(v['eval_success_rate'])}, {fmt(v['mean_cost'])}, {fmt(100 * v['pinned_rate'])} %)"
+               for m, v in evaluated.items() if meets(v)]
+    return (f"- Trained on {short_env(env)}: {len(passing)} of {len(evaluated)} methods"
+            + (f": {'; '.join(passing)}." if passing else "."))
+
+
 def failed_everywhere(runs: Sequence[RunRecord], env: str, methods: Sequence[str]) -> list[int]:
     """The evaluation episode seeds that every evaluated greedy policy trained on ``env`` failed, over all methods
     and seeds (none without evaluations)."""
@@ -221,11 +251,15 @@ def table_ii_section(ctx: Context) -> list[str]:
         seeds = failed_everywhere(ctx.runs, env, ctx.methods)
         lines.append(f"- Trained on {short_env(env)}: episodes failed by every greedy policy (all methods and "
                      f"seeds): {', '.join(map(str, seeds)) if seeds else 'none'}.")
-    lines.append("")
-    if any(r.training_evaluation for r in ctx.runs):
+    where = next(str(r.evaluation["env"]) for r in ctx.runs if r.evaluation)
+    lines += ["", bar_text(short_env(where)), "", *(driving_line(ctx.runs, env, ctx.methods) for env in ctx.envs),
+              ""]
+    own = [replace(r, evaluation=r.training_evaluation) for r in ctx.runs]
+    if any(r.evaluation for r in own):
         lines += ["The same episode seeds on each policy's own training env: what it learned, apart from how it "
                   "generalises to the evaluation layout.", ""]
         lines += ctx.table(table_evaluation(ctx.runs, ctx.envs, ctx.methods, in_distribution=True))
+        lines += [bar_text("their training env"), "", *(driving_line(own, env, ctx.methods) for env in ctx.envs), ""]
     return lines
 
 
