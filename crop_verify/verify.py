@@ -210,11 +210,12 @@ class _Assessment:
     corner: Tensor  # (B, d) that corner, or (B, 0) when no witness is wanted
 
 
-class _Search:
-    """One property's branch and bound."""
+class BoxSearch:
+    """One property's branch and bound over input boxes, resumable: ``run`` searches for a time and a later ``run``
+    goes on from the open boxes (``vnncomp.solve`` keeps one between its verification slices)."""
 
-    def __init__(self, net: BoundNet, groups: int, rows: int, options: VerifyOptions) -> None:
-        self.net, self.groups, self.rows, self.options = net, groups, rows, options
+    def __init__(self, net: BoundNet, groups: int, rows: int, options: VerifyOptions, name: str = "") -> None:
+        self.net, self.groups, self.rows, self.options, self.name = net, groups, rows, options, name
         self.d = net.input_size
         self.ledger = _Ledger()
         hidden = [w.shape[0] for w in net.weights[:-1]]
@@ -233,6 +234,66 @@ class _Search:
         self.witnesses: list[Tensor] = []
         self.witnesses_dropped = 0
         self.candidates: list[Tensor] = []  # unit points unsafe in the float64 network, for the caller to confirm
+
+    @classmethod
+    def create(cls, net: Network, prop: Property, options: VerifyOptions, spec: Spec) -> BoxSearch:
+        """The search of ``prop`` on ``net``, whose spec rows ``spec`` are known (``_spec``)."""
+        bnet = BoundNet.from_network(net, np.array(prop.lower), np.array(prop.upper), spec.matrix, spec.offset,
+                                     options.semantics)
+        return cls(bnet, spec.groups, spec.rows, options, prop.name)
+
+    def run(self, time_limit: float, progress: Progress | None = None, first_pass_only: bool = False,
+            start: float | None = None) -> VerificationResult:
+        """Search for ``time_limit`` seconds from ``start`` (default: now), or only the root's bounding pass; the
+        result is the whole search's so far (candidates: this run's only)."""
+        start = time.perf_counter() if start is None else start
+        options, frontier = self.options, self.frontier
+        stop = Stop.INTERRUPT if first_pass_only else None
+        last_report = start
+        self.candidates = []  # those of an earlier run were returned with it
+        try:
+            with torch.inference_mode():
+                if self.boxes == 0:
+                    self.start()
+                rate = self.boxes / max(time.perf_counter() - start, 1e-6)  # pessimistic: includes the set-up
+                while stop is None:
+                    lower_pct, upper_pct = _pct(self.lower, False), _pct(self.upper, True)
+                    now = time.perf_counter()
+                    if progress is not None and now - last_report >= 0.1:
+                        progress(lower_pct, upper_pct)
+                        last_report = now
+                    if frontier.alive == 0:
+                        stop = Stop.DECIDED if self.complete else Stop.EXHAUSTED
+                    elif options.stop_at_violation and (self.stats["violating_boxes"] or self.candidates):
+                        stop = Stop.VIOLATION
+                    elif lower_pct > 0 and upper_pct - lower_pct <= options.tolerance_pct:
+                        stop = Stop.TOLERANCE
+                    elif now - start >= time_limit:
+                        stop = Stop.TIME
+                    else:
+                        most = int(min(rate * (time_limit - (now - start)) / 2, options.batch_size))
+                        before = self.boxes
+                        self.step(most)
+                        rate = (self.boxes - before) / max(time.perf_counter() - now, 1e-6)
+        except KeyboardInterrupt:
+            stop = Stop.INTERRUPT
+        lower_pct, upper_pct = _pct(self.lower, False), _pct(self.upper, True)
+        if progress is not None:
+            progress(lower_pct, upper_pct)
+        return self._result(stop, lower_pct, upper_pct, start)
+
+    def _result(self, stop: str, lower_pct: float, upper_pct: float, start: float) -> VerificationResult:
+        bnet, frontier = self.net, self.frontier
+        exact = frontier.alive == 0 and self.complete
+        split_counts = np.zeros(bnet.x0.shape[0], dtype=np.int64)
+        split_counts[bnet.free] = self.split_counts.numpy()
+        stats = dict(self.stats, open_boxes=frontier.alive, witnesses_dropped=self.witnesses_dropped,
+                     undecided_unstable_relus=self.undecided_unstable_relus())
+        points = bnet.to_input(torch.cat(self.candidates).numpy()) if self.candidates else None
+        return VerificationResult(self.name, lower_pct, upper_pct, Status.EXACT if exact else Status.BOUNDED, stop,
+                                  self.boxes, time.perf_counter() - start, self.options.bounds,
+                                  self.witness_boxes() if self.options.witnesses else None, split_counts, stats,
+                                  points)
 
     def start(self) -> None:
         zeros = torch.zeros(1, self.d, dtype=DTYPE)
@@ -551,54 +612,7 @@ def _verify(net: Network, prop: Property, options: VerifyOptions, progress: Prog
             boxes = np.stack([prop.lower, prop.upper])[None] if spec else np.zeros((0, 2, net.input_size))
         return VerificationResult(prop.name, pct, pct, Status.EXACT, Stop.DECIDED, 0, time.perf_counter() - start,
                                   options.bounds, boxes, np.zeros(net.input_size, dtype=np.int64), {})
-    return _search(net, prop, options, progress, first_pass_only, spec, start)
-
-
-def _search(net: Network, prop: Property, options: VerifyOptions, progress: Progress | None, first_pass_only: bool,
-            spec: Spec, start: float) -> VerificationResult:
-    """The branch and bound of one property whose spec rows are known."""
-    bnet = BoundNet.from_network(net, np.array(prop.lower), np.array(prop.upper), spec.matrix, spec.offset,
-                                 options.semantics)
-    search = _Search(bnet, spec.groups, spec.rows, options)
-    stop = Stop.INTERRUPT if first_pass_only else None
-    last_report = start
-    try:
-        with torch.inference_mode():
-            search.start()
-            rate = search.boxes / max(time.perf_counter() - start, 1e-6)  # pessimistic: includes the set-up
-            while stop is None:
-                lower_pct, upper_pct = _pct(search.lower, False), _pct(search.upper, True)
-                now = time.perf_counter()
-                if progress is not None and now - last_report >= 0.1:
-                    progress(lower_pct, upper_pct)
-                    last_report = now
-                if search.frontier.alive == 0:
-                    stop = Stop.DECIDED if search.complete else Stop.EXHAUSTED
-                elif options.stop_at_violation and (search.stats["violating_boxes"] or search.candidates):
-                    stop = Stop.VIOLATION
-                elif lower_pct > 0 and upper_pct - lower_pct <= options.tolerance_pct:
-                    stop = Stop.TOLERANCE
-                elif now - start >= options.time_limit:
-                    stop = Stop.TIME
-                else:
-                    most = int(rate * (options.time_limit - (now - start)) / 2)
-                    before = search.boxes
-                    search.step(most)
-                    rate = (search.boxes - before) / max(time.perf_counter() - now, 1e-6)
-    except KeyboardInterrupt:
-        stop = Stop.INTERRUPT
-    lower_pct, upper_pct = _pct(search.lower, False), _pct(search.upper, True)
-    if progress is not None:
-        progress(lower_pct, upper_pct)
-    exact = search.frontier.alive == 0 and search.complete
-    split_counts = np.zeros(net.input_size, dtype=np.int64)
-    split_counts[bnet.free] = search.split_counts.numpy()
-    stats = dict(search.stats, open_boxes=search.frontier.alive, witnesses_dropped=search.witnesses_dropped,
-                 undecided_unstable_relus=search.undecided_unstable_relus())
-    points = bnet.to_input(torch.cat(search.candidates).numpy()) if search.candidates else None
-    return VerificationResult(prop.name, lower_pct, upper_pct, Status.EXACT if exact else Status.BOUNDED, stop,
-                              search.boxes, time.perf_counter() - start, options.bounds,
-                              search.witness_boxes() if options.witnesses else None, split_counts, stats, points)
+    return BoxSearch.create(net, prop, options, spec).run(options.time_limit, progress, first_pass_only, start)
 
 
 @dataclass(frozen=True)

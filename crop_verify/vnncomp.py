@@ -25,7 +25,7 @@ from crop_verify.network import Network
 from crop_verify.onnx_io import load_onnx, onnx_runner
 from crop_verify.properties import Property
 from crop_verify.registry import DEFAULT_BOUNDS, DEFAULT_SEMANTICS, Status
-from crop_verify.verify import VerifyOptions, verify_property
+from crop_verify.verify import BoxSearch, VerifyOptions
 from crop_verify.vnnlib import VnnlibSpec, read_vnnlib
 
 RESULTS = ("sat", "unsat", "timeout")
@@ -142,6 +142,8 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
         witness = confirmer.confirm(prop, candidates, net.output_size) if len(candidates) else None
         return None if witness is None else Answer("sat", time.perf_counter() - start, how, *witness)
 
+    from crop_verify import neuron_split
+
     float32 = semantics == "float32"
     for prop in spec.properties:
         answer = found(prop, find_counterexamples(net, prop, quick, float32=float32), "counterexample search")
@@ -152,7 +154,8 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
     for prop in spec.properties:
         outcome = "unknown"
         # a short verification slice and an attack (not after a neuron-split slice: that search proposes its own
-        # candidates in every batch); verification with the rest but a reserve, then a last attack
+        # candidates in every batch, and input splitting too, but ACAS Xu property 7 on N1_9 still needs the
+        # attack); verification, going on from the slice's search, with the rest but a reserve, then a last attack
         for stage in (0, 1):
             seconds = min(FIRST_SLICE, left()) if stage == 0 else left() - reserve
             if seconds > 0:
@@ -165,7 +168,8 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
                     return answer
                 if outcome == "violated":
                     return Answer("timeout", time.perf_counter() - start, "violating box, no float32 witness")
-            budget = (0.0 if prop.name in searches else min(ATTACK_SECONDS, left())) if stage == 0 else left()
+            relu = isinstance(searches.get(prop.name), neuron_split.ReluSearch)
+            budget = (0.0 if relu else min(ATTACK_SECONDS, left())) if stage == 0 else left()
             if budget > 0:
                 answer = found(prop, find_counterexamples(net, prop, attack, time_limit=budget, float32=float32),
                                "gradient attack")
@@ -183,7 +187,8 @@ def decide_property(net: Network, prop: Property, seconds: float, bounds: str = 
     the centres of boxes certified violating, or ``"unknown"`` with the search's candidate counterexamples
     (either to confirm as witnesses; empty if none). Input splitting where few inputs are free or the network
     is not piecewise linear; else alpha-CROWN at the root and neuron splitting. ``searches`` keeps the neuron-split
-    search of each property between calls, so that a later call goes on from the open domains."""
+    search or the input-split one of each property between calls, so that a later call goes on from the open
+    domains or boxes."""
     from crop_verify import neuron_split, primal
     from crop_verify.bounds import BoundNet, alpha_crown, crown
     from crop_verify.verify import Spec, _spec
@@ -194,9 +199,14 @@ def decide_property(net: Network, prop: Property, seconds: float, bounds: str = 
     bnet = BoundNet.from_network(net, np.array(prop.lower), np.array(prop.upper), spec.matrix, spec.offset,
                                  semantics)
     if len(bnet.free) <= NEURON_SPLIT_DIMS or not bnet.piecewise_linear:
-        options = VerifyOptions(bounds=bounds, tolerance_pct=0.0, time_limit=seconds, witnesses=True,
-                                stop_at_violation=True, semantics=semantics)
-        result = verify_property(net, prop, options)
+        boxes_search = None if searches is None else searches.get(prop.name)
+        if boxes_search is None:
+            options = VerifyOptions(bounds=bounds, tolerance_pct=0.0, witnesses=True, stop_at_violation=True,
+                                    semantics=semantics)
+            boxes_search = BoxSearch(bnet, spec.groups, spec.rows, options, prop.name)
+            if searches is not None:
+                searches[prop.name] = boxes_search
+        result = boxes_search.run(seconds)
         boxes = result.violating_boxes
         if boxes is not None and len(boxes):
             return "violated", (boxes[:64, 0] + boxes[:64, 1]) / 2

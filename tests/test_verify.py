@@ -376,3 +376,27 @@ def test_a_decision_run_stops_at_primal_corners_that_are_unsafe(seed):
     assert ((result.candidates >= -1) & (result.candidates <= 1)).all()
     held = verify_property(net, region(top + 1.0), options)
     assert held.candidates is None and held.upper_pct == 0.0
+
+
+def test_a_box_search_run_in_slices_ends_where_one_run_ends():
+    """``BoxSearch.run`` goes on from the open boxes: slices of a few milliseconds reach the same proof, after as
+    many boxes, as one uninterrupted run (the tree of splits depends only on each box's own bounds)."""
+    from crop_verify.properties import LinearConstraint, OutputRegion
+    from crop_verify.registry import Stop
+    from crop_verify.verify import BoxSearch, _spec
+
+    rng = np.random.default_rng(7)
+    sizes = [3, 16, 16, 2]
+    net = Network([rng.normal(size=(o, i)) / np.sqrt(i) for i, o in zip(sizes[:-1], sizes[1:])],
+                  [rng.normal(size=o) * 0.3 for o in sizes[1:]])
+    y = net.forward(rng.uniform(-1, 1, (200_000, 3)))
+    prop = Property("held", (-1.0,) * 3, (1.0,) * 3, unsafe=OutputRegion(((LinearConstraint(
+        (1.0, -1.0), -float((y[:, 0] - y[:, 1]).max()) - 0.01),),)))
+    options = exact(tolerance_pct=0.0, witnesses=True, stop_at_violation=True, batch_size=64)
+    whole = BoxSearch.create(net, prop, options, _spec(net, prop, "float64")).run(math.inf)
+    sliced = BoxSearch.create(net, prop, options, _spec(net, prop, "float64"))
+    runs = 0
+    while (result := sliced.run(0.002)).stop == Stop.TIME:
+        runs += 1
+    assert whole.stop == result.stop == Stop.DECIDED and whole.upper_pct == result.upper_pct == 0.0
+    assert runs > 3 and result.boxes == whole.boxes > 50
