@@ -113,7 +113,7 @@ QUICK_SEARCH = SearchOptions(samples=8192, steps=20, starts=64)
 ATTACK = SearchOptions(samples=4096, steps=20, starts=1024, rounds=1000, seed=1)
 """The gradient attack between verification slices: many starts per clause, PGD rounds until its time is up."""
 ATTACK_SECONDS = 3.0
-FIRST_SLICE = 2.0  # seconds of verification before the first attack
+FIRST_SLICE = 5.0  # seconds of verification before the first attack (most ACAS Xu proofs end within it)
 RESERVE_SHARE, RESERVE_SECONDS = 0.2, 25.0  # of the timeout, at most, kept for the last attack
 NEURON_SPLIT_DIMS = 12
 """Free input dimensions above which a ReLU network is searched by splitting neurons, not inputs."""
