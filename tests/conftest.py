@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 from hypothesis import settings
 
 from crop_verify.registry import Status, Stop
 from crop_verify.verify import VerificationResult
+
+# pytest caches its assertion-rewritten test modules only where bytecode may be written: with PYTHONDONTWRITEBYTECODE
+# set (as on the development machine) every run parsed and rewrote every test module again, 8 of the fast loop's 30 s.
+sys.dont_write_bytecode = False
 
 
 def make_result(name: str, lower_pct: float, upper_pct: float, status: str = Status.BOUNDED, stop: str = Stop.TIME,

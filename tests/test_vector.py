@@ -20,7 +20,7 @@ def sync(env_id: str, n: int, max_episode_steps: int | None = None) -> gym.vecto
                                     autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
 
-@pytest.mark.parametrize("env_id", V1)
+@pytest.mark.parametrize("env_id", [V1[0], *(pytest.param(e, marks=pytest.mark.slow) for e in V1[1:])])
 def test_same_steps_flags_infos_and_final_observations_as_sync_vector_env(env_id):
     batched = NavigationVectorEnv(env_id, 5)
     batched.max_episode_steps = 40  # many episode ends in a short test; the reference gets the same limit
@@ -80,7 +80,7 @@ def test_the_trainer_gets_a_navigation_vector_env_and_other_ids_a_sync_one():
     assert isinstance(create_vector_env("CartPole-v1", 2), gym.vector.SyncVectorEnv)
 
 
-@pytest.mark.parametrize("method", ["ppo", "ppo_crop"])
+@pytest.mark.parametrize("method", [pytest.param("ppo", marks=pytest.mark.slow), "ppo_crop"])
 def test_batched_rollout_equals_the_sequential_one(method):
     """The trainer's rollout on NavigationVectorEnv equals the same rollout on SyncVectorEnv (gym.make copies stepped
     one after another): observations, actions, rewards, costs, flags, advantages, penalties and CROP's properties."""
