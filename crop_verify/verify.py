@@ -206,8 +206,8 @@ class _Assessment:
     dim: Tensor
     splittable: Tensor
     known: Tensor  # (B, known) float32 pre-activation bounds rounded outwards, or (B, 0)
-    candidate: Tensor  # (B,) bool: the box's primal corner is unsafe in the float64 network (decision runs only)
-    corner: Tensor  # (B, d) that corner, or (B, 0) when no witness is wanted
+    candidate: Tensor  # (B,) bool: undecided, and its primal corner is unsafe in the float64 network
+    corner: Tensor  # (B, d) that corner in decision runs (``stop_at_violation``), else (B, 0)
 
 
 class BoxSearch:
@@ -343,8 +343,8 @@ class BoxSearch:
         if self.options.witnesses and violating.any():
             self._keep_witnesses(lo[violating], hi[violating])
         undecided = a.verdict == 0
-        if bool((a.candidate & undecided).any()):
-            self.candidates.append(a.corner[a.candidate & undecided][:MAX_CANDIDATES])
+        if bool(a.candidate.any()):
+            self.candidates.append(a.corner[a.candidate][:MAX_CANDIDATES])
         scale = torch.ldexp(torch.ones_like(a.share_lo), -depth)
         vlo, vsafe = a.share_lo * scale, (1 - a.share_hi) * scale
         close = undecided & (a.closable | ~a.splittable)

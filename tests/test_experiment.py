@@ -525,3 +525,11 @@ def test_a_corrupt_experiment_record_is_one_line(tmp_path, fakes):
     (tmp_path / "runs/experiment.json").write_text("[" * 100_000)
     with pytest.raises(ConfigError, match="experiment.json: not a readable experiment record .*nested too deeply"):
         run(_config(), tmp_path / "runs")
+
+
+def test_the_training_env_evaluation_refuses_a_dir_outside_the_layout(tmp_path):
+    from crop_verify.errors import ConfigError
+    from crop_verify.experiment import evaluate_run
+
+    with pytest.raises(ConfigError, match="not a run dir of this experiment"):
+        evaluate_run(tmp_path / "elsewhere" / "run", _config(), "evaluate_training")

@@ -9,6 +9,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from crop_verify.errors import ConfigError
 from crop_verify.experiment.config import ExperimentConfig, set_key
 from crop_verify.experiment.plan import POST_STEPS, env_key
 from crop_verify.experiment.runner import read_experiment
@@ -48,7 +49,9 @@ def evaluate_run(run: Path, config: ExperimentConfig, step: str = "evaluate") ->
     from crop_verify.evaluate import evaluate_policy
 
     ev = config.evaluation
-    env = ev.env if step == "evaluate" else next(e for e in config.envs if env_key(e) == run.parent.parent.name)
+    env = ev.env if step == "evaluate" else next((e for e in config.envs if env_key(e) == run.parent.parent.name), None)
+    if env is None:
+        raise ConfigError(f"{run}: not a run dir of this experiment (RUNS/<env>/<method>/seed<k>)")
     result = evaluate_policy(run / POLICY_FILE, env, ev.episodes, ev.seed, ev.properties)
     atomic_write_json(run / POST_STEPS[step], {**result, "properties_file": ev.properties})
 
