@@ -517,14 +517,15 @@ def test_separation_counts_only_significant_wins_on_performance_claims():
 
     verdicts = [
         Claim("Table II", "trained on FixedObstacles: PPO_CROP has the lowest cost on the evaluation env",
-              "reproduces", "ppo_crop 1 (n=3); vs ppo_cost: Welch p = 0.01"),
+              "reproduces", "ppo_crop 1 (n=3); vs ppo_cost: Welch p = 0.01", env=FIXED, ranks_crop=True),
         Claim("Sec. IV-C", "FixedObstacles: PPO_CROP reaches the highest success rate", "direction only",
-              "ppo_crop 0.9 (n=3); vs ppo_cost: Welch p = 0.2"),
+              "ppo_crop 0.9 (n=3); vs ppo_cost: Welch p = 0.2", env=FIXED, ranks_crop=True),
         Claim("Sec. IV-C", "FixedObstacles: PPO_CROP's cost is better than or comparable to the baselines'",
-              "reproduces", "not significantly worse; vs ppo_cost: Welch p = 0.5"),
-        Claim("Fig. 5, Sec. IV-B", "FixedObstacles: PPO_CROP uses more properties", "reproduces", "Welch p < 0.001"),
+              "reproduces", "not significantly worse; vs ppo_cost: Welch p = 0.5", env=FIXED),
+        Claim("Fig. 5, Sec. IV-B", "FixedObstacles: PPO_CROP uses more properties", "reproduces", "Welch p < 0.001",
+              env=FIXED),
         Claim("Sec. IV-C", "DynamicObstacles: PPO_CROP reaches the lowest cost", "does not reproduce",
-              "vs ppo_cost: Welch p < 0.001"),
+              "vs ppo_cost: Welch p < 0.001", env=DYNAMIC, ranks_crop=True),
     ]
     text = separation(verdicts, ["FixedObstacles", "DynamicObstacles"])
     assert "FixedObstacles: on 1 of 2 (has the lowest cost on the evaluation env)" in text

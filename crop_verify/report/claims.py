@@ -36,6 +36,9 @@ class Claim:
     verdict: str
     evidence: str
     testable: str = "yes"
+    env: str = ""
+    ranks_crop: bool = False
+    """Whether it ranks PPO_CROP against every baseline on success, cost or violation (``separation`` counts these)."""
 
 
 SUCCESS_CEILING = 0.95  # a success claim cannot separate methods that all succeed at least this often
@@ -197,13 +200,13 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
     fixed = next((e for e in envs if short_env(e) == short_env(FIXED_ENV)), FIXED_ENV)
     dynamic = next((e for e in envs if short_env(e) == short_env(DYNAMIC_ENV)), DYNAMIC_ENV)
     f_name, d_name = short_env(fixed), short_env(dynamic)
-    checks: list[tuple[str, str, Callable[[], tuple[str, str]], Testability]] = []
+    checks: list[tuple[str, str, Callable[[], tuple[str, str]], Testability, str, bool]] = []
     further = {name: on_set(runs, name) for name in sorted({k for r in runs for k in r.also_verification})}
 
     def add(where: str, text: str, check: Callable[[], tuple[str, str]], env: str,
-            testable: Testability = lambda: "yes") -> None:
+            testable: Testability = lambda: "yes", ranks: bool = False) -> None:
         if env in envs:
-            checks.append((where, text, check, testable))
+            checks.append((where, text, check, testable, env, ranks))
 
     def success(env: str, metric: str) -> Testability:
         return lambda: success_testable(runs, env, methods, metric, fraction)
@@ -212,13 +215,13 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
                          ("mean_violation", "the lowest violation")):
         add("Sec. IV-C, Fig. 4", f"{f_name}: PPO_CROP reaches {text} at convergence",
             lambda m=metric: claim_best(runs, fixed, methods, m, fraction), fixed,
-            success(fixed, metric) if metric == "success_rate" else lambda: "yes")
+            success(fixed, metric) if metric == "success_rate" else lambda: "yes", ranks=True)
     for metric, text in (("success_rate", "success rate is"), ("mean_episode_cost", "cost is")):
         add("Sec. IV-C, Fig. 4", f"{d_name}: PPO_CROP's {text} better than or comparable to the baselines'",
             lambda m=metric: claim_best(runs, dynamic, methods, m, fraction, comparable=True), dynamic,
             success(dynamic, metric) if metric == "success_rate" else lambda: "yes")
     add("Sec. IV-C, Fig. 4", f"{d_name}: PPO_CROP has the lowest violation at convergence",
-        lambda: claim_best(runs, dynamic, methods, "mean_violation", fraction), dynamic)
+        lambda: claim_best(runs, dynamic, methods, "mean_violation", fraction), dynamic, ranks=True)
     for env in envs:
         name = short_env(env)
         if CONSTRAINED_METHOD in methods:
@@ -229,44 +232,43 @@ def claims(runs: Sequence[RunRecord], envs: Sequence[str], methods: Sequence[str
                 lambda e=env: claim_fewest_successes(runs, e, methods, fraction), env, success(env, "success_rate"))
         add("Table I, Sec. IV-E", f"{name}: PPO_CROP has the lowest certified violation (SUM)",
             lambda e=env: claim_best(runs, e, methods, "certified_sum", fraction), env,
-            lambda e=env: certified_testable(runs, e, methods))
+            lambda e=env: certified_testable(runs, e, methods), ranks=True)
         for set_name, set_runs in further.items():
             add("Table I, Sec. IV-E", f"{name}: PPO_CROP has the lowest certified violation (SUM, `{set_name}`)",
                 lambda e=env, r=set_runs: claim_best(r, e, methods, "certified_sum", fraction), env,
-                lambda e=env, r=set_runs: certified_testable(r, e, methods))
+                lambda e=env, r=set_runs: certified_testable(r, e, methods), ranks=True)
         add("Table I, Sec. IV-E", f"{name}: PPO_CROP has the lowest sampled violation (SUM; an estimate, where the "
             "certified intervals are too wide to rank)",
-            lambda e=env: claim_best(runs, e, methods, "sampled_sum", fraction), env)
+            lambda e=env: claim_best(runs, e, methods, "sampled_sum", fraction), env, ranks=True)
         # Table II's violation is the per-episode sum of CROP's share over the contact steps, nearly the contact
         # count itself for a greedy policy: one claim on the cost covers both
         for metric, text in (("eval_success_rate", "the highest success rate"),
                              ("mean_cost", "the lowest cost (and so the lowest violation)")):
             add("Table II, Sec. IV-D", f"trained on {name}: PPO_CROP has {text} on the evaluation env",
                 lambda e=env, m=metric: claim_best(runs, e, methods, m, fraction), env,
-                success(env, metric) if metric == "eval_success_rate" else lambda: "yes")
+                success(env, metric) if metric == "eval_success_rate" else lambda: "yes", ranks=True)
         if "ppo_violation" in methods:
             add("Fig. 5, Sec. IV-B", f"{name}: PPO_CROP uses more properties for the violation than PPO_violation",
                 lambda e=env: claim_more_properties(runs, e), env, lambda e=env: properties_testable(runs, e))
         add("Fig. 5, Sec. IV-B", f"{name}: PPO_CROP's number of properties used increases by the end of training",
             lambda e=env: claim_increasing(runs, e), env)
     out = []
-    for where, text, check, testable in checks:
+    for where, text, check, testable, env, ranks in checks:
         verdict, evidence = check()
         reason = "no: the runs lack the data" if verdict == "not testable" else testable()
         if reason != "yes" and verdict != "not testable":  # a claim the setup cannot test is not scored (the
             verdict, evidence = "not testable", f"in the means: {verdict}. {evidence}"  # reason: ``testable``)
-        out.append(Claim(where, text, verdict, evidence, reason))
+        out.append(Claim(where, text, verdict, evidence, reason, env, ranks))
     return out
 
 
 def separation(verdicts: Sequence[Claim], env_names: Sequence[str]) -> str:
     """One plain sentence per env: on how many of the claims that rank PPO_CROP against the baselines on a
-    performance metric (success, cost, violation; not "comparable", not the properties count) it is significantly
-    ahead of every baseline, and which."""
+    performance metric (``Claim.ranks_crop``: success, cost, violation; not "comparable", not the properties count)
+    it is significantly ahead of every baseline, and which."""
     parts = []
     for name in env_names:
-        ranked = [c for c in verdicts if f"{name}:" in c.claim and "PPO_CROP" in c.claim and "Welch p" in c.evidence
-                  and "comparable" not in c.claim and not c.where.startswith("Fig. 5")]
+        ranked = [c for c in verdicts if c.ranks_crop and short_env(c.env) == name]
         ahead = [c.claim.split(": ", 1)[1].removeprefix("PPO_CROP ") for c in ranked if c.verdict == "reproduces"]
         which = f" ({'; '.join(ahead)})" if ahead else ""
         parts.append(f"{name}: on {len(ahead)} of {len(ranked)}{which}")
