@@ -3,7 +3,8 @@
 # env into models/, ppo_crop's last 20 episodes of collected properties into the package's crop_{fixed,dynamic}.json,
 # a GIF of each of these policies driving the evaluation layout's first episode (the same start and goal for all) and
 # one of the first of its ten episodes it fails or is pinned in (<method>_<env>_failed.gif, when one fails),
-# and reports/paper/ (with the coefficient sweep). Run from the repository root:
+# ppo_crop's first episode on its own training env (ppo_crop_<env>_training_env.gif), and reports/paper/ (with the
+# coefficient sweep). Run from the repository root:
 #
 #   experiments/ship.sh runs/paper runs/sweep1m runs/ppo_v1
 #
@@ -38,6 +39,12 @@ for env in fixed dynamic; do
         crop-verify evaluate "models/${m}_${env}.onnx" --env "$evaluation" --episodes 10 --seed "$seed" \
             --gif "reports/paper/${m}_${env}.gif" --gif-failed "reports/paper/${m}_${env}_failed.gif" > /dev/null
     done
+done
+
+for env in Fixed Dynamic; do  # ppo_crop on its own training layout too (Table II-b's first episode)
+    short=$(echo "$env" | tr '[:upper:]' '[:lower:]')
+    crop-verify evaluate "models/ppo_crop_${short}.onnx" --env "crop_verify/${env}Obstacles-v1" --episodes 1 \
+        --seed "$seed" --gif "reports/paper/ppo_crop_${short}_training_env.gif" > /dev/null
 done
 
 crop-verify report "$runs" --out reports/paper --sweep "$sweep"
