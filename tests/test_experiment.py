@@ -533,3 +533,11 @@ def test_the_training_env_evaluation_refuses_a_dir_outside_the_layout(tmp_path):
 
     with pytest.raises(ConfigError, match="not a run dir of this experiment"):
         evaluate_run(tmp_path / "elsewhere" / "run", _config(), "evaluate_training")
+
+
+def test_a_post_step_given_bad_input_exits_2_with_one_line(tmp_path, capsys):
+    from crop_verify.experiment.steps import main
+
+    assert main(["evaluate_training", str(tmp_path / "run"), str(tmp_path / "missing.json")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("crop_verify.experiment: error: ") and "missing.json" in err and err.count("\n") == 1

@@ -9,7 +9,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from crop_verify.errors import ConfigError
+from crop_verify.errors import ConfigError, InputError
 from crop_verify.experiment.config import ExperimentConfig, set_key
 from crop_verify.experiment.plan import POST_STEPS, env_key
 from crop_verify.experiment.runner import read_experiment
@@ -66,9 +66,13 @@ def main(argv: Sequence[str]) -> int:
 
     configure_process()
     step, run = argv[0], Path(argv[1])
-    config, _ = read_experiment(argv[2])
-    if step == "verify":
-        verify_run(run, config)
-    else:
-        evaluate_run(run, config, step)
+    try:
+        config, _ = read_experiment(argv[2])
+        if step == "verify":
+            verify_run(run, config)
+        else:
+            evaluate_run(run, config, step)
+    except InputError as error:  # bad input: one line, as the CLI gives it
+        print(f"crop_verify.experiment: error: {error}", file=sys.stderr)
+        return 2
     return 0
