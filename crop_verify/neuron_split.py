@@ -18,22 +18,27 @@ satisfy the domain's phases. Candidates are only candidates: the caller confirms
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from crop_verify.bounds import DTYPE, BoundNet, LinearBounds, alpha_crown, crown
-from crop_verify.bounds.linear import ALPHA_LR
+from crop_verify.bounds import DTYPE, BoundNet, LinearBounds, crown
+from crop_verify.bounds.linear import ALPHA_LR, Warm, optimise
 from crop_verify.primal import candidates, unsafe_points
 
-BATCH = 32
+BATCH = 128
 """Domains split per step (each gives two children, bounded in one call)."""
 MAX_DOMAINS = 200_000
-ITERATIONS = 10
+WARM_BYTES = 2 << 30
+"""The open domains' stored slopes and betas at most (float16; 18 kB a domain on MNIST 256x2, 55 kB on 256x6):
+beyond it the search goes on without them, each child starting from CROWN's slopes and zero betas."""
+ITERATIONS = 5
 """alpha-beta-CROWN steps per batch of children."""
 ASCENT_STEPS = 20
 """Gradient steps that polish the candidates of domains that cannot be split further (``ascend``)."""
@@ -86,16 +91,18 @@ def _keep(b: LinearBounds) -> tuple[Tensor, Tensor]:
 
 
 def bound_domains(net: BoundNet, states: Tensor, iterations: int = ITERATIONS, lr: float = ALPHA_LR,
-                  parent: tuple[Tensor, Tensor] | None = None) -> LinearBounds:
+                  parent: tuple[Tensor, Tensor] | None = None, warm: Warm | None = None
+                  ) -> tuple[LinearBounds, Warm | None]:
     """Bounds of the domains ``states`` (B, total): alpha-CROWN's slopes and beta-CROWN's split terms of the
-    output rows optimised for ``iterations`` steps (plain CROWN with the phases' bounds fixed if 0), the hidden
-    layers by CROWN from ``parent``'s bounds (the root: alpha-CROWN on every layer)."""
+    output rows optimised for ``iterations`` steps from ``warm`` (their parents'; default CROWN's slopes and zero
+    betas), plain CROWN with the phases' bounds fixed if 0; the hidden layers by CROWN from ``parent``'s bounds
+    (the root: alpha-CROWN on every layer). Also the parameters the steps ended with, for the children."""
     ones = torch.ones(len(states), net.input_size, dtype=DTYPE)
     known = _known(net, states, parent)
     if not iterations:
-        return crown(net, torch.zeros_like(ones), ones, known)
-    return alpha_crown(net, torch.zeros_like(ones), ones, known, iterations=iterations, lr=lr,
-                       phases=_phases(net, states), hidden=parent is None, upper_only=parent is not None)
+        return crown(net, torch.zeros_like(ones), ones, known), None
+    return optimise(net, torch.zeros_like(ones), ones, known, iterations=iterations, lr=lr,
+                    phases=_phases(net, states), hidden=parent is None, upper_only=parent is not None, warm=warm)
 
 
 def assess(b: LinearBounds, groups: int, rows: int) -> tuple[Tensor, Tensor, Tensor]:
@@ -149,12 +156,16 @@ class ReluSearch:
     the open domains (``root``: the root domain's bounds, if already computed, e.g. by alpha-CROWN)."""
 
     def __init__(self, net: BoundNet, groups: int, rows: int, iterations: int = ITERATIONS,
-                 root: LinearBounds | None = None, batch: int = BATCH, max_domains: int = MAX_DOMAINS) -> None:
+                 root: LinearBounds | None = None, batch: int = BATCH, max_domains: int = MAX_DOMAINS,
+                 root_warm: Warm | None = None) -> None:
         self.net, self.groups, self.rows = net, groups, rows
         self.iterations, self.batch, self.max_domains = iterations, batch, max_domains
         self.seconds, self.domains, self.final = 0.0, 0, None
-        self.root = root
-        self.pool: tuple[Tensor, ...] | None = None  # states, badness, pick, pre-activation lower and upper bounds
+        self.root, self.root_warm = root, root_warm
+        self.warm = True  # children start from their parents' parameters while the pool's copies fit WARM_BYTES
+        self.pool: tuple[Tensor, ...] | None = None
+        """states, badness, pick, pre-activation lower and upper bounds, the rows' upper bounds, then (while
+        ``warm``) the output rows' slopes and betas (B, rows, hidden neurons) in float16."""
 
     def _result(self, proved: bool, stop: str, start: float, witnesses: Tensor | None = None) -> SplitResult:
         self.seconds += time.perf_counter() - start
@@ -164,12 +175,15 @@ class ReluSearch:
             self.final = result
         return result
 
-    def _add(self, b: LinearBounds, states: Tensor, keep: tuple[Tensor, ...] | None = None,
-             parent: tuple[Tensor, Tensor] | None = None) -> Tensor | None:
-        """Assess the bounded domains ``states``: their unsafe candidates if any, else None with the unsafe ones
-        (after the stuck domains' rescue) added to the pool beside ``keep``, the pool's untouched rest."""
+    def _add(self, b: LinearBounds, states: Tensor, warm: Warm | None, keep: tuple[Tensor, ...] | None = None,
+             parent: tuple[Tensor, ...] | None = None) -> Tensor | None:
+        """Assess the bounded domains ``states`` (``warm``: the parameters their bounds ended with; ``parent``:
+        their parents' pre-activation and row upper bounds): their unsafe candidates if any, else None with the
+        unsafe ones (after the stuck domains' rescue) added to the pool beside ``keep``, the pool's untouched rest."""
         net, groups, rows = self.net, self.groups, self.rows
         self.domains += len(states)
+        if parent is not None:  # a child's domain lies in its parent's: the parent's upper bounds hold on it too
+            b = dataclasses.replace(b, upper=torch.minimum(b.upper, parent[2]))
         safe, need, badness = assess(b, groups, rows)
         corners = candidates(b, groups, rows)
         found = unsafe_points(net, corners[~safe], groups, rows)
@@ -180,16 +194,24 @@ class ReluSearch:
             stuck = ~safe & (pick < 0)                                     # split terms much further
             if not bool(stuck.any()):
                 break
-            again = bound_domains(net, states[stuck], STUCK_ITERATIONS * 4 ** rescue, STUCK_LR,
-                                  (parent[0][stuck], parent[1][stuck]))
+            again, _ = bound_domains(net, states[stuck], STUCK_ITERATIONS * 4 ** rescue, STUCK_LR,
+                                     (parent[0][stuck], parent[1][stuck]))
+            again = dataclasses.replace(again, upper=torch.minimum(again.upper, b.upper[stuck]))
             safe[stuck], need[stuck], badness[stuck] = assess(again, groups, rows)
         stuck = ~safe & (pick < 0)
         if bool(stuck.any()):  # the search ends here: a last look for a counterexample near these domains' corners
             found = unsafe_points(net, ascend(net, corners[stuck], groups, rows), groups, rows)
             if len(found):
                 return found
-        new = (states[~safe], badness[~safe], pick[~safe], *(t[~safe] for t in _keep(b)))
-        self.pool = new if keep is None else tuple(torch.cat([a, b_]) for a, b_ in zip(keep, new))
+        new = (states[~safe], badness[~safe], pick[~safe], *(t[~safe] for t in _keep(b)), b.upper[~safe])
+        if self.warm and warm is not None:
+            m = b.upper.shape[1]
+            new += tuple(t[-m:].transpose(0, 1)[~safe].half() for t in warm)  # the upper rows' (the root has both)
+        if keep is not None:
+            new = tuple(torch.cat([a, b_]) for a, b_ in zip(keep, new))
+        self.pool = new
+        if len(new) > 6 and sum(t.numel() * t.element_size() for t in new[6:]) > WARM_BYTES:
+            self.warm, self.pool = False, new[:6]
         return None
 
     def run(self, time_limit: float) -> SplitResult:
@@ -201,13 +223,14 @@ class ReluSearch:
         with torch.inference_mode():
             if self.pool is None:
                 states = torch.zeros(1, sum(w.shape[0] for w in net.weights[:-1]), dtype=torch.int8)
-                b = self.root if self.root is not None else bound_domains(net, states, iterations)
-                self.root = None  # the pool holds what the search needs of it
-                found = self._add(b, states)
+                b, warm = ((self.root, self.root_warm) if self.root is not None
+                           else bound_domains(net, states, iterations))
+                self.root = self.root_warm = None  # the pool holds what the search needs of them
+                found = self._add(b, states, warm)
                 if found is not None:
                     return self._result(False, "counterexample", start, found)
             while len(self.pool[0]):
-                states, bad, picks, lo, hi = self.pool
+                states, bad, picks = self.pool[:3]
                 if bool((picks < 0).any()):
                     return self._result(False, "stuck", start)
                 if len(states) > self.max_domains:
@@ -216,13 +239,14 @@ class ReluSearch:
                 top = torch.topk(bad, k).indices
                 rest = torch.ones(len(states), dtype=torch.bool)
                 rest[top] = False
-                parent = (torch.cat([lo[top]] * 2), torch.cat([hi[top]] * 2))
+                parent = tuple(torch.cat([t[top]] * 2) for t in self.pool[3:6])
+                warm = tuple(torch.cat([t[top]] * 2).transpose(0, 1) for t in self.pool[6:]) or None
                 children = torch.cat([states[top], states[top]])
                 split = torch.cat([picks[top], picks[top]])
                 children[torch.arange(2 * k), split] = torch.cat([torch.ones(k, dtype=torch.int8),
                                                                    -torch.ones(k, dtype=torch.int8)])
-                b = bound_domains(net, children, iterations, parent=parent)
-                found = self._add(b, children, tuple(t[rest] for t in self.pool), parent)
+                b, warm = bound_domains(net, children, iterations, parent=parent[:2], warm=warm)
+                found = self._add(b, children, warm, tuple(t[rest] for t in self.pool), parent)
                 if found is not None:
                     return self._result(False, "counterexample", start, found)
                 if len(self.pool[0]) and time.perf_counter() - start > time_limit:
@@ -230,7 +254,61 @@ class ReluSearch:
         return self._result(True, "proved", start)
 
 
+def rows_of(b: LinearBounds, rows: Tensor) -> LinearBounds:
+    """The bounds of the spec rows ``rows`` (indices) alone: sound for them, as every row's bound stands apart."""
+    m = b.upper.shape[1]
+    both = torch.cat([rows, rows + m])
+    return dataclasses.replace(b, lower=b.lower[:, rows], upper=b.upper[:, rows], lower_A=b.lower_A[:, rows],
+                               lower_c=b.lower_c[:, rows], upper_A=b.upper_A[:, rows], upper_c=b.upper_c[:, rows],
+                               relu_coef=tuple(c[:, both] for c in b.relu_coef))
+
+
+class GroupSearch:
+    """The property's clauses proved one at a time, each by its own ``ReluSearch`` on a network whose spec holds
+    that clause's rows alone: the property holds when no clause is reachable, and the branching of each search
+    then serves one clause instead of all (on MNIST 256x2 prop_3_0.03, 8 of 9 clauses proved in 57 s, against no
+    domain of the joint search in 50 s). The clause the root bounds leave furthest from safe goes first: a
+    counterexample, if any, is most likely there. Resumable like ``ReluSearch``."""
+
+    def __init__(self, searches: list[tuple[float, ReluSearch]]) -> None:
+        self.searches = [s for _, s in sorted(searches, key=lambda pair: -pair[0])]
+        self.proved: list[ReluSearch] = []
+
+    @classmethod
+    def create(cls, root: LinearBounds, warm: Warm | None, groups: int, rows: int,
+               clause_net: Callable[[Tensor], BoundNet]) -> GroupSearch:
+        """One search per clause that the root bounds ``root`` of every row (and ``warm``, the parameters they
+        ended with, both rows' sides) leave open; ``clause_net(rows)`` is the network whose spec holds those rows."""
+        m = root.upper.shape[1]
+        searches = []
+        for g in (~(root.upper.view(groups, rows) < 0).any(-1)).nonzero().flatten().tolist():
+            own = torch.arange(g * rows, (g + 1) * rows)
+            b = rows_of(root, own)
+            start = None if warm is None else tuple(t[torch.cat([own, own + m])] for t in warm)
+            searches.append((float(assess(b, 1, rows)[2][0]),
+                             ReluSearch(clause_net(own), 1, rows, root=b, root_warm=start)))
+        return cls(searches)
+
+    def run(self, time_limit: float) -> SplitResult:
+        """Search the open clauses in turn for at most ``time_limit`` more seconds in all."""
+        start = time.perf_counter()
+        result = None
+        while self.searches:
+            result = self.searches[0].run(max(time_limit - (time.perf_counter() - start), 0.0))
+            if not result.proved:
+                break
+            self.proved.append(self.searches.pop(0))
+        every = self.proved + self.searches
+        domains = sum(s.domains for s in every)
+        seconds = sum(s.seconds for s in every)
+        if result is None or result.proved:
+            return SplitResult(True, "proved", domains, 0, seconds)
+        return dataclasses.replace(result, domains=domains, seconds=seconds,
+                                   open=sum(len(s.pool[0]) for s in self.searches if s.pool is not None))
+
+
 def prove(net: BoundNet, groups: int, rows: int, time_limit: float, iterations: int = ITERATIONS,
-          root: LinearBounds | None = None, batch: int = BATCH, max_domains: int = MAX_DOMAINS) -> SplitResult:
+          root: LinearBounds | None = None, batch: int = BATCH, max_domains: int = MAX_DOMAINS,
+          root_warm: Warm | None = None) -> SplitResult:
     """One ``ReluSearch`` run of ``time_limit`` seconds."""
-    return ReluSearch(net, groups, rows, iterations, root, batch, max_domains).run(time_limit)
+    return ReluSearch(net, groups, rows, iterations, root, batch, max_domains, root_warm).run(time_limit)

@@ -168,7 +168,7 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
                     return answer
                 if outcome == "violated":
                     return Answer("timeout", time.perf_counter() - start, "violating box, no float32 witness")
-            relu = isinstance(searches.get(prop.name), neuron_split.ReluSearch)
+            relu = isinstance(searches.get(prop.name), neuron_split.GroupSearch)
             budget = (0.0 if relu else min(ATTACK_SECONDS, left())) if stage == 0 else left()
             if budget > 0:
                 answer = found(prop, find_counterexamples(net, prop, attack, time_limit=budget, float32=float32),
@@ -190,7 +190,8 @@ def decide_property(net: Network, prop: Property, seconds: float, bounds: str = 
     search or the input-split one of each property between calls, so that a later call goes on from the open
     domains or boxes."""
     from crop_verify import neuron_split, primal
-    from crop_verify.bounds import BoundNet, alpha_crown, crown
+    from crop_verify.bounds import BoundNet, crown
+    from crop_verify.bounds.linear import optimise
     from crop_verify.verify import Spec, _spec
 
     spec = _spec(net, prop, semantics)
@@ -228,8 +229,10 @@ def decide_property(net: Network, prop: Property, seconds: float, bounds: str = 
                                                spec.groups, spec.rows)
             if len(found):
                 return "unknown", bnet.to_input(found.numpy())
-            root = alpha_crown(bnet, torch.zeros_like(ones), ones)
-        search = neuron_split.ReluSearch(bnet, spec.groups, spec.rows, root=root)
+            root, warm = optimise(bnet, torch.zeros_like(ones), ones)
+        lower, upper = np.array(prop.lower), np.array(prop.upper)
+        search = neuron_split.GroupSearch.create(root, warm, spec.groups, spec.rows, lambda rows: BoundNet.from_network(
+            net, lower, upper, spec.matrix[rows], spec.offset[rows], semantics))
         if searches is not None:
             searches[prop.name] = search
     left = seconds - (time.perf_counter() - start)

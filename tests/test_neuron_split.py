@@ -8,6 +8,7 @@ import torch
 
 from crop_verify import neuron_split
 from crop_verify.bounds import BoundNet, alpha_crown, crown
+from crop_verify.bounds.linear import optimise
 from crop_verify.network import Network
 
 
@@ -44,15 +45,15 @@ def test_never_proves_a_property_that_the_grid_violates(seed):
     assert not result.proved
 
 
-@pytest.mark.parametrize("seed", [3, 4, *(pytest.param(s, marks=pytest.mark.slow) for s in (1, 2, 5))])
+@pytest.mark.parametrize("seed", [3, 4, *(pytest.param(s, marks=pytest.mark.slow) for s in (0, 1, 2, 5))])
 def test_a_violated_property_ends_in_a_counterexample_that_is_one(seed):
     """The search checks its candidates (its bounds' maximising corners, polished by gradient where a domain cannot
-    be split further) in the network: it ends in one, and what it returns is unsafe. (Seed 0 ends "stuck" at 1,785
-    domains: the search is not complete.)"""
+    be split further) in the network: it ends in one, and what it returns is unsafe (seeds 0, 1, 2 and 5 after
+    2,200-2,600 domains)."""
     net = small_net(seed)
     top, slack = grid_max(net)
     threshold = top - slack - 0.05  # the grid has points inside the unsafe region
-    result = neuron_split.prove(bound_net(net, threshold), 1, 1, time_limit=math.inf, max_domains=1000)
+    result = neuron_split.prove(bound_net(net, threshold), 1, 1, time_limit=math.inf, max_domains=5000)
     assert result.stop == "counterexample" and not result.proved
     u = result.witnesses.numpy()
     assert ((u >= 0) & (u <= 1)).all()
@@ -118,3 +119,56 @@ def test_alpha_crown_is_sound_and_at_least_as_tight_as_crown(seed):
     f = bnet.forward(u.reshape(-1, 2)).reshape(8, 4000, 2)
     assert bool((f >= optimised.lower[:, None, :]).all()) and bool((f <= optimised.upper[:, None, :]).all())
     assert float((optimised.upper - optimised.lower).sum()) < float((plain.upper - plain.lower).sum())
+
+
+def clause_search(net: Network, above: float, below: float) -> neuron_split.GroupSearch:
+    """Two clauses, searched one at a time: "y0 - y1 >= above" or "y1 - y0 >= -below" (i.e. y0 - y1 <= below)."""
+    matrix, offset = np.array([[1.0, -1.0], [-1.0, 1.0]]), np.array([-above, below])
+    both = BoundNet.from_network(net, -np.ones(2), np.ones(2), matrix, offset)
+    ones = torch.ones(1, 2, dtype=torch.float64)
+    with torch.inference_mode():
+        root, warm = optimise(both, torch.zeros_like(ones), ones)
+    rows = lambda r: BoundNet.from_network(net, -np.ones(2), np.ones(2), matrix[r.numpy()], offset[r.numpy()])  # noqa: E731
+    return neuron_split.GroupSearch.create(root, warm, 2, 1, rows)
+
+
+def grid_min(net: Network, n: int = 401) -> float:
+    t = np.linspace(-1.0, 1.0, n)
+    y = net.forward(np.stack(np.meshgrid(t, t), -1).reshape(-1, 2))
+    return float((y[:, 0] - y[:, 1]).min())
+
+
+@pytest.mark.parametrize("seed", [1, 7, *(pytest.param(s, marks=pytest.mark.slow) for s in (2, 3, 4, 5, 6, 8))])
+def test_clause_by_clause_search_proves_only_what_holds_and_its_counterexamples_are_ones(seed):
+    """``GroupSearch``: with both clauses out of reach (by 0.05 beyond the grid's bound) it never ends in a
+    counterexample (seeds 1 and 7 end proved, the others stuck: the search is not complete); with the second
+    clause reachable on the grid it ends in a counterexample, and every point it returns satisfies that clause."""
+    net = small_net(seed)
+    top, slack = grid_max(net)
+    low = grid_min(net)
+    held = clause_search(net, top + slack + 0.05, low - slack - 0.05).run(math.inf)
+    assert held.stop in ("proved", "stuck", "domains") and held.witnesses is None
+    assert held.proved or seed not in (1, 7)
+    violated = clause_search(net, top + slack + 0.05, low + slack + 0.05).run(math.inf)
+    assert violated.stop == "counterexample" and not violated.proved
+    unit = BoundNet.from_network(net, -np.ones(2), np.ones(2), np.eye(2), np.zeros(2))
+    y = net.forward(unit.to_input(violated.witnesses.numpy()))
+    assert (y[:, 0] - y[:, 1] <= low + slack + 0.05).all()
+
+
+def test_a_warm_start_never_makes_a_bound_unsound():
+    """alpha-CROWN started from any parameters, even outside [0, 1] and negative betas, still bounds every sampled
+    output: the start only moves the optimisation (soundness rests on the final recomputation)."""
+    gen = torch.Generator().manual_seed(0)
+    net = small_net(5, width=16)
+    bnet = BoundNet.from_network(net, -np.ones(2), np.ones(2), np.array([[1.0, -1.0], [0.0, 1.0]]), np.zeros(2))
+    lo = torch.rand(6, 2, generator=gen, dtype=torch.float64) * 0.5
+    hi = lo + 0.5
+    hidden = sum(w.shape[0] for w in net.weights[:-1])
+    warm = (torch.rand(4, 6, hidden, generator=gen) * 5 - 2, torch.rand(4, 6, hidden, generator=gen) * 6 - 3)
+    with torch.inference_mode():
+        b, ended = optimise(bnet, lo, hi, iterations=3, warm=warm)
+    assert ended[0].shape == warm[0].shape and float(ended[0].min()) >= 0 and float(ended[0].max()) <= 1
+    u = lo[:, None, :] + (hi - lo)[:, None, :] * torch.rand(6, 4000, 2, generator=gen, dtype=torch.float64)
+    f = bnet.forward(u.reshape(-1, 2)).reshape(6, 4000, 2)
+    assert bool((f >= b.lower[:, None, :]).all()) and bool((f <= b.upper[:, None, :]).all())

@@ -4,6 +4,7 @@ linear relaxations, every intermediate layer bounded by CROWN too (and by IBP), 
 from __future__ import annotations
 
 import copy
+import itertools
 from dataclasses import dataclass
 
 import torch
@@ -399,10 +400,23 @@ def _split_terms(phases: tuple[Tensor, ...] | None, betas: list[torch.nn.Paramet
     return tuple(None if b is None else b.clamp(min=0) * (-p.to(b.dtype)) for p, b in zip(phases, betas))
 
 
+Warm = tuple[Tensor, Tensor]
+"""alpha-CROWN's output-row parameters, each (rows, B, hidden neurons of every layer, concatenated): the lower
+slopes and the beta split terms, as ``optimise`` ends with them; a branch-and-bound child starts from its parent's."""
+
+
 def alpha_crown(net: BoundNet, lower: Tensor, upper: Tensor, known: tuple[tuple[Tensor, Tensor], ...] | None = None,
                 iterations: int = ALPHA_ITERATIONS, lr: float = ALPHA_LR,
                 phases: tuple[Tensor, ...] | None = None, hidden: bool = True, upper_only: bool = False
                 ) -> LinearBounds:
+    """``optimise``'s bounds (from CROWN's slopes and zero betas)."""
+    return optimise(net, lower, upper, known, iterations, lr, phases, hidden, upper_only)[0]
+
+
+def optimise(net: BoundNet, lower: Tensor, upper: Tensor, known: tuple[tuple[Tensor, Tensor], ...] | None = None,
+             iterations: int = ALPHA_ITERATIONS, lr: float = ALPHA_LR,
+             phases: tuple[Tensor, ...] | None = None, hidden: bool = True, upper_only: bool = False,
+             warm: Warm | None = None) -> tuple[LinearBounds, Warm | None]:
     """CROWN bounds with the lower slope of every unstable ReLU a free parameter in [0, 1], per bound row, box and
     neuron, for the output rows and for every intermediate layer's bounds, optimised jointly by projected Adam on
     the sum of the output rows' bounds (alpha-CROWN). With ``phases`` (per hidden layer (B, n_k): +1 for a ReLU
@@ -412,9 +426,11 @@ def alpha_crown(net: BoundNet, lower: Tensor, upper: Tensor, known: tuple[tuple[
     intersected with CROWN's: soundness never depends on the optimisation having converged. ``hidden=False``
     keeps the intermediate layers' CROWN bounds and optimises the output rows' parameters only (cheaper: for the
     children of a branch and bound, whose ``known`` bounds come from their parent); ``upper_only`` bounds the rows
-    from above only (half the work: what proving a property safe needs; the lower side is then IBP's)."""
+    from above only (half the work: what proving a property safe needs; the lower side is then IBP's). ``warm``
+    starts the output rows' slopes and betas from given values (a parent domain's) instead of CROWN's and 0; the
+    parameters the steps end with are returned beside the bounds (None where nothing was optimised)."""
     if len(net.weights) == 1 or not any(ACTIVATIONS[a].piecewise_linear for a in net.activations):
-        return crown(net, lower, upper, known)
+        return crown(net, lower, upper, known), None
     with torch.inference_mode(False), torch.enable_grad():
         lower, upper = lower.clone(), upper.clone()
         known = None if known is None else tuple((lo.clone(), hi.clone()) for lo, hi in known)
@@ -427,12 +443,19 @@ def alpha_crown(net: BoundNet, lower: Tensor, upper: Tensor, known: tuple[tuple[
         # parameters, and the bounds are then recomputed with them in float64 with every margin
         net32, layers32 = cast(net, OPTIMISE_DTYPE), cast(layers, OPTIMISE_DTYPE)
         slopes = _Slopes(net32, layers32, hidden, rows)
+        cuts = [0, *itertools.accumulate(w.shape[0] for w in net.weights[:-1])]
+        if warm is not None:
+            with torch.no_grad():
+                for j, p in enumerate(slopes.output):
+                    if p is not None:
+                        p.copy_(warm[0][..., cuts[j]:cuts[j + 1]].to(OPTIMISE_DTYPE))
         betas = [] if phases is None else [
-            torch.nn.Parameter(torch.zeros(rows, *p.shape, dtype=OPTIMISE_DTYPE)) if bool((p != 0).any()) else None
-            for p in phases]
+            torch.nn.Parameter(torch.zeros(rows, *p.shape, dtype=OPTIMISE_DTYPE) if warm is None else
+                               warm[1][..., cuts[j]:cuts[j + 1]].to(OPTIMISE_DTYPE).clone())
+            if bool((p != 0).any()) else None for j, p in enumerate(phases)]
         params = slopes.parameters() + [b for b in betas if b is not None]
         if not params:
-            return base
+            return base, None
 
         def bound_with(on: BoundNet, current: _Layers, slopes: _Slopes, betas: list[Tensor | None]
                        ) -> tuple[Tensor, Tensor, Tensor, list[Tensor]]:
@@ -452,5 +475,9 @@ def alpha_crown(net: BoundNet, lower: Tensor, upper: Tensor, known: tuple[tuple[
             final_betas = [None if b is None else b.detach().to(DTYPE) for b in betas]
             current = hidden_layers(net, layers, final)
             optimised = _assemble(net, current, *bound_with(net, current, final, final_betas))
+            batch = lower.shape[0]
+            ended = tuple(torch.cat([torch.zeros(rows, batch, cuts[j + 1] - cuts[j], dtype=OPTIMISE_DTYPE)
+                                     if p is None else p.detach() for j, p in enumerate(group)], -1)
+                          for group in (slopes.output, [None] * len(cuts[1:]) if phases is None else betas))
     return LinearBounds(**{**optimised.__dict__, "lower": torch.maximum(optimised.lower, base.lower),
-                           "upper": torch.minimum(optimised.upper, base.upper)})
+                           "upper": torch.minimum(optimised.upper, base.upper)}), ended
