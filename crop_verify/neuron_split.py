@@ -273,6 +273,7 @@ class GroupSearch:
     def __init__(self, searches: list[tuple[float, ReluSearch]]) -> None:
         self.searches = [s for _, s in sorted(searches, key=lambda pair: -pair[0])]
         self.proved: list[ReluSearch] = []
+        self.last: SplitResult | None = None  # the last run's end, where it proved not every clause
 
     @classmethod
     def create(cls, root: LinearBounds, warm: Warm | None, groups: int, rows: int,
@@ -303,8 +304,17 @@ class GroupSearch:
         seconds = sum(s.seconds for s in every)
         if result is None or result.proved:
             return SplitResult(True, "proved", domains, 0, seconds)
+        self.last = result
         return dataclasses.replace(result, domains=domains, seconds=seconds,
                                    open=sum(len(s.pool[0]) for s in self.searches if s.pool is not None))
+
+    def status(self) -> str:
+        """Where the search stands, in words (for a ``timeout`` answer)."""
+        total = len(self.proved) + len(self.searches)
+        text = f"{len(self.proved)} of {total} open clauses proved"
+        if self.searches and self.last is not None:
+            text += f"; the next stopped ({self.last.stop}) after {self.last.domains} domains, {self.last.open} open"
+        return text
 
 
 def prove(net: BoundNet, groups: int, rows: int, time_limit: float, iterations: int = ITERATIONS,

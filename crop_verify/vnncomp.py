@@ -176,7 +176,9 @@ def solve(onnx_path: str | Path, vnnlib_path: str | Path, timeout: float,
                 if answer is not None:
                     return answer
         if outcome != "unsat":
-            return Answer("timeout", time.perf_counter() - start, "verification stopped")
+            search = searches.get(prop.name)
+            status = f": {search.status()}" if isinstance(search, neuron_split.GroupSearch) else ""
+            return Answer("timeout", time.perf_counter() - start, f"verification stopped{status}")
     return Answer("unsat", time.perf_counter() - start, "verified")
 
 

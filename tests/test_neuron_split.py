@@ -146,9 +146,11 @@ def test_clause_by_clause_search_proves_only_what_holds_and_its_counterexamples_
     net = small_net(seed)
     top, slack = grid_max(net)
     low = grid_min(net)
-    held = clause_search(net, top + slack + 0.05, low - slack - 0.05).run(math.inf)
+    search = clause_search(net, top + slack + 0.05, low - slack - 0.05)
+    held = search.run(math.inf)
     assert held.stop in ("proved", "stuck", "domains") and held.witnesses is None
     assert held.proved or seed not in (1, 7)
+    assert search.status().startswith("2 of 2" if held.proved else "") and (held.proved or held.stop in search.status())
     violated = clause_search(net, top + slack + 0.05, low + slack + 0.05).run(math.inf)
     assert violated.stop == "counterexample" and not violated.proved
     unit = BoundNet.from_network(net, -np.ones(2), np.ones(2), np.eye(2), np.zeros(2))
