@@ -10,7 +10,9 @@ barely converges: on 2-input networks of 20 ReLUs it proved none of 12 true prop
 bounds contradict (a lower bound above an upper one in some layer) holds no input. The two phases of a neuron
 cover its domain, so when every leaf is safe the property holds (``unsat``). The neuron to split is the one whose
 relaxation costs the undecided rows' upper bounds the most, BaBSR's estimate: its triangle relaxation's intercept
-times its |coefficient| in those bounds.
+times its |coefficient| in those bounds. Children start their optimisation from their parent's slopes and split
+terms (``bounds.linear.optimise``'s ``warm``), and keep their parent's upper bounds where those are lower (a child's
+domain lies in its parent's). ``GroupSearch`` proves a property's clauses one at a time, one ``ReluSearch`` each.
 
 Every bounded domain also proposes a counterexample (``primal.candidates``): a corner of the box, which need not
 satisfy the domain's phases. Candidates are only candidates: the caller confirms them on the model as given.
@@ -36,8 +38,8 @@ BATCH = 128
 """Domains split per step (each gives two children, bounded in one call)."""
 MAX_DOMAINS = 200_000
 WARM_BYTES = 2 << 30
-"""The open domains' stored slopes and betas at most (float16; 18 kB a domain on MNIST 256x2, 55 kB on 256x6):
-beyond it the search goes on without them, each child starting from CROWN's slopes and zero betas."""
+"""The open domains' stored slopes and betas at most (float16: 2 kB a domain and spec row on MNIST 256x2, 6 kB on
+256x6): beyond it the search goes on without them, each child starting from CROWN's slopes and zero betas."""
 ITERATIONS = 5
 """alpha-beta-CROWN steps per batch of children."""
 ASCENT_STEPS = 20
