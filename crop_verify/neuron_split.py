@@ -152,6 +152,58 @@ def pick_neurons(b: LinearBounds, need: Tensor, states: Tensor) -> Tensor:
     return torch.where(score.amax(-1) > 0, best, -1)
 
 
+class _Pool:
+    """The open domains, one row per domain in each column's buffer; the buffers grow by doubling, so that taking
+    the worst domains and adding their children cost what they move, not a copy of the whole pool per step."""
+
+    def __init__(self, columns: tuple[Tensor, ...]) -> None:
+        self.buffers, self.n = [c.clone() for c in columns], len(columns[0])
+
+    def __len__(self) -> int:
+        return self.n
+
+    def column(self, i: int) -> Tensor:
+        return self.buffers[i][: self.n]
+
+    @property
+    def width(self) -> int:
+        return len(self.buffers)
+
+    def nbytes(self, first: int = 0) -> int:
+        return sum(b[: self.n].numel() * b.element_size() for b in self.buffers[first:])
+
+    def take(self, idx: Tensor) -> tuple[Tensor, ...]:
+        """Remove the domains ``idx`` (distinct) and return their rows; the last rows fill the holes."""
+        out = tuple(b[idx] for b in self.buffers)
+        k, n = len(idx), self.n
+        taken = torch.zeros(n, dtype=torch.bool)
+        taken[idx] = True
+        holes = idx[idx < n - k]
+        movers = torch.arange(n - k, n)[~taken[n - k:]]
+        for b in self.buffers:
+            b[holes] = b[movers]
+        self.n = n - k
+        return out
+
+    def add(self, columns: tuple[Tensor, ...]) -> None:
+        k = len(columns[0])
+        if self.n + k > len(self.buffers[0]):
+            size = max(2 * len(self.buffers[0]), self.n + k)
+            grown = []
+            for b in self.buffers:
+                g = b.new_empty((size, *b.shape[1:]))
+                g[: self.n] = b[: self.n]
+                grown.append(g)
+            self.buffers = grown
+        for b, c in zip(self.buffers, columns):
+            b[self.n: self.n + k] = c
+        self.n += k
+
+    def drop(self, first: int) -> None:
+        """Drop the columns from ``first`` on."""
+        self.buffers = self.buffers[:first]
+
+
 class ReluSearch:
     """A resumable branch and bound over ReLU phases: ``run`` searches until every domain is safe, a candidate
     counterexample is found, its time is up or more than ``max_domains`` are open, and a later ``run`` goes on from
@@ -165,23 +217,23 @@ class ReluSearch:
         self.seconds, self.domains, self.final = 0.0, 0, None
         self.root, self.root_warm = root, root_warm
         self.warm = True  # children start from their parents' parameters while the pool's copies fit WARM_BYTES
-        self.pool: tuple[Tensor, ...] | None = None
+        self.pool: _Pool | None = None
         """states, badness, pick, pre-activation lower and upper bounds, the rows' upper bounds, then (while
         ``warm``) the output rows' slopes and betas (B, rows, hidden neurons) in float16."""
 
     def _result(self, proved: bool, stop: str, start: float, witnesses: Tensor | None = None) -> SplitResult:
         self.seconds += time.perf_counter() - start
-        open_ = 0 if self.pool is None else len(self.pool[0])
+        open_ = 0 if self.pool is None else len(self.pool)
         result = SplitResult(proved, stop, self.domains, open_, self.seconds, witnesses)
         if stop in ("proved", "counterexample", "stuck"):
             self.final = result
         return result
 
-    def _add(self, b: LinearBounds, states: Tensor, warm: Warm | None, keep: tuple[Tensor, ...] | None = None,
-             parent: tuple[Tensor, ...] | None = None) -> Tensor | None:
+    def _add(self, b: LinearBounds, states: Tensor, warm: Warm | None, parent: tuple[Tensor, ...] | None = None
+             ) -> Tensor | None:
         """Assess the bounded domains ``states`` (``warm``: the parameters their bounds ended with; ``parent``:
         their parents' pre-activation and row upper bounds): their unsafe candidates if any, else None with the
-        unsafe ones (after the stuck domains' rescue) added to the pool beside ``keep``, the pool's untouched rest."""
+        unsafe ones (after the stuck domains' rescue) added to the pool."""
         net, groups, rows = self.net, self.groups, self.rows
         self.domains += len(states)
         if parent is not None:  # a child's domain lies in its parent's: the parent's upper bounds hold on it too
@@ -209,11 +261,16 @@ class ReluSearch:
         if self.warm and warm is not None:
             m = b.upper.shape[1]
             new += tuple(t[-m:].transpose(0, 1)[~safe].half() for t in warm)  # the upper rows' (the root has both)
-        if keep is not None:
-            new = tuple(torch.cat([a, b_]) for a, b_ in zip(keep, new))
-        self.pool = new
-        if len(new) > 6 and sum(t.numel() * t.element_size() for t in new[6:]) > WARM_BYTES:
-            self.warm, self.pool = False, new[:6]
+        if self.pool is None:
+            self.pool = _Pool(new)
+        else:
+            if len(new) < self.pool.width:  # bounds without parameters (nothing optimised): none kept from here on
+                self.warm = False
+                self.pool.drop(len(new))
+            self.pool.add(new[: self.pool.width])
+        if self.pool.width > 6 and self.pool.nbytes(6) > WARM_BYTES:
+            self.warm = False
+            self.pool.drop(6)
         return None
 
     def run(self, time_limit: float) -> SplitResult:
@@ -231,27 +288,24 @@ class ReluSearch:
                 found = self._add(b, states, warm)
                 if found is not None:
                     return self._result(False, "counterexample", start, found)
-            while len(self.pool[0]):
-                states, bad, picks = self.pool[:3]
-                if bool((picks < 0).any()):
+            while len(self.pool):
+                if bool((self.pool.column(2) < 0).any()):
                     return self._result(False, "stuck", start)
-                if len(states) > self.max_domains:
+                if len(self.pool) > self.max_domains:
                     return self._result(False, "domains", start)
-                k = min(self.batch, len(states))
-                top = torch.topk(bad, k).indices
-                rest = torch.ones(len(states), dtype=torch.bool)
-                rest[top] = False
-                parent = tuple(torch.cat([t[top]] * 2) for t in self.pool[3:6])
-                warm = tuple(torch.cat([t[top]] * 2).transpose(0, 1) for t in self.pool[6:]) or None
-                children = torch.cat([states[top], states[top]])
-                split = torch.cat([picks[top], picks[top]])
+                k = min(self.batch, len(self.pool))
+                states, _, picks, *rest = self.pool.take(torch.topk(self.pool.column(1), k).indices)
+                parent = tuple(torch.cat([t] * 2) for t in rest[:3])
+                warm = tuple(torch.cat([t] * 2).transpose(0, 1) for t in rest[3:]) or None
+                children = torch.cat([states, states])
+                split = torch.cat([picks, picks])
                 children[torch.arange(2 * k), split] = torch.cat([torch.ones(k, dtype=torch.int8),
                                                                    -torch.ones(k, dtype=torch.int8)])
                 b, warm = bound_domains(net, children, iterations, parent=parent[:2], warm=warm)
-                found = self._add(b, children, warm, tuple(t[rest] for t in self.pool), parent)
+                found = self._add(b, children, warm, parent)
                 if found is not None:
                     return self._result(False, "counterexample", start, found)
-                if len(self.pool[0]) and time.perf_counter() - start > time_limit:
+                if len(self.pool) and time.perf_counter() - start > time_limit:
                     return self._result(False, "time", start)
         return self._result(True, "proved", start)
 
@@ -308,7 +362,7 @@ class GroupSearch:
             return SplitResult(True, "proved", domains, 0, seconds)
         self.last = result
         return dataclasses.replace(result, domains=domains, seconds=seconds,
-                                   open=sum(len(s.pool[0]) for s in self.searches if s.pool is not None))
+                                   open=sum(len(s.pool) for s in self.searches if s.pool is not None))
 
     def status(self) -> str:
         """Where the search stands, in words (for a ``timeout`` answer)."""

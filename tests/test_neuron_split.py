@@ -174,3 +174,27 @@ def test_a_warm_start_never_makes_a_bound_unsound():
     u = lo[:, None, :] + (hi - lo)[:, None, :] * torch.rand(6, 4000, 2, generator=gen, dtype=torch.float64)
     f = bnet.forward(u.reshape(-1, 2)).reshape(6, 4000, 2)
     assert bool((f >= b.lower[:, None, :]).all()) and bool((f <= b.upper[:, None, :]).all())
+
+
+def test_the_pool_keeps_every_domain_it_is_given_until_taken():
+    """``_Pool``: after random takes and additions it holds exactly the rows added and not taken (as a multiset),
+    each column's row still beside the other columns' row of the same domain."""
+    gen = torch.Generator().manual_seed(0)
+    ids = torch.arange(5)
+    pool = neuron_split._Pool((ids, ids.double() * 10, ids[:, None].expand(5, 3).clone()))
+    model, next_id = set(range(5)), 5
+    for _ in range(200):
+        if len(pool) and torch.rand(1, generator=gen) < 0.5:
+            k = int(torch.randint(1, len(pool) + 1, (1,), generator=gen))
+            idx = torch.randperm(len(pool), generator=gen)[:k]
+            taken = pool.take(idx)
+            assert (taken[1] == taken[0].double() * 10).all() and (taken[2] == taken[0][:, None]).all()
+            model -= set(taken[0].tolist())
+        else:
+            k = int(torch.randint(1, 40, (1,), generator=gen))
+            new = torch.arange(next_id, next_id + k)
+            pool.add((new, new.double() * 10, new[:, None].expand(k, 3).clone()))
+            model |= set(new.tolist())
+            next_id += k
+        assert sorted(pool.column(0).tolist()) == sorted(model)
+        assert (pool.column(1) == pool.column(0).double() * 10).all()
