@@ -140,16 +140,18 @@ def ascend(net: BoundNet, u: Tensor, groups: int, rows: int, steps: int = ASCENT
 
 def pick_neurons(b: LinearBounds, need: Tensor, states: Tensor) -> Tensor:
     """The neuron (index into the concatenated hidden layers) to split in each domain (-1 where none is unstable):
-    the largest ``gap x sum |coefficient|`` over the undecided rows' upper bounds, among unsplit neurons."""
+    the largest ``gap x sum |coefficient|`` over the undecided rows' upper bounds, among unsplit neurons; where
+    every unstable one has coefficient 0 there (a later ReLU's slope 0 hides it from the rows), the widest gap."""
     m = need.shape[1]
     scores = []
     for gap, coef in zip(b.gap, b.relu_coef):
         weight = torch.einsum("bm,bmn->bn", need.to(DTYPE), coef[:, m:].abs())
         scores.append(gap * weight)
-    score = torch.cat(scores, -1)
-    score = torch.where((states == 0) & (score > 0), score, -1.0)
-    best = score.argmax(-1)
-    return torch.where(score.amax(-1) > 0, best, -1)
+    score = torch.where((states == 0) & (torch.cat(scores, -1) > 0), torch.cat(scores, -1), -1.0)
+    gaps = torch.cat(b.gap, -1)
+    widest = torch.where((states == 0) & (gaps > 0), gaps, -1.0)
+    best = torch.where(score.amax(-1) > 0, score.argmax(-1), widest.argmax(-1))
+    return torch.where(widest.amax(-1) > 0, best, -1)
 
 
 class _Pool:

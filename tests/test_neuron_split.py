@@ -1,6 +1,7 @@
 """Neuron-splitting branch and bound against exhaustive evaluation of small networks on a fine grid."""
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -198,3 +199,17 @@ def test_the_pool_keeps_every_domain_it_is_given_until_taken():
             next_id += k
         assert sorted(pool.column(0).tolist()) == sorted(model)
         assert (pool.column(1) == pool.column(0).double() * 10).all()
+
+
+def test_an_unstable_neuron_hidden_from_the_rows_is_still_split():
+    """A domain is "stuck" only when no unstable ReLU is left: one whose coefficient in the rows is 0 (a later
+    ReLU's slope 0 hides it) is split by its gap instead of ending the search."""
+    gap = (torch.tensor([[0.0, 0.5, 0.2]], dtype=torch.float64),)
+    coef = (torch.tensor([[[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]], dtype=torch.float64),)  # lower row, then upper
+    b = SimpleNamespace(gap=gap, relu_coef=coef)
+    need = torch.tensor([[True]])
+    assert neuron_split.pick_neurons(b, need, torch.zeros(1, 3, dtype=torch.int8)).tolist() == [1]
+    assert neuron_split.pick_neurons(b, need, torch.tensor([[0, 1, -1]], dtype=torch.int8)).tolist() == [-1]
+    weighted = SimpleNamespace(gap=gap, relu_coef=(torch.tensor([[[0.0, 0.0, 0.0], [0.0, 0.1, 1.0]]],
+                                                                dtype=torch.float64),))
+    assert neuron_split.pick_neurons(weighted, need, torch.zeros(1, 3, dtype=torch.int8)).tolist() == [2]
