@@ -30,13 +30,16 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from crop_verify.bounds import DTYPE, BoundNet, LinearBounds, crown
+from crop_verify.bounds import DTYPE, BoundNet, LinearBounds, crown, outward_float32
 from crop_verify.bounds.linear import ALPHA_LR, Warm, optimise
 from crop_verify.primal import candidates, unsafe_points
 
 BATCH = 128
 """Domains split per step (each gives two children, bounded in one call)."""
 MAX_DOMAINS = 200_000
+BOUND_COLUMNS = 6
+"""The pool's columns before the optional warm-start ones: states, badness, pick, pre-activation lower and upper
+bounds, the rows' upper bounds."""
 WARM_BYTES = 2 << 30
 """The open domains' stored slopes and betas at most (float16: 2 kB a domain and spec row on MNIST 256x2, 6 kB on
 256x6): beyond it the search goes on without them, each child starting from CROWN's slopes and zero betas."""
@@ -84,12 +87,8 @@ def _known(net: BoundNet, states: Tensor, parent: tuple[Tensor, Tensor] | None =
 
 
 def _keep(b: LinearBounds) -> tuple[Tensor, Tensor]:
-    """A domain's hidden pre-activation bounds as float32, rounded outwards so they stay sound, for its children."""
-    lo, hi = torch.cat(b.pre_lower, 1), torch.cat(b.pre_upper, 1)
-    lo32, hi32 = lo.float(), hi.float()
-    lo32 = torch.where(lo32.double() > lo, torch.nextafter(lo32, torch.tensor(-math.inf)), lo32)
-    hi32 = torch.where(hi32.double() < hi, torch.nextafter(hi32, torch.tensor(math.inf)), hi32)
-    return lo32, hi32
+    """A domain's hidden pre-activation bounds (B, total), for its children (``outward_float32``)."""
+    return outward_float32(torch.cat(b.pre_lower, 1), torch.cat(b.pre_upper, 1))
 
 
 def bound_domains(net: BoundNet, states: Tensor, iterations: int = ITERATIONS, lr: float = ALPHA_LR,
@@ -147,7 +146,8 @@ def pick_neurons(b: LinearBounds, need: Tensor, states: Tensor) -> Tensor:
     for gap, coef in zip(b.gap, b.relu_coef):
         weight = torch.einsum("bm,bmn->bn", need.to(DTYPE), coef[:, m:].abs())
         scores.append(gap * weight)
-    score = torch.where((states == 0) & (torch.cat(scores, -1) > 0), torch.cat(scores, -1), -1.0)
+    score = torch.cat(scores, -1)
+    score = torch.where((states == 0) & (score > 0), score, -1.0)
     gaps = torch.cat(b.gap, -1)
     widest = torch.where((states == 0) & (gaps > 0), gaps, -1.0)
     best = torch.where(score.amax(-1) > 0, score.argmax(-1), widest.argmax(-1))
@@ -220,8 +220,8 @@ class ReluSearch:
         self.root, self.root_warm = root, root_warm
         self.warm = True  # children start from their parents' parameters while the pool's copies fit WARM_BYTES
         self.pool: _Pool | None = None
-        """states, badness, pick, pre-activation lower and upper bounds, the rows' upper bounds, then (while
-        ``warm``) the output rows' slopes and betas (B, rows, hidden neurons) in float16."""
+        """``BOUND_COLUMNS``, then (while ``warm``) the output rows' slopes and betas (B, rows, hidden neurons) in
+        float16."""
 
     def _result(self, proved: bool, stop: str, start: float, witnesses: Tensor | None = None) -> SplitResult:
         self.seconds += time.perf_counter() - start
@@ -270,9 +270,9 @@ class ReluSearch:
                 self.warm = False
                 self.pool.drop(len(new))
             self.pool.add(new[: self.pool.width])
-        if self.pool.width > 6 and self.pool.nbytes(6) > WARM_BYTES:
+        if self.pool.width > BOUND_COLUMNS and self.pool.nbytes(BOUND_COLUMNS) > WARM_BYTES:
             self.warm = False
-            self.pool.drop(6)
+            self.pool.drop(BOUND_COLUMNS)
         return None
 
     def run(self, time_limit: float) -> SplitResult:

@@ -32,6 +32,7 @@ from crop_verify.bounds import (
     exact_share_possible,
     gamma,
     halfspace_share,
+    outward_float32,
 )
 from crop_verify.branching import split_dims
 from crop_verify.errors import InputError
@@ -424,13 +425,8 @@ class BoxSearch:
                            corner)
 
     def _pack(self, b) -> Tensor:
-        """Hidden pre-activation bounds as float32 (B, known), each rounded outwards so they stay sound."""
-        lo = torch.cat(b.pre_lower, 1)
-        hi = torch.cat(b.pre_upper, 1)
-        lo32, hi32 = lo.to(torch.float32), hi.to(torch.float32)
-        lo32 = torch.where(lo32.to(DTYPE) > lo, torch.nextafter(lo32, torch.tensor(-math.inf)), lo32)
-        hi32 = torch.where(hi32.to(DTYPE) < hi, torch.nextafter(hi32, torch.tensor(math.inf)), hi32)
-        return torch.cat([lo32, hi32], 1)
+        """Hidden pre-activation bounds as float32 (B, known), rounded outwards (``outward_float32``)."""
+        return torch.cat(outward_float32(torch.cat(b.pre_lower, 1), torch.cat(b.pre_upper, 1)), 1)
 
     def _unpack(self, known: Tensor) -> tuple[tuple[Tensor, Tensor], ...]:
         """Per hidden layer (lower, upper) float64 bounds from ``_pack``'s layout."""

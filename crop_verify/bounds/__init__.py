@@ -20,9 +20,9 @@ from crop_verify.bounds.halfspace import exact_share_possible, halfspace_share
 from crop_verify.bounds.interval import IntervalBounds, ibp, sensitivity
 from crop_verify.bounds.linear import LinearBounds, alpha_crown, crown
 from crop_verify.bounds.net import BoundNet
-from crop_verify.bounds.rounding import DTYPE, UNIT, gamma
+from crop_verify.bounds.rounding import DTYPE, UNIT, gamma, outward_float32
 from crop_verify.bounds.rules import RULES, BoundRule, decide_boxes
 
 __all__ = ["ACTIVATIONS", "DTYPE", "RULES", "UNIT", "Activation", "BoundNet", "BoundRule", "IntervalBounds",
            "LinearBounds", "Relaxation", "alpha_crown", "crown", "decide_boxes", "exact_share_possible", "gamma",
-           "halfspace_share", "ibp", "relaxation", "relaxation_gap", "sensitivity"]
+           "halfspace_share", "ibp", "outward_float32", "relaxation", "relaxation_gap", "sensitivity"]
