@@ -9,10 +9,9 @@
 #   experiments/ship.sh runs/paper runs/sweep1m runs/ppo_v1
 #
 # RUNS: the protocol's runs dir; SWEEP: the pilot sweep's train runs at the protocol's 1M-step budget
-# (docs/training.md, "Penalty coefficients"); PPO: plain-PPO runs
-# <PPO>/FixedObstacles and <PPO>/DynamicObstacles (`crop-verify train --env crop_verify/FixedObstacles-v1 --method ppo
-# --steps 1000000 --seed 0 --out <PPO>/FixedObstacles`, the protocol's budget and trainer defaults), shipped as
-# models/ppo_{fixed,dynamic}.onnx.
+# (docs/training.md, "Penalty coefficients"); PPO: plain-PPO runs <PPO>/FixedObstacles and <PPO>/DynamicObstacles
+# (seed 0, the protocol's budget and trainer defaults), shipped as models/ppo_{fixed,dynamic}.onnx. Both are made by
+# `experiments/pilots.sh SWEEP PPO`.
 set -euo pipefail
 runs=${1:?usage: experiments/ship.sh RUNS SWEEP PPO}
 sweep=${2:?usage: experiments/ship.sh RUNS SWEEP PPO}
