@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from crop_verify.bounds import DTYPE, BoundNet, LinearBounds, crown, outward_float32
+from crop_verify.bounds import DTYPE, BoundNet, LinearBounds, conjunction, crown, outward_float32
 from crop_verify.bounds.linear import ALPHA_LR, Warm, optimise
 from crop_verify.primal import candidates, unsafe_points
 
@@ -116,6 +116,9 @@ def assess(b: LinearBounds, groups: int, rows: int) -> tuple[Tensor, Tensor, Ten
     upper = b.upper.view(batch, groups, rows)
     row_false = upper < 0
     group_false = row_false.any(-1)
+    ones = torch.ones(batch, b.upper_A.shape[-1], dtype=DTYPE)  # the bounds hold on the domain, a part of the box
+    group_false |= conjunction.refuted_groups(b.upper_A, b.upper_c, torch.zeros_like(ones), ones, groups, rows,
+                                              ~group_false & ~empty[:, None])
     safe = group_false.all(-1) | empty
     need = (~group_false[:, :, None] & ~row_false).reshape(batch, -1) & ~safe[:, None]
     badness = torch.where(safe, -math.inf, upper.amin(-1).amax(-1))

@@ -28,6 +28,7 @@ from crop_verify.bounds import (
     RULES,
     UNIT,
     BoundNet,
+    conjunction,
     decide_boxes,
     exact_share_possible,
     gamma,
@@ -388,6 +389,9 @@ class BoxSearch:
         row_true, row_false = b.lower >= 0, b.upper < 0  # sound bounds; ties (a row exactly 0) are unsafe
         t3, f3 = row_true.view(batch, groups, rows), row_false.view(batch, groups, rows)
         group_false = f3.any(-1)
+        if self.rule.linear:  # groups that their rows refute only together
+            open_groups = ~group_false & ~t3.all(-1).any(-1, keepdim=True)
+            group_false |= conjunction.refuted_groups(b.upper_A, b.upper_c, lo, hi, groups, rows, open_groups)
         violating, safe = t3.all(-1).any(-1), group_false.all(-1)
         undecided = ~(violating | safe)
         need3 = undecided[:, None, None] & ~group_false[:, :, None] & ~t3 & ~f3
@@ -408,6 +412,7 @@ class BoxSearch:
             ok = exact_share_possible(low_coef, SHARE_KS) & exact_share_possible(high_coef, SHARE_KS)
             exact[i] = True
             exact[i[~ok]] = False
+        p_hi.view(batch, groups, rows)[group_false] = 0.0
         share_lo, share_hi = _combine(p_lo.view(batch, groups, rows), p_hi.view(batch, groups, rows), need3)
         single = need.sum(-1) == 1
         # A share known to within CLOSE_GAP closes the box; but while nothing violating is certified, the

@@ -10,6 +10,7 @@ boxes is a pair ``lower, upper`` of shape (B, d) inside [0, 1]^d. The modules, o
 - ``net``: ``BoundNet`` and its margins;
 - ``interval``: IBP; ``linear``: CROWN (optionally with optimised ReLU lower slopes, alpha-CROWN);
 - ``halfspace``: rigorous half-space volumes of the unit cube (partial credit for undecided boxes);
+- ``conjunction``: a group of rows refuted by a convex combination of their linear upper bounds;
 - ``rules``: ``RULES`` as the branch-and-bound drivers see them, and ``decide_boxes`` composing them.
 
 The branch-and-bound drivers live in ``verify.py`` (input splitting).
