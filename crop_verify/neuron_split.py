@@ -107,8 +107,9 @@ def bound_domains(net: BoundNet, states: Tensor, iterations: int = ITERATIONS, l
 
 
 def assess(b: LinearBounds, groups: int, rows: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Per domain: safe (every clause has a row certainly below 0, or the domain is empty), the rows still
-    undecided (B, m), and how far it is from safe (the largest over clauses of the clause's best row's upper bound)."""
+    """Per domain: safe (every clause has a row certainly below 0, or a convex combination of its rows' upper
+    bounds below 0 on the box, ``bounds.conjunction``; or the domain is empty), the rows still undecided (B, m), and
+    how far it is from safe (the largest over clauses of the clause's best row's upper bound)."""
     batch = b.upper.shape[0]
     empty = torch.zeros(batch, dtype=torch.bool)
     for lo, hi in zip(b.pre_lower, b.pre_upper):
