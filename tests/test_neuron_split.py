@@ -213,3 +213,19 @@ def test_an_unstable_neuron_hidden_from_the_rows_is_still_split():
     weighted = SimpleNamespace(gap=gap, relu_coef=(torch.tensor([[[0.0, 0.0, 0.0], [0.0, 0.1, 1.0]]],
                                                                 dtype=torch.float64),))
     assert neuron_split.pick_neurons(weighted, need, torch.zeros(1, 3, dtype=torch.int8)).tolist() == [2]
+
+
+def test_a_clause_whose_rows_fail_only_together_is_proved_at_the_root():
+    """Outputs (0.45, x, 1 - x) on x in [0, 1], unsafe where output 0 is the largest (two rows, one clause): no
+    single row's bound is below 0 on the box, their average is -0.05 everywhere (``bounds.conjunction``)."""
+    net = Network((np.array([[1.0], [-1.0]]), np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])),
+                  (np.array([0.0, 1.0]), np.array([0.45, 0.0, 0.0])))
+    bnet = BoundNet.from_network(net, np.zeros(1), np.ones(1), np.array([[1.0, -1.0, 0.0], [1.0, 0.0, -1.0]]),
+                                 np.zeros(2))
+    ones = torch.ones(1, 1, dtype=torch.float64)
+    with torch.inference_mode():
+        b = crown(bnet, torch.zeros_like(ones), ones)
+    assert bool((b.upper > 0).all())  # neither row alone
+    safe, _, _ = neuron_split.assess(b, 1, 2)
+    assert bool(safe[0])
+    assert neuron_split.prove(bnet, 1, 2, time_limit=math.inf, max_domains=10).proved
