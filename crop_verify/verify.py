@@ -412,7 +412,7 @@ class BoxSearch:
             ok = exact_share_possible(low_coef, SHARE_KS) & exact_share_possible(high_coef, SHARE_KS)
             exact[i] = True
             exact[i[~ok]] = False
-        p_hi.view(batch, groups, rows)[group_false] = 0.0
+        p_hi.view(batch, groups, rows)[group_false] = 0.0  # a refuted group has no violating share, whatever its rows
         share_lo, share_hi = _combine(p_lo.view(batch, groups, rows), p_hi.view(batch, groups, rows), need3)
         single = need.sum(-1) == 1
         # A share known to within CLOSE_GAP closes the box; but while nothing violating is certified, the

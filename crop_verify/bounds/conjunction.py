@@ -2,8 +2,8 @@
 
 A group of spec rows is unsafe where every row is >= 0. With sound linear upper bounds ``u_i(x) >= r_i(x)`` on a box,
 the group is refuted on a single row when some ``u_i < 0`` on the whole box. That misses boxes that the rows cover
-only together (in one part of the box row 1 is negative, in the other row 2: ACAS Xu property 2 at the border
-between two advisories, or a forbidden action beaten by a different action in each half). For any weights
+only together (in one part of the box row 1 is negative, in the other row 2: a forbidden action beaten by "left" in
+one half of the box and by "right" in the other). For any weights
 ``lam >= 0`` summing to 1, ``sum_i lam_i u_i(x) < 0`` at every ``x`` of the box means some ``r_i(x) < 0`` at every
 ``x``: the group is refuted. The best weights solve ``min_lam max_x sum_i lam_i u_i(x)``, which by LP duality equals
 ``max_x min_i u_i(x)``: exactly what the rows' linear bounds can refute. A few steps of exponentiated gradient pick
