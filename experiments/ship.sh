@@ -26,11 +26,15 @@ for env in Fixed Dynamic; do
         install -m 644 "$runs/${env}Obstacles-v1/$m/seed0/policy.onnx" "models/${m}_${short}.onnx"
     done
     install -m 644 "$ppo/${env}Obstacles/policy.onnx" "models/ppo_${short}.onnx"
-    tmp=$(mktemp -d)
-    crop-verify properties export "$runs/${env}Obstacles-v1/ppo_crop/seed0" --format json --out "$tmp" \
-        --last-episodes 20 > /dev/null
-    install -m 644 "$tmp"/*.json "crop_verify/data/properties/crop_${short}.json"
-    rm -r "$tmp"
+    crop_run="$runs/${env}Obstacles-v1/ppo_crop/seed0"
+    if [ -f "$crop_run/properties.json" ]; then
+        tmp=$(mktemp -d)
+        crop-verify properties export "$crop_run" --format json --out "$tmp" --last-episodes 20 > /dev/null
+        install -m 644 "$tmp"/*.json "crop_verify/data/properties/crop_${short}.json"
+        rm -r "$tmp"
+    else  # a run kept in git by experiments/keep.sh: the same export, made when it was kept
+        install -m 644 "$crop_run/properties_last20.json" "crop_verify/data/properties/crop_${short}.json"
+    fi
 done
 
 for env in fixed dynamic; do

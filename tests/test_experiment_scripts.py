@@ -1,4 +1,5 @@
-"""experiments/pilots.sh, which experiments/paper.sh runs after the protocol: every run made once, then skipped."""
+"""experiments/pilots.sh, which experiments/paper.sh runs after the protocol (every run made once, then skipped),
+and experiments/keep.sh, which keeps finished runs in git across sessions."""
 
 import json
 import os
@@ -40,3 +41,30 @@ def test_pilots_makes_the_sweep_and_plain_ppo_once_then_skips_them(tmp_path):
         assert config["env"] == f"crop_verify/{env_name}-v1" and config["seed"] == 0
     again = subprocess.run(script, env=env, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0 and again.stdout.count("skip ") == len(SWEEP) + 2
+
+
+@pytest.mark.slow
+def test_keep_stages_finished_runs_without_checkpoint_or_full_archive(tmp_path):
+    env = _env(tmp_path)
+    repo = tmp_path / "repo"
+    run, started = repo / "runs" / "Fixed" / "ppo_crop" / "seed0", repo / "runs" / "Fixed" / "ppo_crop" / "seed1"
+    subprocess.run(["git", "init", "-q", str(repo)], check=True)
+    (repo / ".gitignore").write_text("/runs/\n")
+    subprocess.run([sys.executable, "-m", "crop_verify", "train", "--env", "crop_verify/FixedObstacles-v1",
+                    "--method", "ppo_crop", "--steps", "64", "--out", str(run), "--quiet"], env=env, check=True,
+                   timeout=300)
+    started.mkdir()
+    (started / "config.json").write_text("{}")  # a run not finished: left out
+    (repo / "runs" / "experiment.json").write_text("{}")
+    keep = subprocess.run([str(REPO / "experiments" / "keep.sh"), "runs"], cwd=repo, env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert keep.returncode == 0, keep.stderr
+    staged = set(subprocess.run(["git", "diff", "--cached", "--name-only"], cwd=repo, capture_output=True,
+                                text=True, check=True).stdout.split())
+    kept = "runs/Fixed/ppo_crop/seed0/"
+    assert {"runs/experiment.json", kept + "done", kept + "policy.onnx", kept + "metrics.csv",
+            kept + "properties_last20.json"} <= staged
+    assert not {kept + "checkpoint.pt", kept + "properties.json"} & staged
+    assert not any(name.startswith("runs/Fixed/ppo_crop/seed1") for name in staged)
+    archive = json.loads((run / "properties_last20.json").read_text())
+    assert archive["format"] == "crop-verify/properties" and archive["num_actions"] == 6
