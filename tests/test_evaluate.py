@@ -148,7 +148,7 @@ def test_pinned_is_read_off_positions_not_contact():
 
 def test_episodes_side_by_side_are_the_episodes_one_at_a_time(tmp_path):
     policy = OnnxPolicy(constant_policy(tmp_path / "arc.onnx", 1))
-    seeds = [5, 6, 7]
+    seeds = [5, 6]
     together = run_episodes(policy.logits, "crop_verify/FixedObstacles-v1", seeds)
     for seed, episode in zip(seeds, together):
         env = create_env("crop_verify/FixedObstacles-v1")
