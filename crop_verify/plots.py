@@ -53,12 +53,6 @@ def save_figure(fig: Figure, path: str | Path, formats: Sequence[str] = ()) -> l
     return targets
 
 
-def ray_angles_deg() -> np.ndarray:
-    """Angle of each lidar ray from the heading in degrees (``registry.LIDAR_RAY_ANGLES``): ray 10 is straight
-    ahead."""
-    return np.degrees(LIDAR_RAY_ANGLES)
-
-
 def polar_property(prop: Property, props: PropertySet, max_range: float = LIDAR_RANGE) -> Figure:
     """The first ``LIDAR_RAYS`` inputs of ``prop`` (normalised lidar) as range bands lower..upper x ``max_range`` around
     the robot, heading up, with the unsafe state of its provenance (if any) as dots; the other inputs and the

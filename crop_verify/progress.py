@@ -61,11 +61,6 @@ class Progress:
             self.bar.update(n)
         self._maybe_line()
 
-    def set_description(self, desc: str) -> None:
-        self.desc = desc
-        if self.bar is not None:
-            self.bar.set_description_str(desc, refresh=False)
-
     def set_postfix(self, values: Mapping[str, Any]) -> None:
         self.postfix = dict(values)
         if self.bar is not None:

@@ -20,7 +20,7 @@ from crop_verify.export import (
     summarise,
     vnnlib_text,
 )
-from crop_verify.plots import polar_property, ray_angles_deg, save_figure
+from crop_verify.plots import polar_property, save_figure
 from crop_verify.properties import (
     LinearConstraint,
     OutputRegion,
@@ -31,6 +31,7 @@ from crop_verify.properties import (
     region_from_dict,
     save_properties,
 )
+from crop_verify.registry import LIDAR_RAY_ANGLES
 
 N, A = 23, 6
 ACTIONS = ("forward", "left", "right", "forward_left", "forward_right", "stop")
@@ -193,7 +194,7 @@ def test_summary():
 
 @pytest.mark.slow
 def test_polar_picture(tmp_path):
-    angles = ray_angles_deg()
+    angles = np.degrees(LIDAR_RAY_ANGLES)  # ray 10 is straight ahead
     assert angles[10] == 0 and angles[11] == pytest.approx(360 / 21) and angles[0] == pytest.approx(-10 * 360 / 21)
     props = _set()
     first = props.properties[0]
