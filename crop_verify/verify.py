@@ -405,10 +405,10 @@ class BoxSearch:
         if self.rule.linear and bool(need.any()):
             i, r = need.nonzero(as_tuple=True)
             low_coef, high_coef = b.lower_A[i, r] * width[i], b.upper_A[i, r] * width[i]
-            offsets = torch.cat([_rebase(b.lower_A[i, r], b.lower_c[i, r], lo[i], hi[i], -1.0),
-                                 _rebase(b.upper_A[i, r], b.upper_c[i, r], lo[i], hi[i], 1.0)])
-            row_lo, row_hi = halfspace_share(torch.cat([low_coef, high_coef]), offsets, SHARE_KS)
-            p_lo[i, r], p_hi[i, r] = row_lo[: i.numel()], row_hi[i.numel():]
+            low_offset = _rebase(b.lower_A[i, r], b.lower_c[i, r], lo[i], hi[i], -1.0)
+            high_offset = _rebase(b.upper_A[i, r], b.upper_c[i, r], lo[i], hi[i], 1.0)
+            p_lo[i, r] = halfspace_share(low_coef, low_offset, SHARE_KS, "lower")[0]
+            p_hi[i, r] = halfspace_share(high_coef, high_offset, SHARE_KS, "upper")[1]
             ok = exact_share_possible(low_coef, SHARE_KS) & exact_share_possible(high_coef, SHARE_KS)
             exact[i] = True
             exact[i[~ok]] = False

@@ -153,6 +153,24 @@ def test_halfspace_share_many_dimensions_moves_the_rest_into_the_offset():
     assert (hi - lo).mean() < 0.2
 
 
+@pytest.mark.parametrize("d", [1, 3, 8, 23])
+def test_one_sided_halfspace_share_is_that_side_of_the_two_sided_one(d):
+    """``side="lower"`` ("upper") gives the very bound that both sides give, and only the cheap range bound on the
+    other side; the counting search asks for one side of each row."""
+    gen = torch.Generator().manual_seed(d)
+    coef = torch.randn(300, d, generator=gen, dtype=torch.float64) * 3 ** torch.randn(300, d, generator=gen,
+                                                                                       dtype=torch.float64)
+    offset = (torch.rand(300, generator=gen, dtype=torch.float64) - 0.5) * coef.abs().sum(-1)
+    lo, hi = halfspace_share(coef, offset)
+    only_lo, loose_hi = halfspace_share(coef, offset, side="lower")
+    loose_lo, only_hi = halfspace_share(coef, offset, side="upper")
+    assert torch.equal(only_lo, lo) and torch.equal(only_hi, hi)
+    assert torch.all(loose_hi >= hi) and torch.all(loose_lo <= lo) and torch.all(loose_hi >= only_lo)
+    assert bool((hi - lo < 0.5).any())  # the two-sided bound is not the trivial one
+    with pytest.raises(ValueError, match="side"):
+        halfspace_share(coef, offset, side="left")
+
+
 @pytest.mark.parametrize("scale", [1e-8, 1.0, 1e8])
 def test_halfspace_share_is_scale_invariant(scale):
     coef = torch.tensor([[0.3, 0.5, 0.9, 0.2]], dtype=torch.float64)

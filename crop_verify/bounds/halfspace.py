@@ -73,7 +73,12 @@ def _power(x: Tensor, exponent: Tensor, k: int) -> Tensor:
 DEVIATIONS = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0)
 
 
-def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 4, 8)) -> tuple[Tensor, Tensor]:
+SIDES = ("both", "lower", "upper")
+"""Which bounds ``halfspace_share`` tightens: both, or only the lower (upper) one, at half the cost."""
+
+
+def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 4, 8), side: str = "both"
+                    ) -> tuple[Tensor, Tensor]:
     """Rigorous bounds [lo, hi] on the share of the unit cube [0,1]^d where ``coef . t + offset >= 0``.
 
     For each k in ``ks``, the k largest coefficients are handled exactly by inclusion-exclusion; the sum rho of
@@ -82,8 +87,13 @@ def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 4, 8
     side (a uniform on [0, a] has E exp(l (U - a/2)) = sinh(x)/x <= exp(x^2/6), x = l a / 2), which wins when
     many small coefficients remain; the largest k tries only the range and the deviation that was best for the
     previous k (any deviation is valid; this only saves work). ``coef`` (N, d), ``offset`` (N,). Exact (up to
-    rounding) when at most ``max(ks)`` coefficients are nonzero.
+    rounding) when at most ``max(ks)`` coefficients are nonzero. ``side`` "lower" ("upper") tightens only that
+    bound, the costly part of the work (the other stays the sound 0/1 range bound): the counting search needs the
+    lower share of a lower linear bound and the upper share of an upper one, never the other two.
     """
+    if side not in SIDES:
+        raise ValueError(f"side must be one of {SIDES}, got {side!r}")
+    want_lo, want_hi = side != "upper", side != "lower"
     n, d = coef.shape
     a = coef.abs()
     tau = -(offset + coef.clamp(max=0).sum(-1))
@@ -116,8 +126,10 @@ def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 4, 8
                 shift_lo = shift_hi = shift
                 fail_lo = fail_hi = fails
             c = shift_lo.shape[1]
-            t_lo, t_hi = _uniform_sum_tail(top, torch.cat([tau - rest / 2 + shift_lo, tau - rest / 2 - shift_hi], -1))
-            t_lo, t_hi = t_lo[:, :c] - fail_lo, t_hi[:, c:] + fail_hi
+            base = tau - rest / 2
+            thresholds = ([base + shift_lo] if want_lo else []) + ([base - shift_hi] if want_hi else [])
+            t_lo, t_hi = _uniform_sum_tail(top, torch.cat(thresholds, -1))
+            t_lo, t_hi = t_lo[:, :c] - fail_lo, t_hi[:, -c:] + fail_hi
             if c == shift.shape[1]:
                 zero = torch.zeros_like(tau, dtype=torch.int64)
                 pick_lo = torch.cat([zero, t_lo.argmax(-1, keepdim=True)], -1)
@@ -125,7 +137,10 @@ def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 4, 8
             t_lo, t_hi = t_lo.amax(-1), t_hi.amin(-1)
         else:
             t_lo, t_hi = (t[:, 0] for t in _uniform_sum_tail(top, tau))
-        lo, hi = torch.maximum(lo, t_lo), torch.minimum(hi, t_hi)
+        if want_lo:
+            lo = torch.maximum(lo, t_lo)
+        if want_hi:
+            hi = torch.minimum(hi, t_hi)
     return lo, hi
 
 

@@ -185,7 +185,7 @@ def _hidden_layers(net: BoundNet, lower: Tensor, upper: Tensor,
         unstable = int(ACTIVATIONS[net.activations[k]].inexact(lo, hi).sum(-1).max())
         if not tighten:
             spread = None
-        elif k == 1 and ACTIVATIONS[net.activations[0]].piecewise_linear and 2 * unstable > lo.shape[1]:
+        elif k == 1 and ACTIVATIONS[net.activations[0]].piecewise_linear and unstable > TWO_PRODUCT_SHARE * lo.shape[1]:
             crown_lo, crown_hi, spread = _first_layer_rows(net, relax[0], zc0, radius, drifts[1])
             lo, hi, spread = torch.maximum(lo, crown_lo.T), torch.minimum(hi, crown_hi.T), spread.transpose(0, 1)
         else:
@@ -287,6 +287,8 @@ def crown(net: BoundNet, lower: Tensor, upper: Tensor,
     layers = _hidden_layers(net, lower, upper, known)
     return _assemble(net, layers, *_output_bound(net, layers))
 
+
+TWO_PRODUCT_SHARE = 0.5
 
 ALPHA_ITERATIONS = 20
 ALPHA_LR = 0.1
