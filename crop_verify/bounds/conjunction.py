@@ -58,16 +58,24 @@ def refuted(coef: Tensor, offset: Tensor, lo: Tensor, hi: Tensor, steps: int = S
     coef, offset, lo, hi = coef[todo], offset[todo], lo[todo], hi[todo]
     n, rows = offset.shape
     lam = torch.full((n, rows), 1.0 / rows, dtype=coef.dtype)
-    best = torch.full((n,), torch.inf, dtype=coef.dtype)
     for _ in range(steps):
         value, corner = combined_maximum(coef, offset, lam, lo, hi)
-        best = torch.minimum(best, value)
         rows_at = torch.einsum("nrd,nd->nr", coef, corner) + offset  # the subgradient: each row at the maximiser
+        # Refuted (a combination negative on the box), or never refutable (a point of the box where every upper
+        # bound is >= 0): either way its search is over, and it leaves the batch.
+        ended = (value < 0) | (rows_at.amin(-1) >= 0)
+        out[todo[value < 0]] = True
+        if bool(ended.any()):
+            keep = ~ended
+            todo, coef, offset, lo, hi = todo[keep], coef[keep], offset[keep], lo[keep], hi[keep]
+            lam, rows_at = lam[keep], rows_at[keep]
+            if todo.numel() == 0:
+                return out
         spread = (rows_at.amax(-1) - rows_at.amin(-1)).clamp(min=torch.finfo(coef.dtype).tiny)
         lam = lam * torch.exp(-RATE * (rows_at - rows_at.amin(-1, keepdim=True)) / spread.unsqueeze(-1))
         lam = lam / lam.sum(-1, keepdim=True)
     value, _ = combined_maximum(coef, offset, lam, lo, hi)
-    out[todo] = torch.minimum(best, value) < 0
+    out[todo[value < 0]] = True
     return out
 
 
