@@ -94,14 +94,24 @@ def halfspace_share(coef: Tensor, offset: Tensor, ks: tuple[int, ...] = (1, 4, 8
     if side not in SIDES:
         raise ValueError(f"side must be one of {SIDES}, got {side!r}")
     want_lo, want_hi = side != "upper", side != "lower"
-    n, d = coef.shape
+    d = coef.shape[1]
     a = coef.abs()
     tau = -(offset + coef.clamp(max=0).sum(-1))
     total = a.sum(-1)
     lo = (tau <= 0).to(DTYPE)
     hi = (tau <= total * (1 + (d + 4) * 2 * UNIT)).to(DTYPE)
-    if d == 0 or n == 0:
+    open_rows = (lo != hi).nonzero().squeeze(1)  # the others are decided by the range: share exactly 0 or 1
+    if d == 0 or open_rows.numel() == 0:
         return lo, hi
+    lo[open_rows], hi[open_rows] = _tightened(a[open_rows], tau[open_rows], ks, want_lo, want_hi)
+    return lo, hi
+
+
+def _tightened(a: Tensor, tau: Tensor, ks: tuple[int, ...], want_lo: bool, want_hi: bool) -> tuple[Tensor, Tensor]:
+    """``halfspace_share``'s bounds for rows that the range leaves open (``0 < tau < total``), from the absolute
+    coefficients ``a`` (N, d) and the threshold ``tau`` (N,) on ``sum_j a_j t_j``."""
+    d = a.shape[1]
+    lo, hi = torch.zeros_like(tau), torch.ones_like(tau)
     a_sorted = a.sort(dim=-1, descending=True).values
     scale = torch.where(a_sorted[:, 0] > 0, a_sorted[:, 0], 1.0).unsqueeze(-1)
     a_sorted = a_sorted / scale
