@@ -38,10 +38,11 @@ def _uniform_sum_tail(a: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
     tp = torch.where(sym, total - tau, tau).clamp(min=-1.0)
     corner = (a @ members.T).unsqueeze(1)
     valid = (((~active).to(DTYPE) @ members.T) == 0).unsqueeze(1)
-    x = (tp.unsqueeze(-1) - corner).clamp(min=0)
-    terms = torch.where(valid, _power(x, kr.unsqueeze(-1), k) * signs, 0.0)
+    x = (tp.unsqueeze(-1) - corner).clamp_(min=0)
+    weights = torch.where(valid, signs, 0.0)  # (N, 1, 2^k): each vertex's sign, 0 where it is not a vertex
+    alternating = (_power(x, kr.unsqueeze(-1), k) * weights).sum(-1)
     denom = _FACTORIALS[kr.long()] * torch.where(active, a, 1.0).prod(-1, keepdim=True)
-    cdf = terms.sum(-1) / denom
+    cdf = alternating / denom
     e = (2 * k + 8) * UNIT * (tp.abs() + total)
     top = tp.clamp(min=0) + e
     err = 2 * (2 ** k * kr * top.pow((kr - 1).clamp(min=0)) * e
@@ -56,9 +57,14 @@ def _uniform_sum_tail(a: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
 
 def _power(x: Tensor, exponent: Tensor, k: int) -> Tensor:
     """``x ** exponent`` for integer exponents <= k; by repeated squaring when every exponent is k (the usual case),
-    with a relative error below k units of roundoff either way."""
+    with a relative error below k units of roundoff either way. ``x`` may be overwritten."""
     if not bool((exponent == k).all()):
         return x.pow(exponent)
+    if k and k & (k - 1) == 0:  # a power of two: square in place
+        while k > 1:
+            x.mul_(x)
+            k >>= 1
+        return x
     result, base = None, x
     while k:
         if k & 1:
