@@ -89,12 +89,12 @@ def _substitute(net: BoundNet, coef: Tensor, offset: Tensor, magnitude: Tensor, 
         size = coef.abs()
         magnitude = magnitude + size @ net.crown_scale[j]
         if drifts is not None and isinstance(drifts[j], Tensor):
-            offset = offset - torch.bmm(size.transpose(0, 1), drifts[j].unsqueeze(-1)).squeeze(-1).T
+            offset = offset - (size * drifts[j]).sum(-1)
         neg = coef.clamp(max=0)
-        offset = offset + torch.bmm(neg.transpose(0, 1), t.unsqueeze(-1)).squeeze(-1).T
+        offset = offset + (neg * t).sum(-1)
         if t_low is not None:
             pos = coef.clamp(min=0)
-            offset = offset + torch.bmm(pos.transpose(0, 1), t_low.unsqueeze(-1)).squeeze(-1).T
+            offset = offset + (pos * t_low).sum(-1)
         coef = torch.addcmul(coef * alpha, neg, s - alpha)
         if beta is not None and beta[j] is not None:
             coef = coef + beta[j]
@@ -134,7 +134,7 @@ def _unstable_rows(net: BoundNet, k: int, relax: list[Relaxation], lo: Tensor, h
     coef, offset, magnitude = _substitute(net, torch.cat([rows, -rows]), torch.cat([bias, -bias]), zero, relax,
                                           k - 1, drifts=drifts or None)
     x = (coef.reshape(-1, coef.shape[-1]) @ net.weights[0]).view(coef.shape[0], batch, d).mul_(radius)
-    bound = offset + torch.bmm(coef.transpose(0, 1), zc0.unsqueeze(-1)).squeeze(-1).T
+    bound = offset + (coef * zc0).sum(-1)
     bound = bound - _margin(net, magnitude, torch.cat([bias, bias]), _own_drift(drifts, k, idx))
     low_spread = x[:count].abs_()
     crown_lo = (bound[:count] - low_spread.sum(-1)).T
@@ -318,7 +318,7 @@ def _rows_bound(net: BoundNet, k: int, relax: list[Relaxation], idx: Tensor, zc0
     coef, offset, magnitude = _substitute(net, torch.cat([rows, -rows]), torch.cat([bias, -bias]), zero, relax,
                                           k - 1, drifts=drifts or None)
     x = (coef.reshape(-1, coef.shape[-1]) @ net.weights[0]).view(coef.shape[0], batch, d) * radius
-    bound = offset + torch.bmm(coef.transpose(0, 1), zc0.unsqueeze(-1)).squeeze(-1).T
+    bound = offset + (coef * zc0).sum(-1)
     bound = bound - _margin(net, magnitude, torch.cat([bias, bias]), _own_drift(drifts, k, idx))
     spread = x.abs().sum(-1)
     return (bound[:count] - spread[:count]).T, (spread[count:] - bound[count:]).T
