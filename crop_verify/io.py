@@ -15,7 +15,7 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from crop_verify.errors import InputError
 from crop_verify.limits import MAX_TEXT_BYTES, size_text
@@ -81,6 +81,22 @@ def check_file(path: str | Path, error: type[Exception], limit: int = MAX_TEXT_B
     return path
 
 
+READ_CHUNK = 1 << 24
+
+
+def _read_at_most(f: BinaryIO, most: int) -> bytes:
+    """Up to ``most`` bytes of ``f`` in chunks: ``f.read(most)`` would allocate ``most`` bytes at once, 2 GiB for
+    an ONNX file of a few kB, which fails under an address-space limit (``ulimit -v``)."""
+    chunks, total = [], 0
+    while total < most:
+        chunk = f.read(min(READ_CHUNK, most - total))
+        if not chunk:
+            break
+        chunks.append(chunk)
+        total += len(chunk)
+    return b"".join(chunks)
+
+
 def read_bytes(path: str | Path, error: type[Exception], limit: int = MAX_TEXT_BYTES) -> bytes:
     """The bytes of the regular file ``path`` (``check_file``), read through a non-blocking descriptor checked again
     once open, so that a file swapped for a pipe or grown past ``limit`` meanwhile is refused as well."""
@@ -92,7 +108,7 @@ def read_bytes(path: str | Path, error: type[Exception], limit: int = MAX_TEXT_B
     with os.fdopen(fd, "rb") as f:
         _check_stat(path, os.fstat(fd), error, limit)
         try:
-            data = f.read(limit + 1)
+            data = _read_at_most(f, limit + 1)
         except OSError as exc:
             raise error(f"{path}: cannot read ({exc.strerror})") from None
         except MemoryError:

@@ -1,9 +1,11 @@
 import os
 import stat
+from pathlib import Path
 
 import pytest
 
-from crop_verify.io import atomic_write_json, atomic_write_text
+from crop_verify.errors import InputError
+from crop_verify.io import READ_CHUNK, atomic_write_json, atomic_write_text, read_bytes
 
 
 def test_atomic_write_replaces_the_file_whole_with_the_usual_permissions(tmp_path):
@@ -66,3 +68,25 @@ def test_stale_temporaries_are_removed_and_nothing_else(tmp_path):
     assert sorted(remove_stale_tmp(tmp_path)) == sorted(stale)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(p.name for p in keep)
     assert remove_stale_tmp(tmp_path / "missing") == []
+
+
+def test_a_small_file_reads_under_an_address_space_limit_below_the_size_cap(tmp_path):
+    """Reading allocates what the file holds, not the cap: a 2 GiB cap under 1 GiB of spare address space."""
+    resource = pytest.importorskip("resource")
+    status = Path("/proc/self/status")
+    if not status.exists():
+        pytest.skip("needs /proc to size the limit")
+    mapped = next(int(line.split()[1]) * 1024 for line in status.read_text().splitlines()
+                  if line.startswith("VmSize:"))
+    path = tmp_path / "small.bin"
+    path.write_bytes(b"x" * (3 * READ_CHUNK // 2))
+    soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    cap = mapped + (1 << 30) if hard == resource.RLIM_INFINITY else min(mapped + (1 << 30), hard)
+    resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
+    try:
+        data = read_bytes(path, InputError, limit=2 << 30)
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
+    assert data == path.read_bytes()
+    with pytest.raises(InputError, match="more than"):
+        read_bytes(path, InputError, limit=READ_CHUNK)
