@@ -34,6 +34,7 @@ from crop_verify.bounds import (
     gamma,
     halfspace_share,
     outward_float32,
+    slabs,
 )
 from crop_verify.branching import split_dims
 from crop_verify.errors import InputError
@@ -50,6 +51,9 @@ MIN_WIDTH = 2.0 ** -52  # narrower unit-coordinate sides are not split (keeps ev
 MAX_WITNESSES = 200_000
 MAX_CANDIDATES = 64  # unsafe primal corners kept per batch of a decision run
 KNOWN_BYTES = 6 << 30  # boxes keep their pre-activation bounds for their children if this many bytes suffice
+SLAB_ROUNDS = 4
+"""Times a box's kept part is cut and bounded again in one step (``bounds.slabs``; measured on ACAS Xu N4_2
+property 2: a third of the open boxes cut, then a quarter of those, then a quarter again)."""
 SHARE_KS = (1, 4, 8)  # half-space volumes: numbers of coefficients handled exactly (measured: k = 8 pays off)
 
 Progress = Callable[[float, float], None]
@@ -210,6 +214,9 @@ class _Assessment:
     known: Tensor  # (B, known) float32 pre-activation bounds rounded outwards, or (B, 0)
     candidate: Tensor  # (B,) bool: undecided, and its primal corner is unsafe in the float64 network
     corner: Tensor  # (B, d) that corner in decision runs (``stop_at_violation``), else (B, 0)
+    levels: Tensor  # (B,) int64: halvings certified safe (``bounds.slabs``), 0 for decided boxes
+    kept_lo: Tensor  # (B, d) the box's part left after those cuts
+    kept_hi: Tensor
 
 
 class BoxSearch:
@@ -232,7 +239,8 @@ class BoxSearch:
         self.boxes = 0
         self.lower, self.upper = Fraction(0), Fraction(1)
         self.complete = True
-        self.stats = {"violating_boxes": 0, "safe_boxes": 0, "closed_boxes": 0, "evicted_boxes": 0, "max_depth": 0}
+        self.stats = {"violating_boxes": 0, "safe_boxes": 0, "closed_boxes": 0, "evicted_boxes": 0, "max_depth": 0,
+                      "cut_boxes": 0, "safe_slabs": 0}
         self.witnesses: list[Tensor] = []
         self.witnesses_dropped = 0
         self.candidates: list[Tensor] = []  # unit points unsafe in the float64 network, for the caller to confirm
@@ -328,8 +336,10 @@ class BoxSearch:
         self.stats["evicted_boxes"] += count
         self.complete = False
 
-    def _process(self, lo: Tensor, hi: Tensor, depth: Tensor, known: Tensor) -> None:
-        """Bound the boxes ``lo, hi`` (their parents' pre-activation bounds ``known``, or none) and file them."""
+    def _process(self, lo: Tensor, hi: Tensor, depth: Tensor, known: Tensor, rounds: int = 0) -> None:
+        """Bound the boxes ``lo, hi`` (their parents' pre-activation bounds ``known``, or none) and file them; an
+        undecided box with safe slabs (``bounds.slabs``) is filed as those slabs and its kept part, bounded again
+        (up to ``SLAB_ROUNDS`` times)."""
         chunk = self.rule.chunk
         parts = [self._assess(lo[i:i + chunk], hi[i:i + chunk], known[i:i + chunk])
                  for i in range(0, lo.shape[0], chunk)]
@@ -357,6 +367,8 @@ class BoxSearch:
             if bool((a.share_hi - a.share_lo > CLOSE_GAP)[close].any()):
                 self.complete = False  # "exact" promises every closed box's share to within CLOSE_GAP
         keep = undecided & ~close
+        cut = keep & (a.levels > 0) if rounds < SLAB_ROUNDS else torch.zeros_like(keep)
+        keep &= ~cut
         if keep.any():
             gap = (a.share_hi - a.share_lo)[keep]
             prio = torch.log2(gap) - depth[keep].to(DTYPE)
@@ -364,7 +376,20 @@ class BoxSearch:
                 prio = torch.where(a.share_lo[keep] > 0, prio + WITNESS_FIRST, prio)
             self.frontier.push(lo[keep], hi[keep], depth[keep], a.dim[keep], vlo[keep], vsafe[keep], prio,
                                a.known[keep])
+        if cut.any():
+            self._cut(a.kept_lo[cut], a.kept_hi[cut], depth[cut], a.levels[cut], a.known[cut], rounds)
         self._update()
+
+    def _cut(self, kept_lo: Tensor, kept_hi: Tensor, depth: Tensor, total: Tensor, known: Tensor, rounds: int
+             ) -> None:
+        """File the safe slabs of boxes at ``depth`` cut by ``total`` halvings (dyadic boxes at depths ``depth + 1
+        .. depth + total``) and bound their kept parts again."""
+        first = torch.repeat_interleave(total.cumsum(0) - total, total)
+        piece = torch.repeat_interleave(depth, total) + torch.arange(int(total.sum())) - first + 1
+        self.ledger.add_boxes("safe", piece.numpy())
+        self.stats["cut_boxes"] += len(kept_lo)
+        self.stats["safe_slabs"] += len(piece)
+        self._process(kept_lo, kept_hi, depth + total, known, rounds + 1)
 
     def _keep_witnesses(self, lo: Tensor, hi: Tensor) -> None:
         room = MAX_WITNESSES - sum(w.shape[0] for w in self.witnesses)
@@ -425,9 +450,13 @@ class BoxSearch:
         if options.stop_at_violation and self.rule.linear:  # a proof is sought: propose a counterexample too
             corner = primal.candidates(b, groups, rows, lo, hi)
             candidate = undecided & primal.unsafe(net, corner, groups, rows)
+        kept_lo, kept_hi, levels = lo, hi, torch.zeros(batch, dtype=torch.int64)
+        if self.rule.linear and bool(undecided.any()):
+            kept_lo, kept_hi, levels = slabs.cut_boxes(b.upper_A, b.upper_c, lo, hi, groups, rows,
+                                                       undecided[:, None] & ~group_false, MIN_WIDTH)
         return _Assessment(torch.where(violating, 1, torch.where(safe, 2, 0)), share_lo, share_hi, closable, dim,
                            splittable.any(-1), self._pack(b) if self.known else torch.zeros(batch, 0), candidate,
-                           corner)
+                           corner, levels, kept_lo, kept_hi)
 
     def _pack(self, b) -> Tensor:
         """Hidden pre-activation bounds as float32 (B, known), rounded outwards (``outward_float32``)."""

@@ -399,4 +399,4 @@ def test_a_box_search_run_in_slices_ends_where_one_run_ends():
     while (result := sliced.run(0.002)).stop == Stop.TIME:
         runs += 1
     assert whole.stop == result.stop == Stop.DECIDED and whole.upper_pct == result.upper_pct == 0.0
-    assert runs > 3 and result.boxes == whole.boxes > 50
+    assert runs > 3 and result.boxes == whole.boxes > 20

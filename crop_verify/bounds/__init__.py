@@ -11,6 +11,7 @@ boxes is a pair ``lower, upper`` of shape (B, d) inside [0, 1]^d. The modules, o
 - ``interval``: IBP; ``linear``: CROWN (optionally with optimised ReLU lower slopes, alpha-CROWN);
 - ``halfspace``: rigorous half-space volumes of the unit cube (partial credit for undecided boxes);
 - ``conjunction``: a group of rows refuted by a convex combination of their linear upper bounds;
+- ``slabs``: the dyadic end slices of a box on which those bounds refute every open group;
 - ``rules``: ``RULES`` as the branch-and-bound drivers see them, and ``decide_boxes`` composing them.
 
 The branch-and-bound drivers live in ``verify.py`` (input splitting).
