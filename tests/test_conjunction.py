@@ -17,7 +17,7 @@ def _grid_max_min(coef: torch.Tensor, offset: torch.Tensor, points: int = 81) ->
     return (torch.einsum("nrd,gd->ngr", coef, grid) + offset[:, None, :]).amin(-1).amax(-1)
 
 
-@pytest.mark.parametrize("rows", [2, 5])
+@pytest.mark.parametrize("rows", [2, pytest.param(5, marks=pytest.mark.slow)])
 def test_a_refuted_group_has_a_negative_row_at_every_grid_point_and_few_refutable_ones_are_missed(rows):
     gen = torch.Generator().manual_seed(rows)
     n = 400

@@ -38,7 +38,7 @@ def _net(seed: int, sizes=(3, 12, 12, 4)) -> Network:
                    [rng.normal(size=o) * 0.3 for o in sizes[1:]])
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", [0, *(pytest.param(s, marks=pytest.mark.slow) for s in (1, 2, 3))])
 def test_the_removed_part_of_each_box_holds_no_unsafe_point_of_the_network(seed):
     """Two groups of two rows (unsafe where both rows of a group are >= 0): on 300 random boxes, 200,000 sampled
     points of the removed parts reach no open group, the kept boxes are dyadic parts of their boxes, and some boxes
