@@ -146,6 +146,7 @@ def test_pinned_is_read_off_positions_not_contact():
     assert pinned(np.zeros((31, 2)))
 
 
+@pytest.mark.slow
 def test_episodes_side_by_side_are_the_episodes_one_at_a_time(tmp_path):
     policy = OnnxPolicy(constant_policy(tmp_path / "arc.onnx", 1))
     seeds = [5, 6]

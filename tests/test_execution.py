@@ -44,7 +44,8 @@ def test_the_float32_tie_is_not_proved_safe_under_the_default_semantics(tmp_path
     assert solve(tmp_path / "tie.onnx", tmp_path / "tie.vnnlib", 20.0, semantics="float64").result == "unsat"
 
 
-@pytest.mark.parametrize("seed", [0, *(pytest.param(s, marks=pytest.mark.slow) for s in (1, 2))])
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(3))
 def test_float32_bounds_hold_onnxruntimes_outputs_on_tiny_boxes(tmp_path, seed):
     """Boxes 1e-9 wide around random points: the float64 semantics' bounds are about the exact network and
     float32's deviation leaves them; the float32 semantics' contain what onnxruntime computes, at every point."""

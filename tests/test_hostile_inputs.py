@@ -178,6 +178,7 @@ def test_a_csv_field_over_the_limit_is_one_line(tmp_path):
         read_csv(path, InputError)
 
 
+@pytest.mark.slow
 def test_declared_sizes_are_checked_before_anything_is_allocated():
     with pytest.raises(VnnlibError, match="X_100000000 is declared but X_2 is not"):
         parse_vnnlib(hp.SPEC + "(declare-const X_100000000 Real)\n")
@@ -226,6 +227,7 @@ def test_experiment_sizes_are_capped_before_anything_is_built():
 # item 4: linear loading
 
 
+@pytest.mark.slow
 def test_loading_is_linear_in_the_number_of_properties():
     def seconds(count: int, repeated: bool) -> float:
         props = [{"name": f"p{i}", "lower": [0.0], "upper": [1.0], "forbidden_actions": [0]} for i in range(count)]

@@ -62,6 +62,7 @@ def test_a_violated_property_ends_in_a_counterexample_that_is_one(seed):
     assert (y[:, 0] - y[:, 1] >= threshold).all()
 
 
+@pytest.mark.slow
 def test_a_resumed_search_is_the_same_search():
     """``ReluSearch.run`` in slices of one batch each ends where one uninterrupted run ends, after as many domains."""
     net = small_net(4)
@@ -139,7 +140,8 @@ def grid_min(net: Network, n: int = 401) -> float:
     return float((y[:, 0] - y[:, 1]).min())
 
 
-@pytest.mark.parametrize("seed", [1, *(pytest.param(s, marks=pytest.mark.slow) for s in (2, 3, 4, 5, 6, 7, 8))])
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(1, 9))
 def test_clause_by_clause_search_proves_only_what_holds_and_its_counterexamples_are_ones(seed):
     """``GroupSearch``: with both clauses out of reach (by 0.05 beyond the grid's bound) it never ends in a
     counterexample (seeds 1 and 7 end proved, the others stuck: the search is not complete); with the second

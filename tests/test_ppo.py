@@ -163,6 +163,7 @@ def test_truncation_bootstraps_in_the_returns():
     trainer.close()
 
 
+@pytest.mark.slow
 def test_crop_penalty_is_shaped_into_the_reward():
     trainer = Trainer(tiny_config(method="ppo_crop", violation_coef=3.0, gae_lambda=1.0))
     with torch.no_grad():  # a value of 0 everywhere, and a policy that mostly takes action 0 (cost 1 in Tiny)

@@ -29,6 +29,7 @@ from crop_verify.rl.penalties import (
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_the_registry_imports_without_torch_or_pymunk():
     script = ("import sys, crop_verify.registry; heavy = {'torch', 'pymunk', 'matplotlib'} & set(sys.modules); "
               "assert not heavy, heavy")

@@ -6,6 +6,8 @@ import pytest
 import torch
 
 pytest.importorskip("stable_baselines3")
+# The first SB3 model's torch Adam imports torch._dynamo (2.5 s): the whole module is out of the fast loop.
+pytestmark = pytest.mark.slow
 
 from stable_baselines3 import A2C, DQN, PPO  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402

@@ -80,7 +80,8 @@ def test_the_trainer_gets_a_navigation_vector_env_and_other_ids_a_sync_one():
     assert isinstance(create_vector_env("CartPole-v1", 2), gym.vector.SyncVectorEnv)
 
 
-@pytest.mark.parametrize("method", [pytest.param("ppo", marks=pytest.mark.slow), "ppo_crop"])
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["ppo", "ppo_crop"])
 def test_batched_rollout_equals_the_sequential_one(method):
     """The trainer's rollout on NavigationVectorEnv equals the same rollout on SyncVectorEnv (gym.make copies stepped
     one after another): observations, actions, rewards, costs, flags, advantages, penalties and CROP's properties."""

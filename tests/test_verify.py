@@ -378,6 +378,7 @@ def test_a_decision_run_stops_at_primal_corners_that_are_unsafe(seed):
     assert held.candidates is None and held.upper_pct == 0.0
 
 
+@pytest.mark.slow
 def test_a_box_search_run_in_slices_ends_where_one_run_ends():
     """``BoxSearch.run`` goes on from the open boxes: slices of a few milliseconds reach the same proof, after as
     many boxes, as one uninterrupted run (the tree of splits depends only on each box's own bounds)."""
