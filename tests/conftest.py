@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import os
 import sys
 
-import pytest
-from hypothesis import settings
+# One torch thread, as every command runs (runtime.configure_process), set before anything imports torch: the tests'
+# tensors are small, and two OpenMP threads on a machine whose other core is busy wait on each other (the fast loop's
+# time doubled beside one training run).
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from crop_verify.registry import Status, Stop
-from crop_verify.verify import VerificationResult
+import pytest  # noqa: E402
+from hypothesis import settings  # noqa: E402
+
+from crop_verify.registry import Status, Stop  # noqa: E402
+from crop_verify.verify import VerificationResult  # noqa: E402
 
 # pytest caches its assertion-rewritten test modules only where bytecode may be written: with PYTHONDONTWRITEBYTECODE
 # set (as on the development machine) every run parsed and rewrote every test module again, 8 of the fast loop's 30 s.
