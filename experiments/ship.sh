@@ -39,6 +39,7 @@ done
 
 for env in fixed dynamic; do
     for m in ppo $methods; do
+        rm -f "reports/paper/${m}_${env}_failed.gif"  # a policy that fails none of the ten gets none, not an old one
         crop-verify evaluate "models/${m}_${env}.onnx" --env "$evaluation" --episodes 10 --seed "$seed" \
             --gif "reports/paper/${m}_${env}.gif" --gif-failed "reports/paper/${m}_${env}_failed.gif" > /dev/null
     done

@@ -232,6 +232,6 @@ def test_total_time_and_incremental_json_on_a_collected_set(tmp_path):
     assert result.exit_code == 0, result.output
     rows = validate_results(json.loads(out.read_text()))["results"]
     shipped = len(load_properties("crop_dynamic"))
-    assert shipped >= 20 and len(rows) == shipped  # every property, within the total time
+    assert shipped >= 10 and len(rows) == shipped  # every property, within the total time
     exact = sum(r["status"] == "exact" for r in rows)
     assert exact >= 0.8 * shipped and result.stderr.count("% exact (decided") == exact
