@@ -23,6 +23,7 @@ import torch
 
 from crop_verify.bounds import BoundNet, crown, ibp
 from crop_verify.estimate import violates
+from crop_verify.memory import keep_freed_memory
 from crop_verify.network import Network, random_network
 from crop_verify.properties import Property, load_properties
 from crop_verify.verify import VerifyOptions, _spec, verify_property
@@ -140,7 +141,12 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
     parser.add_argument("--skip-throughput", action="store_true")
     parser.add_argument("--skip-gaps", action="store_true", help="section 1 only")
+    parser.add_argument("--default-allocator", action="store_true",
+                        help="glibc's default thresholds (the CLI raises them): the large plain batches then fault "
+                             "in their pages on every call, which slows the reference 2-4x")
     args = parser.parse_args()
+    if not args.default_allocator:
+        keep_freed_memory()
     if args.threads:
         torch.set_num_threads(args.threads)
     if not args.skip_throughput:
