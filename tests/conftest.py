@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import os
 import sys
 
-# One torch thread, as every command runs (runtime.configure_process), set before anything imports torch: the tests'
-# tensors are small, and two OpenMP threads on a machine whose other core is busy wait on each other (the fast loop's
-# time doubled beside one training run).
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+from crop_verify.runtime import configure_process
+
+# The process settings every command makes (one torch thread, freed memory kept), before anything imports torch: the
+# tests' tensors are small, and two OpenMP threads on a machine whose other core is busy wait on each other (the fast
+# loop's time doubled beside one training run).
+configure_process()
 
 import pytest  # noqa: E402
 from hypothesis import settings  # noqa: E402
