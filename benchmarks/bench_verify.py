@@ -10,6 +10,7 @@ Prints figures and ratios (the machine is shared and noisy; compare within one r
     python benchmarks/bench_verify.py                 # 10 s and 60 s budgets (about 15 minutes)
     python benchmarks/bench_verify.py --seconds 10    # one budget
     python benchmarks/bench_verify.py --threads 1     # torch intra-op threads for everything (default: torch's)
+    python benchmarks/bench_verify.py --skip-gaps --default-allocator   # section 1 under glibc's default allocator
 """
 
 from __future__ import annotations
