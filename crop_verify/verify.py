@@ -427,7 +427,7 @@ class BoxSearch:
         for pl, pu in zip(b.pre_lower, b.pre_upper):
             stable &= ((pl >= 0) | (pu <= 0)).all(-1)
         exact = torch.zeros(batch, dtype=torch.bool)
-        if self.rule.linear and bool(need.any()):
+        if self.rule.linear and bool(need.any()) and not options.stop_at_violation:  # a count is sought
             i, r = need.nonzero(as_tuple=True)
             low_coef, high_coef = b.lower_A[i, r] * width[i], b.upper_A[i, r] * width[i]
             low_offset = _rebase(b.lower_A[i, r], b.lower_c[i, r], lo[i], hi[i], -1.0)

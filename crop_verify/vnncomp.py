@@ -112,7 +112,10 @@ def _check_values(net: Network, confirmer: _Confirmer, props: Sequence[Property]
 QUICK_SEARCH = SearchOptions(samples=8192, steps=20, starts=64)
 ATTACK = SearchOptions(samples=4096, steps=20, starts=1024, rounds=1000, seed=1)
 """The gradient attack between verification slices: many starts per clause, PGD rounds until its time is up."""
-ATTACK_SECONDS = 3.0
+ATTACK_SECONDS = 1.0
+"""The attack after the first verification slice of an input-split search: on ACAS Xu N1_9 property 7, whose
+violating region input splitting does not reach in minutes, it finds a witness within 0.3 s for 8 seeds of 8 (a
+round takes about 0.07 s); every proof that outlasts the slice pays it in full."""
 FIRST_SLICE = 5.0  # seconds of verification before the first attack (most ACAS Xu proofs end within it)
 RESERVE_SHARE, RESERVE_SECONDS = 0.2, 25.0  # of the timeout, at most, kept for the last attack
 NEURON_SPLIT_DIMS = 12

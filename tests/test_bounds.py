@@ -10,7 +10,7 @@ import torch
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from crop_verify.bounds import BoundNet, crown, halfspace_share, ibp, relaxation
+from crop_verify.bounds import BoundNet, crown, halfspace_share, ibp, linear, relaxation
 from crop_verify.network import Network, random_network
 
 
@@ -69,6 +69,32 @@ def check_enclosure(hidden: list[int], inputs: int, outputs: int, seed: int, sca
             assert torch.all(z >= bound.pre_lower[k][:, None] - tol)
             assert torch.all(z <= bound.pre_upper[k][:, None] + tol)
         h = h.clamp(min=0)
+
+
+@pytest.mark.parametrize("semantics", ["float64", "float32"])
+def test_crown_of_a_batch_is_crown_of_each_box_alone(semantics, monkeypatch):
+    """Each box's bounds come from its own relaxations only: the intermediate rows of all boxes are bounded as one
+    flat batch of (box, neuron) rows, so a row reading another box's slopes would show here, on boxes whose unstable
+    counts differ (and with parent bounds given as ``known``, as the search passes them). The first hidden layer's
+    all-rows product, which a batch chooses by its largest count, is kept out."""
+    monkeypatch.setattr(linear, "TWO_PRODUCT_SHARE", 2.0)
+    net = random_network([4, 10, 9, 8, 3], seed=3, scale=1.0)
+    spec = np.random.default_rng(3).normal(size=(2, 3))
+    bnet = BoundNet.from_network(net, -np.ones(4), np.ones(4), spec, semantics=semantics)
+    lo, hi = _boxes(bnet.input_size, 24, torch.Generator().manual_seed(3))
+    parent = crown(bnet, lo * 0.9, hi + (1 - hi) * 0.1)
+    known = tuple((a, b) for a, b in zip(parent.pre_lower, parent.pre_upper))
+    unstable = [int(((a < 0) & (b > 0)).sum(-1).max()) for a, b in known]
+    assert max(unstable) >= 2 and min(int(((a < 0) & (b > 0)).sum(-1).min()) for a, b in known) < max(unstable)
+    for parents in (None, known):
+        batch = crown(bnet, lo, hi, parents)
+        for i in range(lo.shape[0]):
+            own = None if parents is None else tuple((a[i:i + 1], b[i:i + 1]) for a, b in parents)
+            alone = crown(bnet, lo[i:i + 1], hi[i:i + 1], own)
+            for x, y in [(batch.lower[i], alone.lower[0]), (batch.upper[i], alone.upper[0]),
+                         *((a[i], b[0]) for a, b in zip(batch.pre_lower, alone.pre_lower)),
+                         *((a[i], b[0]) for a, b in zip(batch.pre_upper, alone.pre_upper))]:
+                assert torch.allclose(x, y, rtol=1e-12, atol=1e-12), (i, x, y)
 
 
 @pytest.mark.slow

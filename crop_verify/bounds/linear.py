@@ -113,35 +113,48 @@ def _own_drift(drifts: tuple[Tensor | float, ...], k: int, idx: Tensor) -> Tenso
     return torch.cat([rows, rows])
 
 
+def _per_row(relax: list[Relaxation], drifts: tuple[Tensor | float, ...], box: Tensor
+             ) -> tuple[list[Relaxation], tuple[Tensor | float, ...] | None]:
+    """Each row's own box's relaxations and drifts (row ``i`` of each tensor is box ``box[i]``'s), gathered in one
+    indexing of all of them side by side."""
+    parts = [t for r in relax for t in r if t is not None] + [t for t in drifts if isinstance(t, Tensor)]
+    rows = iter(torch.cat(parts, 1)[box].split([t.shape[1] for t in parts], 1))
+    row_relax = [tuple(None if t is None else next(rows) for t in r) for r in relax]
+    row_drifts = tuple(next(rows) if isinstance(t, Tensor) else t for t in drifts)
+    return row_relax, (row_drifts or None)
+
+
 def _unstable_rows(net: BoundNet, k: int, relax: list[Relaxation], lo: Tensor, hi: Tensor, zc0: Tensor,
                    radius: Tensor, drifts: tuple[Tensor | float, ...] = ()) -> tuple[Tensor, Tensor, Tensor]:
     """CROWN bounds for the neurons of layer ``k`` that the interval bounds ``lo, hi`` (B, n) leave unstable.
 
     A stable neuron's relaxation is exact whatever its bounds, so only the unstable ones need the costly
-    back-substitution: each box gathers its own (padded to the chunk's largest count). Returns the tightened
-    bounds and the per-dimension spread (B, n, d) of the neurons bounded (zero for the others).
+    back-substitution. They are back-substituted as one flat batch of (box, neuron) rows, each with its own box's
+    relaxations, so no box pays for another's count (padding every box to the largest count cost 1.8-3.2x the rows
+    on ACAS Xu). Returns the tightened bounds and the per-dimension spread (B, n, d) of the neurons bounded (zero
+    for the others).
     """
     batch, d = radius.shape
     unstable = ACTIVATIONS[net.activations[k]].inexact(lo, hi)
-    count = int(unstable.sum(-1).max())
     spread = torch.zeros(batch, lo.shape[1], d, dtype=lo.dtype)
-    if count == 0:
+    box, neuron = unstable.nonzero(as_tuple=True)
+    if box.numel() == 0:
         return lo, hi, spread
-    idx = torch.sort((~unstable).to(torch.int8), dim=-1, stable=True).indices[:, :count]
-    rows = net.weights[k][idx].transpose(0, 1)
-    bias = net.biases[k][idx].T
-    zero = torch.zeros(2 * count, batch, dtype=lo.dtype)
-    coef, offset, magnitude = _substitute(net, torch.cat([rows, -rows]), torch.cat([bias, -bias]), zero, relax,
-                                          k - 1, drifts=drifts or None)
-    x = (coef.reshape(-1, coef.shape[-1]) @ net.weights[0]).view(coef.shape[0], batch, d).mul_(radius)
-    bound = offset + (coef * zc0).sum(-1)
-    bound = bound - _margin(net, magnitude, torch.cat([bias, bias]), _own_drift(drifts, k, idx))
-    low_spread = x[:count].abs_()
-    crown_lo = (bound[:count] - low_spread.sum(-1)).T
-    crown_hi = (x[count:].abs_().sum(-1) - bound[count:]).T
-    lo = lo.scatter(1, idx, torch.maximum(crown_lo, lo.gather(1, idx)))
-    hi = hi.scatter(1, idx, torch.minimum(crown_hi, hi.gather(1, idx)))
-    spread.scatter_(1, idx.unsqueeze(-1).expand(-1, -1, d), low_spread.transpose(0, 1))
+    rows = net.weights[k][neuron]
+    bias = net.biases[k][neuron]
+    row_relax, row_drifts = _per_row(relax[:k], drifts[:k], box)
+    zero = torch.zeros(2, box.numel(), dtype=lo.dtype)
+    coef, offset, magnitude = _substitute(net, torch.stack([rows, -rows]), torch.stack([bias, -bias]), zero,
+                                          row_relax, k - 1, drifts=row_drifts)
+    x = (coef.reshape(-1, coef.shape[-1]) @ net.weights[0]).view(2, -1, d).mul_(radius[box])
+    bound = offset + (coef * zc0[box]).sum(-1)
+    own_drift = drifts[k][box, neuron] if len(drifts) > k and isinstance(drifts[k], Tensor) else 0.0
+    bound = bound - _margin(net, magnitude, bias.expand(2, -1), own_drift)
+    low_spread = x[0].abs_()
+    lo, hi = lo.clone(), hi.clone()
+    lo[box, neuron] = torch.maximum(bound[0] - low_spread.sum(-1), lo[box, neuron])
+    hi[box, neuron] = torch.minimum(x[1].abs_().sum(-1) - bound[1], hi[box, neuron])
+    spread[box, neuron] = low_spread
     return lo, hi, spread
 
 
