@@ -28,12 +28,14 @@ from crop_verify.bounds import (
     RULES,
     UNIT,
     BoundNet,
+    IntervalBounds,
     conjunction,
     decide_boxes,
     exact_share_possible,
     gamma,
     halfspace_share,
     outward_float32,
+    refine,
     slabs,
 )
 from crop_verify.branching import split_dims
@@ -225,6 +227,9 @@ class BoxSearch:
 
     def __init__(self, net: BoundNet, groups: int, rows: int, options: VerifyOptions, name: str = "") -> None:
         self.net, self.groups, self.rows, self.options, self.name = net, groups, rows, options, name
+        # a decision run on CROWN refines the boxes CROWN nearly decides by alpha-CROWN (bounds.refine)
+        self.refine = refine.Refiner(net, groups, rows) if options.stop_at_violation and options.bounds == "crown" \
+            and net.piecewise_linear else None
         self.d = net.input_size
         self.ledger = _Ledger()
         hidden = [w.shape[0] for w in net.weights[:-1]]
@@ -340,9 +345,12 @@ class BoxSearch:
         """Bound the boxes ``lo, hi`` (their parents' pre-activation bounds ``known``, or none) and file them; an
         undecided box with safe slabs (``bounds.slabs``) is filed as those slabs and its kept part, bounded again
         (up to ``SLAB_ROUNDS`` times)."""
-        chunk = self.rule.chunk
-        parts = [self._assess(lo[i:i + chunk], hi[i:i + chunk], known[i:i + chunk])
-                 for i in range(0, lo.shape[0], chunk)]
+        spans = [slice(i, i + self.rule.chunk) for i in range(0, lo.shape[0], self.rule.chunk)]
+        bounds = [self.rule.bound(self.net, lo[c], hi[c], self._unpack(known[c]) if known.shape[1] else None)
+                  for c in spans]
+        if self.refine is not None:
+            bounds = self.refine(bounds, [lo[c] for c in spans], [hi[c] for c in spans])
+        parts = [self._assess(lo[c], hi[c], b) for c, b in zip(spans, bounds)]
         a = _Assessment(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(_Assessment)))
         self.boxes += lo.shape[0]
         self.stats["max_depth"] = max(self.stats["max_depth"], int(depth.max()))
@@ -406,10 +414,10 @@ class BoxSearch:
         if self.lower > self.upper:
             raise RuntimeError(f"verifier: certified lower {float(self.lower)} exceeds upper {float(self.upper)}")
 
-    def _assess(self, lo: Tensor, hi: Tensor, known: Tensor) -> _Assessment:
-        """Bound a chunk of boxes and classify them; shares, closability and split dimension for undecided ones."""
+    def _assess(self, lo: Tensor, hi: Tensor, b: IntervalBounds) -> _Assessment:
+        """Classify a chunk of boxes by their bounds ``b``; shares, closability and split dimension for undecided
+        ones."""
         net, options = self.net, self.options
-        b = self.rule.bound(net, lo, hi, self._unpack(known) if known.shape[1] else None)
         batch, groups, rows = lo.shape[0], self.groups, self.rows
         row_true, row_false = b.lower >= 0, b.upper < 0  # sound bounds; ties (a row exactly 0) are unsafe
         t3, f3 = row_true.view(batch, groups, rows), row_false.view(batch, groups, rows)

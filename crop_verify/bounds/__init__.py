@@ -12,6 +12,7 @@ boxes is a pair ``lower, upper`` of shape (B, d) inside [0, 1]^d. The modules, o
 - ``halfspace``: rigorous half-space volumes of the unit cube (partial credit for undecided boxes);
 - ``conjunction``: a group of rows refuted by a convex combination of their linear upper bounds;
 - ``slabs``: the dyadic end slices of a box on which those bounds refute every open group;
+- ``refine``: alpha-CROWN on the boxes CROWN nearly decides (decision searches);
 - ``rules``: ``RULES`` as the branch-and-bound drivers see them, and ``decide_boxes`` composing them.
 
 The branch-and-bound drivers live in ``verify.py`` (input splitting).
