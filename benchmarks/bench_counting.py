@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from crop_verify.estimate import wilson_interval
+from crop_verify.memory import keep_freed_memory
 from crop_verify.network import Network
 from crop_verify.onnx_io import load_onnx
 from crop_verify.properties import Property, load_property_file
@@ -51,8 +52,12 @@ def main() -> None:
     parser.add_argument("--properties", default="hardcoded")
     parser.add_argument("--bounds", choices=BOUNDS, default=DEFAULT_BOUNDS, help="the counting search's bound rule")
     parser.add_argument("--semantics", choices=SEMANTICS, default=DEFAULT_SEMANTICS)
+    parser.add_argument("--default-allocator", action="store_true",
+                        help="leave glibc's malloc thresholds as they are (the CLI raises them: crop_verify.memory)")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if not args.default_allocator:
+        keep_freed_memory()
     options = VerifyOptions(time_limit=args.seconds, tolerance_pct=0.0, bounds=args.bounds, semantics=args.semantics)
     print(f"bounds {args.bounds}, semantics {args.semantics}")
     if not args.skip_acas and ACAS.is_dir():
