@@ -71,6 +71,8 @@ import json, os, sys
 from pathlib import Path
 step, run, experiment = sys.argv[1:]
 json.loads(Path(experiment).read_text())
+with open(os.environ["FAKE_CALLS"], "a") as f:
+    f.write(json.dumps(["post", step, run]) + "\n")
 if os.environ.get("FAKE_POST_FAIL") == step:
     sys.exit("fake post step: failing on purpose")
 name = {"verify": "verification.json", "evaluate": "evaluation.json",
@@ -99,9 +101,15 @@ def fakes(tmp_path, monkeypatch):
                               post_command=[sys.executable, str(post)], **kw)
 
     def logged():
-        return [json.loads(line) for line in calls.read_text().splitlines()] if calls.exists() else []
+        """The trainer's calls (the post steps' are in the same file, marked "post")."""
+        return [c for c in events(calls) if c[0] != "post"]
 
     return run, logged
+
+
+def events(calls: Path) -> list[list[str]]:
+    """Every fake trainer's and post step's call, in order."""
+    return [json.loads(line) for line in calls.read_text().splitlines()] if calls.exists() else []
 
 
 def test_shipped_configs_validate():
@@ -360,6 +368,9 @@ def test_lppo_runs_last_with_the_penalty_baselines_average_cost_as_limit(tmp_pat
     assert [o.run.method for o in outcomes] == ["ppo_cost", "lppo", "ppo_crop"] * 2  # in the grid's order
     trained = [c[c.index("--method") + 1] for c in logged()]
     assert trained[-2:] == ["lppo", "lppo"] and "lppo" not in trained[:-2]
+    # the limits need only the penalty runs' training: LPPO trains before any run is verified, so no core waits
+    kinds = ["post" if c[0] == "post" else c[c.index("--method") + 1] for c in events(tmp_path / "calls.jsonl")]
+    assert set(kinds[:4]) == {"ppo_cost", "ppo_crop"} and kinds.index("lppo") < kinds.index("post")
     # converged cost: the last update's row (10 % of 4 updates rounds up to 1), cost + seed in the fake trainer
     assert converged_cost(run_dir(tmp_path / "runs", "crop_verify/FixedObstacles-v0", "ppo_cost", 1)
                           / "metrics.csv") == 3.0

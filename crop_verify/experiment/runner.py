@@ -44,6 +44,7 @@ from crop_verify.registry import (
     EXPERIMENT_FORMAT,
     FINISHED_FILES,
     METRICS_FILE,
+    PENALTY_METHODS,
     SUMMARY_FILE,
     SUMMARY_FORMAT,
     TIMING_FILE,
@@ -202,6 +203,7 @@ class _Runner:
         self.on_phase = on_phase or (lambda run, step, seconds: None)  # a step starts (None) and ends (its seconds)
         self.stop = threading.Event()
         self.cost_limits: dict[str, float] = {}
+        self.train_only: frozenset[Run] = frozenset()  # runs whose post-training steps wait (outcome "trained")
 
     def _call(self, command: list[str], log: Path, run: Run | None = None) -> int:
         """Run ``command``, its output into ``log``; ``run`` (training) reports its env steps as they grow."""
@@ -252,6 +254,8 @@ class _Runner:
                 return Outcome(run, "failed", "train", f"{why}; see {log}: {_log_tail(log)}",
                                time.monotonic() - start)
         self.on_steps(run, self.config.steps)
+        if run in self.train_only:
+            return Outcome(run, "trained", seconds=time.monotonic() - start)
         remove_stale_tmp(run.dir)  # the trainer has finished; only this runner writes here now
         for step, file in POST_STEPS.items():
             log = run.dir / f"{step}.log"
@@ -285,8 +289,9 @@ def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | N
     """Train, verify and evaluate every run of ``config`` under ``runs_dir``, ``jobs`` at once (default: cores).
 
     Writes ``experiment.json`` (the config and ``command``) first and ``summary.json`` (the outcomes) last. LPPO runs
-    of an env without a configured cost limit start after every other run: the penalty-based runs then set the
-    limit (``derive_cost_limits``), recorded in ``cost_limits.json`` and reused when the experiment is resumed.
+    of an env without a configured cost limit start after every other run's training: the penalty-based runs then
+    set the limit (``derive_cost_limits``), recorded in ``cost_limits.json`` and reused when the experiment is
+    resumed, and their verification and evaluation run beside LPPO's training.
     ``runs_dir`` is locked for the call: a second runner on it raises ``InUseError``.
     ``backend`` ``ray`` runs each run as a Ray task (``address``: the cluster; see ``crop_verify.backend``) with the
     same skip, resume and failure rules; ``jobs`` then caps the runs in flight (default: as many as Ray schedules).
@@ -320,7 +325,8 @@ def run_experiment(config: ExperimentConfig, runs_dir: str | Path, jobs: int | N
 def _run_all(config: ExperimentConfig, runs: list[Run], runs_dir: Path, experiment_file: Path, bar: Progress,
              progress: bool, jobs: int | None, backend: str, address: str | None,
              train_command: Sequence[str] | None, post_command: Sequence[str] | None) -> list[Outcome]:
-    """Every run through ``map_jobs``: the penalty-based ones first when LPPO's cost limits derive from them."""
+    """Every run through ``map_jobs``: when LPPO's cost limits derive from the penalty-based runs, those are trained
+    first, then LPPO trains while they are verified and evaluated."""
     done_steps: dict[Run, int] = {}
     lock = threading.Lock()
     counts = {"complete": 0, "skipped": 0, "failed": 0}
@@ -359,13 +365,15 @@ def _run_all(config: ExperimentConfig, runs: list[Run], runs_dir: Path, experime
             return runner.execute
         # a Ray task carries plain data only and builds its runner on the worker (its python, its environment)
         return _RemoteRuns(config, experiment_file.resolve(), train_command, post_command, os.getcwd(),
-                           dict(runner.cost_limits)).execute
+                           dict(runner.cost_limits), runner.train_only).execute
 
     def failed(run: Run, exc: BaseException) -> Outcome:
         return Outcome(run, "failed", "runner", f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]}")
 
     def record(outcome: Outcome) -> Outcome:
         on_steps(outcome.run, config.steps)
+        if outcome.status == "trained":  # half done: its post-training steps come in the second pass
+            return outcome
         with lock:
             counts[outcome.status] += 1
             show()
@@ -380,8 +388,13 @@ def _run_all(config: ExperimentConfig, runs: list[Run], runs_dir: Path, experime
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_interrupt) if main_thread else None
     derived = [r for r in runs if r.method == CONSTRAINED_METHOD and r.env not in config.cost_limits]
+    # the limits need only the penalty runs' training: their verification and evaluation wait for the second pass,
+    # beside LPPO's training, so that no core waits for them
+    runner.train_only = frozenset(r for r in runs if r.method in PENALTY_METHODS and r.env in {d.env for d in derived})
     try:
-        outcomes = each([r for r in runs if r not in derived])
+        first = each([r for r in runs if r not in derived])
+        outcomes = [o for o in first if o.status != "trained"]
+        runner.train_only = frozenset()
         if derived:
             limits_file = runs_dir / COST_LIMITS_FILE
             limits_record = derive_cost_limits(config, runs)
@@ -390,7 +403,7 @@ def _run_all(config: ExperimentConfig, runs: list[Run], runs_dir: Path, experime
                 limits_record["envs"].update(old.get("envs", {}))
             atomic_write_json(limits_file, limits_record)
             runner.cost_limits = {env: float(v["limit"]) for env, v in limits_record["envs"].items()}
-            outcomes += each(derived)
+            outcomes += each(derived + [o.run for o in first if o.status == "trained"])
     finally:
         if main_thread:
             signal.signal(signal.SIGTERM, previous)
@@ -408,6 +421,7 @@ class _RemoteRuns:
     post_command: Sequence[str] | None
     cwd: str
     cost_limits: dict[str, float] = field(default_factory=dict)
+    train_only: frozenset[Run] = frozenset()
 
     def execute(self, run: Run) -> Outcome:
         runner = _Runner(self.config, self.experiment_file, self.train_command or TRAIN_COMMAND,
@@ -415,6 +429,7 @@ class _RemoteRuns:
                          self.cwd if os.path.isdir(self.cwd) else None)
         runner.cost_limits = dict(self.cost_limits)
         remote = Run(run.method, run.env, run.seed, Path(self.cwd, run.dir) if not run.dir.is_absolute() else run.dir)
+        runner.train_only = frozenset([remote]) if run in self.train_only else frozenset()
         outcome = runner.execute(remote)
         return Outcome(run, outcome.status, outcome.stage, outcome.message, outcome.seconds)
 
