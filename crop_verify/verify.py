@@ -345,12 +345,16 @@ class BoxSearch:
         """Bound the boxes ``lo, hi`` (their parents' pre-activation bounds ``known``, or none) and file them; an
         undecided box with safe slabs (``bounds.slabs``) is filed as those slabs and its kept part, bounded again
         (up to ``SLAB_ROUNDS`` times)."""
-        spans = [slice(i, i + self.rule.chunk) for i in range(0, lo.shape[0], self.rule.chunk)]
-        bounds = [self.rule.bound(self.net, lo[c], hi[c], self._unpack(known[c]) if known.shape[1] else None)
-                  for c in spans]
-        if self.refine is not None:
-            bounds = self.refine(bounds, [lo[c] for c in spans], [hi[c] for c in spans])
-        parts = [self._assess(lo[c], hi[c], b) for c, b in zip(spans, bounds)]
+        chunk, total = self.rule.chunk, lo.shape[0]
+        group = chunk if self.refine is None else max(chunk, self.refine.boxes_per_call)  # refined together
+        parts = []
+        for first in range(0, total, group):
+            spans = [slice(i, min(i + chunk, first + group)) for i in range(first, min(first + group, total), chunk)]
+            bounds = [self.rule.bound(self.net, lo[c], hi[c], self._unpack(known[c]) if known.shape[1] else None)
+                      for c in spans]
+            if self.refine is not None:
+                bounds = self.refine(bounds, [lo[c] for c in spans], [hi[c] for c in spans])
+            parts += [self._assess(lo[c], hi[c], b) for c, b in zip(spans, bounds)]
         a = _Assessment(*(torch.cat([getattr(p, f.name) for p in parts]) for f in fields(_Assessment)))
         self.boxes += lo.shape[0]
         self.stats["max_depth"] = max(self.stats["max_depth"], int(depth.max()))

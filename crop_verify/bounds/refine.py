@@ -34,6 +34,9 @@ where the last two bands cost more than the splits they save; N1_1 property 6 0.
 MIN_BOXES = 16
 """Fewer boxes to refine in a step are left to splitting: an optimisation costs about 50 ms however few its boxes (on
 ACAS Xu: 54 ms for 1 box, 93 ms for 64, against 9 and 20 ms for CROWN)."""
+GROUP_BYTES = 256 << 20
+"""About the memory the CROWN bounds of the boxes refined together may take (``Refiner.boxes_per_call``): a whole
+search step of ACAS Xu's boxes (4,096 of 40 kB), fewer of wider networks'."""
 ITERATIONS = 10
 """alpha-CROWN steps (N4_2 property 2, every open box refined: 5 steps 20,554 boxes, 10 steps 7,565, 20 steps 6,733;
 the time least at 10)."""
@@ -44,7 +47,8 @@ def nearness(b: LinearBounds, groups: int, rows: int) -> Tensor:
     boxes with no such group or certified violating."""
     batch = b.upper.shape[0]
     upper, lower = b.upper.view(batch, groups, rows), b.lower.view(batch, groups, rows)
-    share = (upper / (upper - lower)).masked_fill((upper < 0).any(-1, keepdim=True), torch.inf)
+    share = torch.nan_to_num(upper / (upper - lower), nan=torch.inf)  # 0 / 0: a row known exactly
+    share = share.masked_fill((upper < 0).any(-1, keepdim=True), torch.inf)
     violating = (lower >= 0).all(-1).any(-1)
     return share.amin(-1).amin(-1).masked_fill(violating, torch.inf)
 
@@ -54,6 +58,10 @@ class Refiner:
 
     def __init__(self, net: BoundNet, groups: int, rows: int) -> None:
         self.net, self.groups, self.rows = net, groups, rows
+        neurons, m = sum(w.shape[0] for w in net.weights[:-1]), net.weights[-1].shape[0]
+        self.boxes_per_call = max(1, GROUP_BYTES // (8 * neurons * (2 * m + net.input_size + 6)))
+        """Boxes whose CROWN bounds are held at once for one call (each holds ``relu_coef``, ``pre_spread`` and a
+        few more per neuron)."""
         self.refined = torch.zeros(len(BANDS), dtype=torch.float64)
         self.safe = torch.zeros(len(BANDS), dtype=torch.float64)
 
