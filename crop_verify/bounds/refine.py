@@ -1,11 +1,12 @@
 """alpha-CROWN on the boxes CROWN nearly decides: what a decision search spends on the boxes it would split.
 
 A clause group (the rows of one conjunction of the unsafe region) is refuted on a box as soon as one of its rows is
-certainly negative there. Where CROWN leaves a group open but one of its rows' upper bounds is within ``NEAR`` of
-its range above 0, the box's rows get their ReLU lower slopes optimised (``linear.optimise``, upper bounds only,
-from the CROWN bounds of the same box), all such boxes of a search step in one optimisation. On ACAS Xu N4_2
-property 2 the proof then takes 7,622 boxes instead of 70,600. The optimised bounds are sound whatever the
-optimisation reached (see ``optimise``), and they replace CROWN's only where tighter.
+certainly negative there. Where CROWN leaves a group open but one of its rows' upper bounds is within 0.3 of its
+range above 0 (the last of ``BANDS``), the box's rows get their ReLU lower slopes optimised (``linear.optimise``,
+upper bounds only, from the CROWN bounds of the same box), all such boxes of a search step in one optimisation, in
+the bands that pay in the search. On ACAS Xu N4_2 property 2 the proof then takes 8,478 boxes instead of 70,600. The
+optimised bounds are sound whatever the optimisation reached (see ``optimise``), and they replace CROWN's only where
+tighter.
 """
 
 from __future__ import annotations
@@ -69,11 +70,9 @@ class Refiner:
         """Per box its band (an index into ``BANDS``), -1 where it is not to be refined."""
         band = torch.bucketize(nearness(b, self.groups, self.rows), torch.tensor(BANDS, dtype=b.upper.dtype),
                                right=True)
-        paying = (self.refined < PROBE) | (self.safe >= MIN_RATE * self.refined)
-        keep = band < len(BANDS)
-        keep[keep.clone()] = paying[band[keep]]
+        paying = torch.cat([(self.refined < PROBE) | (self.safe >= MIN_RATE * self.refined), torch.tensor([False])])
         explore = (band < len(BANDS)) & (torch.arange(band.shape[0]) % EXPLORE == 0)
-        return torch.where(keep | explore, band, -1)
+        return torch.where(paying[band] | explore, band, -1)
 
     def __call__(self, bounds: list[LinearBounds], lows: list[Tensor], highs: list[Tensor]) -> list[LinearBounds]:
         """The CROWN bounds ``bounds`` of the chunks of boxes ``lows, highs`` with the upper bounds and upper linear
