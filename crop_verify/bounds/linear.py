@@ -105,12 +105,9 @@ def _substitute(net: BoundNet, coef: Tensor, offset: Tensor, magnitude: Tensor, 
     return coef, offset, magnitude
 
 
-def _own_drift(drifts: tuple[Tensor | float, ...], k: int, idx: Tensor) -> Tensor | float:
-    """Layer ``k``'s drift (``net.drift``) at the rows ``idx`` (B, c), laid out as a lower and an upper half."""
-    if len(drifts) <= k or not isinstance(drifts[k], Tensor):
-        return 0.0
-    rows = drifts[k].gather(1, idx).T
-    return torch.cat([rows, rows])
+def _layer_drift(drifts: tuple[Tensor | float, ...], k: int) -> Tensor | None:
+    """Layer ``k``'s drift (B, n_k) (``net.drift``), or None where there is none."""
+    return drifts[k] if len(drifts) > k and isinstance(drifts[k], Tensor) else None
 
 
 def _per_row(relax: list[Relaxation], drifts: tuple[Tensor | float, ...], box: Tensor
@@ -148,7 +145,7 @@ def _unstable_rows(net: BoundNet, k: int, relax: list[Relaxation], lo: Tensor, h
                                           row_relax, k - 1, drifts=row_drifts)
     x = (coef.reshape(-1, coef.shape[-1]) @ net.weights[0]).view(2, -1, d).mul_(radius[box])
     bound = offset + (coef * zc0[box]).sum(-1)
-    own_drift = drifts[k][box, neuron] if len(drifts) > k and isinstance(drifts[k], Tensor) else 0.0
+    own_drift = 0.0 if (own := _layer_drift(drifts, k)) is None else own[box, neuron]
     bound = bound - _margin(net, magnitude, bias.expand(2, -1), own_drift)
     low_spread = x[0].abs_()
     lo, hi = lo.clone(), hi.clone()
@@ -332,7 +329,9 @@ def _rows_bound(net: BoundNet, k: int, relax: list[Relaxation], idx: Tensor, zc0
                                           k - 1, drifts=drifts or None)
     x = (coef.reshape(-1, coef.shape[-1]) @ net.weights[0]).view(coef.shape[0], batch, d) * radius
     bound = offset + (coef * zc0).sum(-1)
-    bound = bound - _margin(net, magnitude, torch.cat([bias, bias]), _own_drift(drifts, k, idx))
+    own = _layer_drift(drifts, k)
+    own_drift = 0.0 if own is None else torch.cat([own.gather(1, idx).T] * 2)  # the lower and the upper half
+    bound = bound - _margin(net, magnitude, torch.cat([bias, bias]), own_drift)
     spread = x.abs().sum(-1)
     return (bound[:count] - spread[:count]).T, (spread[count:] - bound[count:]).T
 
